@@ -1,0 +1,365 @@
+"""Configuration of the VLA agent family (SmolVLA / pi0-style backbones, force modes, FD-VLA).
+
+One dataclass, :class:`VLAConfig`, describes every agent of the family. ``preset`` fills the
+architecture fields that are left ``None``:
+
+``"tiny"``  the same architecture, small and random (hidden 64, 2 kept layers, a SigLIP tower on
+            32x32 images): builds offline in well under a second, used by the tests.
+``"paper"`` paper scale. SmolVLA family: SmolVLM2-500M (text hidden 960, first 16 of 32 layers
+            kept, SigLIP at 512x512, 64 tokens per image after the connector's pixel shuffle by 4),
+            expert width 0.75 x 960 = 720, 16 layers. pi0 family: PaliGemma-3B (Gemma-2B, 18
+            layers, SigLIP-so400m at 224x224, 256 tokens per image) with a Gemma-300M-like expert.
+
+Every resolved field is stored in the checkpoint's ``config.json``, so a saved agent is rebuilt
+with exactly the same architecture whatever the preset tables become.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from fdvla_gym.spec import ACTION_DIM, CAMERA_NAMES, DEFAULT_FORCE_WINDOW, STATE_DIM
+
+FAMILIES = ("smolvla", "pi0")
+FORCE_MODES = ("none", "raw", "distilled", "force_query")
+PRESETS = ("tiny", "paper")
+NORM_MODES = ("mean_std", "min_max", "identity")
+
+# Architecture tables. Keys are VLAConfig field names.
+_ARCH: dict[tuple[str, str], dict[str, Any]] = {
+    ("smolvla", "tiny"): dict(
+        vlm_hidden=64,
+        vlm_total_layers=4,
+        vlm_layers=2,
+        vlm_heads=4,
+        vlm_kv_heads=2,
+        vlm_head_dim=16,
+        vlm_intermediate=128,
+        vocab_size=384,
+        rope_theta=100000.0,
+        vision_hidden=32,
+        vision_layers=2,
+        vision_heads=2,
+        vision_intermediate=64,
+        patch_size=8,
+        image_size=32,
+        scale_factor=2,
+        expert_width=48,
+        expert_intermediate=96,
+        expert_layers=2,
+        chunk_size=10,
+        max_language_tokens=24,
+        fdm_heads=4,
+    ),
+    ("smolvla", "paper"): dict(
+        vlm_hidden=960,
+        vlm_total_layers=32,
+        vlm_layers=16,
+        vlm_heads=15,
+        vlm_kv_heads=5,
+        vlm_head_dim=64,
+        vlm_intermediate=2560,
+        vocab_size=49280,
+        rope_theta=100000.0,
+        vision_hidden=768,
+        vision_layers=12,
+        vision_heads=12,
+        vision_intermediate=3072,
+        patch_size=16,
+        image_size=512,
+        scale_factor=4,
+        expert_width=720,
+        expert_intermediate=2048,
+        expert_layers=16,
+        chunk_size=50,
+        max_language_tokens=48,
+        fdm_heads=8,
+    ),
+    ("pi0", "tiny"): dict(
+        vlm_hidden=64,
+        vlm_total_layers=2,
+        vlm_layers=2,
+        vlm_heads=4,
+        vlm_kv_heads=1,
+        vlm_head_dim=16,
+        vlm_intermediate=128,
+        vocab_size=384,
+        rope_theta=10000.0,
+        vision_hidden=32,
+        vision_layers=2,
+        vision_heads=2,
+        vision_intermediate=64,
+        patch_size=8,
+        image_size=32,
+        scale_factor=1,
+        expert_width=48,
+        expert_intermediate=96,
+        expert_layers=2,
+        chunk_size=10,
+        max_language_tokens=24,
+        fdm_heads=4,
+    ),
+    ("pi0", "paper"): dict(
+        vlm_hidden=2048,
+        vlm_total_layers=18,
+        vlm_layers=18,
+        vlm_heads=8,
+        vlm_kv_heads=1,
+        vlm_head_dim=256,
+        vlm_intermediate=16384,
+        vocab_size=257152,
+        rope_theta=10000.0,
+        vision_hidden=1152,
+        vision_layers=27,
+        vision_heads=16,
+        vision_intermediate=4304,
+        patch_size=14,
+        image_size=224,
+        scale_factor=1,
+        expert_width=1024,
+        expert_intermediate=4096,
+        expert_layers=18,
+        chunk_size=50,
+        max_language_tokens=48,
+        fdm_heads=8,
+    ),
+}
+
+# Optimiser defaults (LeRobot's SmolVLA and PI0).
+_OPTIM: dict[str, dict[str, Any]] = {
+    "smolvla": dict(
+        lr=1e-4, betas=(0.9, 0.95), weight_decay=1e-10, grad_clip_norm=10.0,
+        warmup_steps=1000, decay_steps=30000, decay_lr=2.5e-6,
+    ),
+    "pi0": dict(
+        lr=2.5e-5, betas=(0.9, 0.95), weight_decay=0.01, grad_clip_norm=1.0,
+        warmup_steps=1000, decay_steps=30000, decay_lr=2.5e-6,
+    ),
+}  # fmt: skip
+
+# Registered agent name -> (family, force_mode).
+AGENT_VARIANTS: dict[str, tuple[str, str]] = {
+    "smolvla": ("smolvla", "none"),
+    "smolvla_force": ("smolvla", "raw"),
+    "fdvla": ("smolvla", "distilled"),
+    "fdvla_force_token": ("smolvla", "force_query"),
+    "pi0": ("pi0", "none"),
+    "pi0_force": ("pi0", "raw"),
+}
+
+
+@dataclass
+class VLAConfig:
+    """Every knob of a VLA agent; ``None`` fields are filled from the ``preset`` tables."""
+
+    agent: str = "fdvla"
+    family: str = "smolvla"
+    force_mode: str = "distilled"
+    preset: str = "tiny"
+    pretrained_path: str | None = None
+    tokenizer_path: str | None = None
+    cameras: tuple[str, ...] = CAMERA_NAMES
+    state_dim: int = STATE_DIM
+    action_dim: int = ACTION_DIM
+    force_window: int = DEFAULT_FORCE_WINDOW
+    force_dim: int = 6
+    # architecture (None -> preset)
+    vlm_hidden: int | None = None
+    vlm_total_layers: int | None = None
+    vlm_layers: int | None = None  # kept text layers
+    vlm_heads: int | None = None
+    vlm_kv_heads: int | None = None
+    vlm_head_dim: int | None = None
+    vlm_intermediate: int | None = None
+    vocab_size: int | None = None
+    rope_theta: float | None = None
+    vision_hidden: int | None = None
+    vision_layers: int | None = None
+    vision_heads: int | None = None
+    vision_intermediate: int | None = None
+    patch_size: int | None = None
+    image_size: int | None = None
+    scale_factor: int | None = None
+    expert_width: int | None = None
+    expert_intermediate: int | None = None
+    expert_layers: int | None = None
+    self_attn_every_n_layers: int = 2  # SmolVLA: every 2nd expert layer is self-attention
+    fdm_heads: int | None = None
+    fdm_ffn_mult: int = 2
+    force_hidden: int = 256
+    max_language_tokens: int | None = None
+    # policy
+    chunk_size: int | None = None
+    n_action_steps: int | None = None
+    num_steps: int = 10
+    freeze_vlm: bool = True
+    state_norm: str = "mean_std"
+    action_norm: str = "mean_std"
+    force_norm: str = "mean_std"
+    lambda_dist: float = 1.0
+    lambda_recon: float = 1.0
+    min_period: float = 4e-3
+    max_period: float = 4.0
+    # optimiser (None -> family defaults)
+    lr: float | None = None
+    betas: tuple[float, float] | None = None
+    weight_decay: float | None = None
+    grad_clip_norm: float | None = None
+    warmup_steps: int | None = None
+    decay_steps: int | None = None
+    decay_lr: float | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.family not in FAMILIES:
+            raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
+        if self.force_mode not in FORCE_MODES:
+            raise ValueError(f"force_mode must be one of {FORCE_MODES}, got {self.force_mode!r}")
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {PRESETS}, got {self.preset!r}")
+        if self.family == "pi0" and self.force_mode in ("distilled", "force_query"):
+            raise ValueError(
+                f"force_mode {self.force_mode!r} is only implemented for family 'smolvla' "
+                "(the FD-VLA model); the pi0 family supports 'none' and 'raw'"
+            )
+        self.cameras = tuple(self.cameras)
+        if self.pretrained_path and self.vlm_hidden is None:
+            from fdvla_gym.agents.vla.backbone import arch_from_pretrained
+
+            for name, value in arch_from_pretrained(self.pretrained_path, self.family).items():
+                if getattr(self, name) is None:
+                    setattr(self, name, value)
+            if self.vlm_layers is None and self.family == "smolvla":
+                self.vlm_layers = min(16, self.vlm_total_layers)
+            if self.vlm_layers is None:
+                self.vlm_layers = self.vlm_total_layers
+            if self.expert_layers is None:
+                self.expert_layers = self.vlm_layers
+            if self.expert_width is None:
+                width = int(0.75 * self.vlm_hidden) if self.family == "smolvla" else 1024
+                self.expert_width = width
+            if self.expert_intermediate is None:
+                self.expert_intermediate = max(64, int(8 * self.expert_width / 3) // 64 * 64)
+        if not self.cameras:
+            raise ValueError("cameras must name at least one camera")
+        for name, value in _ARCH[(self.family, self.preset)].items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
+        for name, value in _OPTIM[self.family].items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
+        self.betas = tuple(float(b) for b in self.betas)  # type: ignore[assignment]
+        if self.n_action_steps is None:
+            self.n_action_steps = self.chunk_size
+        positive = (
+            "state_dim action_dim force_window force_dim vlm_hidden vlm_total_layers vlm_layers "
+            "vlm_heads vlm_kv_heads vlm_head_dim vlm_intermediate vocab_size vision_hidden "
+            "vision_layers vision_heads vision_intermediate patch_size image_size scale_factor "
+            "expert_width expert_intermediate expert_layers fdm_heads fdm_ffn_mult force_hidden "
+            "max_language_tokens chunk_size n_action_steps num_steps"
+        ).split()
+        for name in positive:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.vlm_layers > self.vlm_total_layers:
+            raise ValueError(
+                f"vlm_layers ({self.vlm_layers}) cannot exceed vlm_total_layers ({self.vlm_total_layers})"
+            )
+        if self.expert_layers != self.vlm_layers:
+            raise ValueError(
+                f"expert_layers ({self.expert_layers}) must equal vlm_layers ({self.vlm_layers}): "
+                "expert layer i reads the keys/values of VLM layer i"
+            )
+        if self.vlm_heads % self.vlm_kv_heads:
+            raise ValueError(
+                f"vlm_heads ({self.vlm_heads}) must be a multiple of vlm_kv_heads ({self.vlm_kv_heads})"
+            )
+        if self.image_size % (self.patch_size * self.scale_factor):
+            raise ValueError(
+                f"image_size ({self.image_size}) must be a multiple of patch_size*scale_factor "
+                f"({self.patch_size}*{self.scale_factor})"
+            )
+        if self.vlm_hidden % self.fdm_heads:
+            raise ValueError(
+                f"fdm_heads ({self.fdm_heads}) must divide vlm_hidden ({self.vlm_hidden})"
+            )
+        if self.vision_hidden % self.vision_heads:
+            raise ValueError(
+                f"vision_heads ({self.vision_heads}) must divide vision_hidden ({self.vision_hidden})"
+            )
+        if self.n_action_steps > self.chunk_size:
+            raise ValueError(
+                f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size})"
+            )
+        if self.self_attn_every_n_layers < 0:
+            raise ValueError(
+                "self_attn_every_n_layers must be >= 0 (0: every layer cross-attention)"
+            )
+        for name in ("state_norm", "action_norm", "force_norm"):
+            if getattr(self, name) not in NORM_MODES:
+                raise ValueError(f"{name} must be one of {NORM_MODES}, got {getattr(self, name)!r}")
+        for name in ("lambda_dist", "lambda_recon", "weight_decay"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("lr", "grad_clip_norm", "decay_lr"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            raise ValueError(f"betas must be two numbers in [0, 1), got {self.betas!r}")
+        if self.warmup_steps < 0 or self.decay_steps <= 0:
+            raise ValueError("warmup_steps must be >= 0 and decay_steps > 0")
+
+    # --------------------------------------------------------------- derived
+    @property
+    def uses_force_input(self) -> bool:
+        """True when ``act`` reads ``obs["force"]`` (raw and force_query modes)."""
+        return self.force_mode in ("raw", "force_query")
+
+    @property
+    def has_force_token(self) -> bool:
+        return self.force_mode != "none"
+
+    @property
+    def tokens_per_image(self) -> int:
+        return (self.image_size // self.patch_size) ** 2 // self.scale_factor**2
+
+    @property
+    def n_image_tokens(self) -> int:
+        return self.tokens_per_image * len(self.cameras)
+
+    @property
+    def embed_scale(self) -> float:
+        return math.sqrt(self.vlm_hidden)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["cameras"] = list(self.cameras)
+        d["betas"] = list(self.betas)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> VLAConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown VLAConfig field(s) {unknown}")
+        return cls(**d)
+
+
+def make_config(agent: str, **overrides: Any) -> VLAConfig:
+    """Config of a registered agent name (``"fdvla"``, ``"smolvla"``, ...) with overrides."""
+    if agent not in AGENT_VARIANTS:
+        raise ValueError(f"unknown VLA agent {agent!r}; known: {sorted(AGENT_VARIANTS)}")
+    family, force_mode = AGENT_VARIANTS[agent]
+    for key in ("family", "force_mode", "agent"):
+        if (
+            key in overrides
+            and overrides[key] != {"family": family, "force_mode": force_mode, "agent": agent}[key]
+        ):
+            raise ValueError(f"{key} is fixed by the agent name {agent!r}; got {overrides[key]!r}")
+        overrides.pop(key, None)
+    return VLAConfig(agent=agent, family=family, force_mode=force_mode, **overrides)

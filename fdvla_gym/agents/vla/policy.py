@@ -1,0 +1,551 @@
+"""The VLA network (:class:`VLAModel`) and the agent wrapper (:class:`VLAAgent`).
+
+Prefix (VLM input) = [f_V (image tokens), f_L (language tokens), f_S (state token, SmolVLA
+family), force token (raw / distilled / force-query modes)]; image and language tokens are
+scaled by sqrt(D). The directional mask (``masks.directional_mask``) keeps percept tokens blind to
+control tokens, so the prefix is computed in two parts:
+
+1. percept pass: images + instruction through the frozen VLM -> per-layer K/V (no grad; depends
+   only on the frame, computed once per ``act`` and reused by all flow steps);
+2. control pass: state/force tokens attend the cached percept K/V and causally each other.
+
+``forward_prefix_full`` runs the same computation in one pass with the explicit 4-D mask; the
+tests check both agree and that the mask blocks what it must.
+
+Suffix (expert input) = [state token (pi0 family)] + action tokens (noisy actions fused with the
+flow time embedding); the expert predicts the flow velocity of each action token.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from fdvla_gym.agents.base import (
+    STATS_FILE,
+    WEIGHTS_FILE,
+    CheckpointError,
+    check_required_keys,
+    load_safetensors_checked,
+    write_checkpoint_config,
+)
+from fdvla_gym.agents.normalize import Normalizer, stats_to_plain
+from fdvla_gym.agents.vla.backbone import VLMBackbone
+from fdvla_gym.agents.vla.config import VLAConfig
+from fdvla_gym.agents.vla.expert import ActionExpert
+from fdvla_gym.agents.vla.fdm import (
+    ForceDecoder,
+    ForceDistillationModule,
+    ForceEncoder,
+    distillation_loss,
+)
+from fdvla_gym.agents.vla.flow import (
+    euler_sample,
+    flow_loss,
+    noisy_actions,
+    sample_time,
+    sinusoidal_time_embedding,
+)
+from fdvla_gym.agents.vla.masks import directional_mask, positions, suffix_mask
+from fdvla_gym.agents.vla.tokenizer import InstructionEncoder, make_tokenizer
+from fdvla_gym.spec import ACTION_FEATURE, FORCE_FEATURE, STATE_FEATURE
+
+PerceptCache = dict[str, Any]
+
+
+def resize_with_pad(images: torch.Tensor, size: int) -> torch.Tensor:
+    """images: (N, 3, H, W) in [0, 1] -> (N, 3, size, size), aspect kept, zero padding bottom/right."""
+    h, w = images.shape[-2:]
+    if h == size and w == size:
+        return images
+    ratio = max(h / size, w / size)
+    nh, nw = max(1, int(round(h / ratio))), max(1, int(round(w / ratio)))
+    out = F.interpolate(
+        images, size=(nh, nw), mode="bilinear", align_corners=False, antialias=ratio > 1
+    )
+    return F.pad(out, (0, size - nw, 0, size - nh))
+
+
+class VLAModel(nn.Module):
+    """Backbone + projections + (FDM) + action expert. All shapes in docstrings use
+    B batch, N_cam cameras, T chunk length, A action dim, D VLM hidden, W expert width."""
+
+    def __init__(self, cfg: VLAConfig, load_pretrained: bool = True) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.backbone = VLMBackbone(cfg, load_pretrained=load_pretrained)
+        if cfg.freeze_vlm:
+            self.backbone.requires_grad_(False)
+        d, w = cfg.vlm_hidden, cfg.expert_width
+        self.state_proj = nn.Linear(cfg.state_dim, d if cfg.family == "smolvla" else w)
+        if cfg.has_force_token:
+            self.force_encoder = ForceEncoder(cfg.force_window, cfg.force_dim, cfg.force_hidden, d)
+        if cfg.force_mode in ("distilled", "force_query"):
+            self.fdm = ForceDistillationModule(d, cfg.fdm_heads, cfg.fdm_ffn_mult)
+            self.force_decoder = ForceDecoder(cfg.force_window, cfg.force_dim, cfg.force_hidden, d)
+        self.action_in_proj = nn.Linear(cfg.action_dim, w)
+        self.action_time_mlp_in = nn.Linear(2 * w, w)
+        self.action_time_mlp_out = nn.Linear(w, w)
+        self.expert = ActionExpert(cfg)
+        self.action_out_proj = nn.Linear(w, cfg.action_dim)
+
+    def train(self, mode: bool = True) -> VLAModel:
+        super().train(mode)
+        if self.cfg.freeze_vlm:
+            self.backbone.eval()  # frozen VLM stays in eval mode (no dropout)
+        return self
+
+    # ------------------------------------------------------------------ prefix
+    def percept(
+        self, images: torch.Tensor, lang_ids: torch.Tensor, lang_mask: torch.Tensor
+    ) -> PerceptCache:
+        """Percept stream through the VLM. images: (B, N_cam, 3, H, W) in [-1, 1]; lang_ids,
+        lang_mask: (B, L). Returns {"f_v": (B, N_img, D), "kv": per-layer (k, v) (B, Hkv, P, hd),
+        "valid": (B, P) bool, "n_valid": (B,)}. Depends only on (images, instruction)."""
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.freeze_vlm):
+            f_v = self.backbone.embed_images(images)
+            f_l = self.backbone.embed_language(lang_ids)
+            h = torch.cat([f_v, f_l], dim=1)
+            b = h.shape[0]
+            valid = torch.cat(
+                [torch.ones(b, f_v.shape[1], dtype=torch.bool, device=h.device), lang_mask], 1
+            )
+            is_ctrl = torch.zeros(h.shape[1], dtype=torch.bool, device=h.device)
+            kv, _ = self.backbone.forward_layers(
+                h, positions(valid), directional_mask(valid, is_ctrl)
+            )
+        return {"f_v": f_v, "kv": kv, "valid": valid, "n_valid": valid.sum(-1)}
+
+    def control_tokens(
+        self, f_v: torch.Tensor, state: torch.Tensor, force: torch.Tensor | None
+    ) -> tuple[torch.Tensor | None, dict[str, torch.Tensor]]:
+        """Control stream tokens (B, C, D) (None if empty) and auxiliary tensors.
+
+        f_v: (B, N_img, D) image tokens; state: (B, S) normalised; force: (B, W_f, 6) normalised
+        or None. In "distilled" mode ``force`` is used only for the training target.
+        """
+        cfg, aux = self.cfg, {}
+        tokens = []
+        if cfg.family == "smolvla":
+            tokens.append(self.state_proj(state)[:, None])
+        if cfg.force_mode == "raw":
+            if force is None:
+                raise ValueError(f"agent {cfg.agent!r} (force_mode 'raw') needs the force window")
+            tok = self.force_encoder(force)
+            aux["force_token"] = tok
+            tokens.append(tok)
+        elif cfg.force_mode in ("distilled", "force_query"):
+            f_s = tokens[0]
+            query = None
+            if force is not None:
+                aux["f_aF"] = self.force_encoder(force)
+            if cfg.force_mode == "force_query":
+                if force is None:
+                    raise ValueError(
+                        f"agent {cfg.agent!r} (force_mode 'force_query') needs the force window"
+                    )
+                query = aux["f_aF"]
+            f_pf = self.fdm(f_v, f_s, query=query)
+            aux["f_pF"] = f_pf
+            tokens.append(f_pf)
+        return (torch.cat(tokens, dim=1) if tokens else None), aux
+
+    def prefix(
+        self, cache: PerceptCache, control: torch.Tensor | None
+    ) -> tuple[list, torch.Tensor]:
+        """Prefix K/V per layer over [percept, control] and the prefix validity (B, P + C)."""
+        if control is None:
+            return cache["kv"], cache["valid"]
+        b, c = control.shape[:2]
+        valid = torch.cat(
+            [cache["valid"], torch.ones(b, c, dtype=torch.bool, device=control.device)], 1
+        )
+        is_ctrl = torch.zeros(valid.shape[1], dtype=torch.bool, device=control.device)
+        is_ctrl[-c:] = True
+        mask = directional_mask(valid, is_ctrl)[:, -c:]  # the control rows of the paper's mask
+        pos = cache["n_valid"][:, None] + torch.arange(c, device=control.device)[None]
+        kv = self.backbone.forward_layers_with_cache(control, pos, mask, cache["kv"])
+        return kv, valid
+
+    def forward_prefix_full(
+        self,
+        images: torch.Tensor,
+        lang_ids: torch.Tensor,
+        lang_mask: torch.Tensor,
+        state: torch.Tensor,
+        force: torch.Tensor | None = None,
+    ) -> dict[str, Any]:
+        """One pass over the whole prefix with the explicit 4-D directional mask.
+
+        Returns {"hidden": per-layer hidden states (B, P + C, D) (inputs of every layer and the
+        output), "kv": per-layer (k, v), "valid", "is_control": (P + C,) bool}.
+        """
+        f_v = self.backbone.embed_images(images)
+        f_l = self.backbone.embed_language(lang_ids)
+        control, _ = self.control_tokens(f_v, state, force)
+        parts = [f_v, f_l] + ([control] if control is not None else [])
+        h = torch.cat(parts, dim=1)
+        b, n = h.shape[:2]
+        c = 0 if control is None else control.shape[1]
+        valid = torch.cat(
+            [torch.ones(b, f_v.shape[1], dtype=torch.bool, device=h.device), lang_mask,
+             torch.ones(b, c, dtype=torch.bool, device=h.device)], 1,
+        )  # fmt: skip
+        is_ctrl = torch.zeros(n, dtype=torch.bool, device=h.device)
+        if c:
+            is_ctrl[-c:] = True
+        kv, hidden = self.backbone.forward_layers(
+            h, positions(valid), directional_mask(valid, is_ctrl), return_hidden=True
+        )
+        return {"hidden": hidden, "kv": kv, "valid": valid, "is_control": is_ctrl}
+
+    # ------------------------------------------------------------------ suffix
+    def velocity(
+        self,
+        prefix_kv: list,
+        prefix_valid: torch.Tensor,
+        state: torch.Tensor,
+        x_t: torch.Tensor,
+        t: torch.Tensor,
+    ) -> torch.Tensor:
+        """Flow velocity v(x_t, t | prefix): x_t (B, T, A), t (B,) -> (B, T, A)."""
+        cfg = self.cfg
+        a = self.action_in_proj(x_t)
+        temb = sinusoidal_time_embedding(t, cfg.expert_width, cfg.min_period, cfg.max_period).to(
+            a.dtype
+        )
+        temb = temb[:, None].expand_as(a)
+        a = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(torch.cat([a, temb], dim=-1))))
+        n_state = 0
+        if cfg.family == "pi0":
+            a = torch.cat([self.state_proj(state)[:, None], a], dim=1)
+            n_state = 1
+        b, ls = a.shape[:2]
+        pos = prefix_valid.sum(-1)[:, None] + torch.arange(ls, device=a.device)[None]
+        mask = suffix_mask(prefix_valid, n_state, x_t.shape[1])
+        out = self.expert(a, pos, prefix_kv, mask)
+        return self.action_out_proj(out[:, n_state:])
+
+    # ------------------------------------------------------------------ training / sampling
+    def forward(
+        self,
+        images: torch.Tensor,
+        lang_ids: torch.Tensor,
+        lang_mask: torch.Tensor,
+        state: torch.Tensor,
+        actions: torch.Tensor,
+        action_is_pad: torch.Tensor | None = None,
+        force: torch.Tensor | None = None,
+        noise: torch.Tensor | None = None,
+        time: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Training losses. images (B, N_cam, 3, H, W) in [-1, 1]; state (B, S); actions (B, T, A)
+        normalised; action_is_pad (B, T) bool; force (B, W_f, 6) normalised."""
+        cfg = self.cfg
+        cache = self.percept(images, lang_ids, lang_mask)
+        control, aux = self.control_tokens(cache["f_v"], state, force)
+        kv, valid = self.prefix(cache, control)
+        if noise is None:
+            noise = torch.randn_like(actions)
+        if time is None:
+            time = sample_time(actions.shape[0], actions.device)
+        x_t, u_t = noisy_actions(actions, noise, time)
+        v_t = self.velocity(kv, valid, state, x_t, time)
+        out = {"loss_flow": flow_loss(v_t, u_t, action_is_pad)}
+        loss = out["loss_flow"]
+        if "f_pF" in aux and "f_aF" in aux:
+            target = aux["f_aF"]
+            out["loss_dist"] = distillation_loss(aux["f_pF"], target.detach())
+            out["loss_recon"] = F.mse_loss(self.force_decoder(target), force)
+            out["target_var"] = target.detach().var(dim=0, unbiased=False).mean()
+            loss = loss + cfg.lambda_dist * out["loss_dist"] + cfg.lambda_recon * out["loss_recon"]
+        elif "force_token" in aux:
+            out["force_token_var"] = aux["force_token"].detach().var(dim=0, unbiased=False).mean()
+        out["loss"] = loss
+        return out
+
+    @torch.no_grad()
+    def sample_actions(
+        self,
+        images: torch.Tensor,
+        lang_ids: torch.Tensor,
+        lang_mask: torch.Tensor,
+        state: torch.Tensor,
+        force: torch.Tensor | None = None,
+        noise: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Normalised action chunk (B, T, A). The prefix K/V are computed once and reused by all
+        ``num_steps`` Euler steps. In "distilled" mode ``force`` must be None (sensor-free)."""
+        cfg = self.cfg
+        if cfg.force_mode == "distilled":
+            force = None
+        cache = self.percept(images, lang_ids, lang_mask)
+        control, _ = self.control_tokens(cache["f_v"], state, force)
+        kv, valid = self.prefix(cache, control)
+        if noise is None:
+            b = images.shape[0]
+            noise = torch.randn(
+                b, cfg.chunk_size, cfg.action_dim, generator=generator, device=images.device
+            ).to(images.dtype)
+        return euler_sample(
+            lambda x, t: self.velocity(kv, valid, state, x, t), noise, cfg.num_steps
+        )
+
+    # ------------------------------------------------------------------ parameter groups
+    def parameter_counts(self) -> dict[str, int]:
+        """total / trainable / vlm / expert / fdm (FDM + force encoder + decoder) / fdm_inference."""
+
+        def count(mod: nn.Module | None) -> int:
+            return 0 if mod is None else sum(p.numel() for p in mod.parameters())
+
+        fdm = count(getattr(self, "fdm", None))
+        enc = count(getattr(self, "force_encoder", None))
+        dec = count(getattr(self, "force_decoder", None))
+        return {
+            "total": count(self),
+            "trainable": sum(p.numel() for p in self.parameters() if p.requires_grad),
+            "vlm": count(self.backbone),
+            "expert": count(self.expert),
+            "fdm": fdm + (enc + dec if self.cfg.force_mode in ("distilled", "force_query") else 0),
+            "fdm_inference": fdm + (enc if self.cfg.force_mode == "force_query" else 0),
+            "force_encoder": enc,
+        }
+
+
+class VLAAgent:
+    """One agent of the VLA family behind the :class:`~fdvla_gym.agents.base.Agent` interface.
+
+    ``act(obs)`` -> (7,) float32 in [-1, 1]; ``compute_loss(batch)`` for training with the batch
+    keys of :mod:`fdvla_gym.spec` ("observation.images.<cam>" (B, 3, H, W) in [0, 1],
+    "observation.state" (B, 26), "observation.force" (B, 24, 6), "action" (B, T, 7),
+    "action_is_pad" (B, T), "task" list[str]).
+    """
+
+    def __init__(
+        self,
+        config: VLAConfig,
+        stats: Mapping[str, Any] | None = None,
+        load_pretrained: bool = True,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        self.config = config
+        self.name = config.agent
+        req = {"images", "state", "instruction"}
+        if config.uses_force_input:
+            req.add("force")
+        self.requires: frozenset[str] = frozenset(req)
+        self.model = VLAModel(config, load_pretrained=load_pretrained)
+        self.tokenizer = make_tokenizer(config)
+        self.instructions = InstructionEncoder(self.tokenizer, config.max_language_tokens)
+        self.set_stats(stats)
+        self.device = torch.device(device)
+        self.model.to(self.device)
+        self._queue: deque[np.ndarray] = deque()
+        self._generator = torch.Generator(device=self.device)
+        self._generator.manual_seed(0)
+
+    # ------------------------------------------------------------------ plumbing
+    @property
+    def core(self) -> VLAModel:
+        """The unwrapped :class:`VLAModel` (``model`` may be a DDP wrapper during training)."""
+        return getattr(self.model, "module", self.model)
+
+    def set_stats(self, stats: Mapping[str, Any] | Normalizer | None) -> None:
+        """Install dataset statistics ({feature: {"mean", "std", "min", "max"}}) or a Normalizer."""
+        if isinstance(stats, Normalizer):
+            self.normalizer = stats
+            return
+        cfg = self.config
+        modes = {
+            STATE_FEATURE: cfg.state_norm,
+            ACTION_FEATURE: cfg.action_norm,
+            FORCE_FEATURE: cfg.force_norm,
+        }
+        wanted = {k: v for k, v in (stats or {}).items() if k in modes}
+        self.normalizer = Normalizer(stats_to_plain(wanted), modes)
+
+    def to(self, device: str | torch.device) -> VLAAgent:
+        self.device = torch.device(device)
+        self.core.to(self.device)
+        return self
+
+    def trainable_parameters(self) -> Iterator[nn.Parameter]:
+        return (p for p in self.core.parameters() if p.requires_grad)
+
+    def parameter_counts(self) -> dict[str, int]:
+        return self.core.parameter_counts()
+
+    def optimizer_settings(self) -> dict[str, Any]:
+        """lr / betas / weight_decay / grad_clip_norm / warmup_steps / decay_steps / decay_lr."""
+        c = self.config
+        return dict(
+            lr=c.lr, betas=tuple(c.betas), weight_decay=c.weight_decay, grad_clip_norm=c.grad_clip_norm,
+            warmup_steps=c.warmup_steps, decay_steps=c.decay_steps, decay_lr=c.decay_lr,
+        )  # fmt: skip
+
+    def _images(self, per_cam: list[torch.Tensor]) -> torch.Tensor:
+        """per camera (B, 3, H, W) in [0, 1] -> (B, N_cam, 3, S, S) in [-1, 1]."""
+        size = self.config.image_size
+        return torch.stack([resize_with_pad(x, size) for x in per_cam], dim=1) * 2.0 - 1.0
+
+    def prepare_batch(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """Training batch (spec keys, raw units) -> normalised model inputs on the agent's device."""
+        dev, cfg = self.device, self.config
+
+        def last(x: torch.Tensor, dims: int) -> torch.Tensor:  # drop an n_obs_steps axis
+            x = torch.as_tensor(x).to(dev, torch.float32)
+            return x[:, -1] if x.dim() == dims + 1 else x
+
+        cams = []
+        for cam in cfg.cameras:
+            key = f"observation.images.{cam}"
+            if key not in batch:
+                raise KeyError(
+                    f"training batch lacks {key!r} (agent {self.name!r} uses cameras {list(cfg.cameras)})"
+                )
+            cams.append(last(batch[key], 4))
+        tasks = batch["task"]
+        tasks = [tasks] * cams[0].shape[0] if isinstance(tasks, str) else list(tasks)
+        ids, mask = self.instructions(tasks)
+        out = {
+            "images": self._images(cams),
+            "lang_ids": ids.to(dev),
+            "lang_mask": mask.to(dev),
+            "state": self.normalizer.normalize(STATE_FEATURE, last(batch[STATE_FEATURE], 2)),
+            "actions": self.normalizer.normalize(
+                ACTION_FEATURE, torch.as_tensor(batch[ACTION_FEATURE]).to(dev, torch.float32)
+            ),
+        }
+        if "action_is_pad" in batch:
+            out["action_is_pad"] = torch.as_tensor(batch["action_is_pad"]).to(dev, torch.bool)
+        if cfg.has_force_token:
+            if FORCE_FEATURE not in batch:
+                raise KeyError(
+                    f"training batch lacks {FORCE_FEATURE!r}, which agent {self.name!r} trains on"
+                )
+            force = torch.as_tensor(batch[FORCE_FEATURE]).to(dev, torch.float32)
+            if force.dim() == 4:
+                force = force[:, -1]
+            out["force"] = self.normalizer.normalize(FORCE_FEATURE, force)
+        return out
+
+    def compute_loss(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """Losses: "loss", "loss_flow"; distilled / force_query add "loss_dist", "loss_recon",
+        "target_var"; raw adds "force_token_var"."""
+        return self.model(**self.prepare_batch(batch))
+
+    # ------------------------------------------------------------------ acting
+    def reset(self, seed: int | None = None) -> None:
+        """Clear the action queue; reseed the sampling noise when ``seed`` is given."""
+        self._queue.clear()
+        if seed is not None:
+            self._generator.manual_seed(int(seed))
+
+    def _obs_inputs(self, obs: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        cfg, dev = self.config, self.device
+        images = obs["images"]
+        cams = []
+        for cam in cfg.cameras:
+            if cam not in images:
+                raise KeyError(f"obs['images'] lacks camera {cam!r}; it has {sorted(images)}")
+            img = torch.as_tensor(np.asarray(images[cam])).to(dev)
+            if img.dim() != 3 or img.shape[-1] != 3:
+                raise ValueError(
+                    f"obs['images'][{cam!r}] must be (H, W, 3), got {tuple(img.shape)}"
+                )
+            img = img.permute(2, 0, 1)[None].float()
+            cams.append(img / 255.0 if img.max() > 1.0 or images[cam].dtype == np.uint8 else img)
+        ids, mask = self.instructions([str(obs["instruction"])])
+        state = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32)).to(dev)[None]
+        out = {
+            "images": self._images(cams),
+            "lang_ids": ids.to(dev),
+            "lang_mask": mask.to(dev),
+            "state": self.normalizer.normalize(STATE_FEATURE, state),
+        }
+        if cfg.uses_force_input:  # "distilled" never reads obs["force"]
+            force = torch.as_tensor(np.asarray(obs["force"], dtype=np.float32)).to(dev)[None]
+            out["force"] = self.normalizer.normalize(FORCE_FEATURE, force)
+        return out
+
+    @torch.no_grad()
+    def predict_chunk(self, obs: Mapping[str, Any]) -> np.ndarray:
+        """Action chunk (T, 7) in raw (un-normalised, unclipped) units for one observation."""
+        check_required_keys(self.name, self.requires, obs)
+        was_training = self.core.training
+        self.core.eval()
+        try:
+            chunk = self.core.sample_actions(**self._obs_inputs(obs), generator=self._generator)
+        finally:
+            self.core.train(was_training)
+        return self.normalizer.unnormalize(ACTION_FEATURE, chunk)[0].float().cpu().numpy()
+
+    def act(self, obs: Mapping[str, Any]) -> np.ndarray:
+        """One action (7,) float32 in [-1, 1]; replans a chunk when the queue is empty."""
+        check_required_keys(self.name, self.requires, obs)
+        if not self._queue:
+            chunk = self.predict_chunk(obs)
+            self._queue.extend(chunk[: self.config.n_action_steps])
+        return np.clip(self._queue.popleft(), -1.0, 1.0).astype(np.float32)
+
+    # ------------------------------------------------------------------ checkpoints
+    def save(self, directory: str | Path) -> Path:
+        """Write config.json, model.safetensors (shared tensors de-duplicated by copy), stats.json."""
+        from safetensors.torch import save_file
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        write_checkpoint_config(directory, self.name, self.config.to_dict())
+        seen: set[int] = set()
+        tensors = {}
+        for key, value in self.core.state_dict().items():
+            t = value.detach().cpu().contiguous()
+            ptr = t.untyped_storage().data_ptr()
+            if ptr in seen:
+                t = t.clone()
+            seen.add(ptr)
+            tensors[key] = t
+        tmp = directory / (WEIGHTS_FILE + ".tmp")
+        save_file(tensors, str(tmp), metadata={"format": "pt", "agent": self.name})
+        tmp.replace(directory / WEIGHTS_FILE)
+        self.normalizer.save(directory / STATS_FILE)
+        return directory
+
+    @classmethod
+    def from_checkpoint(cls, directory: str | Path, payload: Mapping[str, Any]) -> VLAAgent:
+        """Rebuild from a directory written by :meth:`save` (``payload``: its config.json)."""
+        directory = Path(directory)
+        try:
+            config = VLAConfig.from_dict(dict(payload["config"]))
+        except (TypeError, ValueError) as err:
+            raise CheckpointError(
+                f"{directory / 'config.json'} holds an invalid VLA config: {err}"
+            ) from err
+        state = load_safetensors_checked(directory / WEIGHTS_FILE)
+        stats_path = directory / STATS_FILE
+        normalizer = None
+        if stats_path.exists():
+            try:
+                normalizer = Normalizer.load(stats_path)
+            except (ValueError, json.JSONDecodeError, UnicodeDecodeError) as err:
+                raise CheckpointError(
+                    f"{stats_path} is not valid normalisation stats: {err}"
+                ) from err
+        agent = cls(config, stats=normalizer, load_pretrained=False)
+        try:
+            agent.core.load_state_dict(state, strict=True)
+        except RuntimeError as err:
+            raise CheckpointError(
+                f"{directory / WEIGHTS_FILE} does not match the {config.agent!r} architecture in "
+                f"config.json: {err}"
+            ) from err
+        return agent
