@@ -1,0 +1,369 @@
+"""Scripted-expert demonstration collection into a LeRobot v3.0 dataset.
+
+Used by ``fdvla-gym collect --task InsertPlug --episodes 50 --out data/insert_plug
+[--seed-start S] [--appearance ...] [--image-size ...]``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import re
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fdvla_gym import spec
+from fdvla_gym.data._io import INFO_PATH
+from fdvla_gym.data.errors import DatasetError
+from fdvla_gym.data.writer import LeRobotV3Writer
+
+ROBOT_TYPE = "ur5e"
+# Steps an episode may take when the env has no TimeLimit of its own.
+FALLBACK_MAX_STEPS = 2000
+
+
+def _norm(name: str) -> str:
+    return re.sub(r"[^a-z0-9]", "", name.lower())
+
+
+def resolve_task(task: str) -> tuple[str, str]:
+    """``"InsertPlug" | "insert_plug" | "fdvla_gym/InsertPlug-v0"`` -> ``("InsertPlug", env id)``.
+
+    Raises ``ValueError`` listing the valid names for an unknown task.
+    """
+    if not isinstance(task, str):
+        raise ValueError(f"task must be a string, got {task!r}")
+    key = task.strip()
+    key = key.removeprefix("fdvla_gym/")
+    key = re.sub(r"-v\d+$", "", key)
+    for name in spec.TASK_NAMES:
+        if _norm(name) == _norm(key):
+            return name, f"fdvla_gym/{name}-v0"
+    snake = [re.sub(r"(?<!^)(?=[A-Z])", "_", n).lower() for n in spec.TASK_NAMES]
+    raise ValueError(
+        f"unknown task {task!r}; valid tasks: {', '.join(spec.TASK_NAMES)} "
+        f"(also {', '.join(snake)} or ids fdvla_gym/<Name>-v0)"
+    )
+
+
+def default_features(
+    image_size: int = spec.DEFAULT_IMAGE_SIZE,
+    force_window: int | None = spec.DEFAULT_FORCE_WINDOW,
+    *,
+    cameras: tuple[str, ...] = spec.CAMERA_NAMES,
+    include_force_true: bool = True,
+    point_cloud_size: int | None = None,
+) -> dict[str, dict[str, Any]]:
+    """The writer features of a demo dataset (``force_window=None``: no force sensor)."""
+    feats: dict[str, dict[str, Any]] = {}
+    for cam in cameras:
+        feats[f"observation.images.{cam}"] = {
+            "dtype": "image",
+            "shape": [image_size, image_size, 3],
+        }
+    feats[spec.STATE_FEATURE] = {
+        "dtype": "float32",
+        "shape": [spec.STATE_DIM],
+        "names": list(spec.STATE_NAMES),
+    }
+    if force_window is not None:
+        feats[spec.FORCE_FEATURE] = {"dtype": "float32", "shape": [force_window, 6]}
+        if include_force_true:
+            feats[spec.FORCE_TRUE_FEATURE] = {"dtype": "float32", "shape": [force_window, 6]}
+    if point_cloud_size is not None:
+        feats[spec.POINT_CLOUD_FEATURE] = {"dtype": "float32", "shape": [point_cloud_size, 3]}
+    feats[spec.ACTION_FEATURE] = {
+        "dtype": "float32",
+        "shape": [spec.ACTION_DIM],
+        "names": list(spec.ACTION_NAMES),
+    }
+    return feats
+
+
+def features_from_observation(
+    obs: Mapping[str, Any], info: Mapping[str, Any], *, record_depth: bool = False
+) -> dict[str, dict[str, Any]]:
+    """Writer features matching an env observation (and its reset ``info``).
+
+    Depth maps ``(H, W)`` are stored as ``observation.depth.<cam>`` with shape ``(H, W, 1)`` so
+    that their stats are one scalar per stat.
+    """
+    feats: dict[str, dict[str, Any]] = {}
+    images = obs.get("images")
+    if not isinstance(images, Mapping) or not images:
+        raise ValueError(
+            "the observation has no 'images' (collect needs obs_mode rgb/rgbd/pointcloud)"
+        )
+    cams = [c for c in spec.CAMERA_NAMES if c in images] + sorted(
+        c for c in images if c not in spec.CAMERA_NAMES
+    )
+    for cam in cams:
+        feats[f"observation.images.{cam}"] = {
+            "dtype": "image",
+            "shape": list(np.shape(images[cam])),
+        }
+    state = np.asarray(obs["state"])
+    feats[spec.STATE_FEATURE] = {
+        "dtype": "float32",
+        "shape": list(state.shape),
+        "names": list(spec.STATE_NAMES) if state.shape == (spec.STATE_DIM,) else None,
+    }
+    if "force" in obs:
+        feats[spec.FORCE_FEATURE] = {"dtype": "float32", "shape": list(np.shape(obs["force"]))}
+    if "force_true" in info:
+        feats[spec.FORCE_TRUE_FEATURE] = {
+            "dtype": "float32",
+            "shape": list(np.shape(info["force_true"])),
+        }
+    if "point_cloud" in obs:
+        feats[spec.POINT_CLOUD_FEATURE] = {
+            "dtype": "float32",
+            "shape": list(np.shape(obs["point_cloud"])),
+        }
+    if record_depth and isinstance(obs.get("depth"), Mapping):
+        for cam, d in obs["depth"].items():
+            feats[f"observation.depth.{cam}"] = {"dtype": "float32", "shape": [*np.shape(d), 1]}
+    feats[spec.ACTION_FEATURE] = {
+        "dtype": "float32",
+        "shape": [spec.ACTION_DIM],
+        "names": list(spec.ACTION_NAMES),
+    }
+    return feats
+
+
+def frame_from_observation(
+    obs: Mapping[str, Any],
+    info: Mapping[str, Any],
+    action: np.ndarray,
+    features: Mapping[str, Any],
+) -> dict[str, Any]:
+    """The writer frame for ``obs`` (before the action), its ``info`` and ``action``."""
+    frame: dict[str, Any] = {"task": str(obs["instruction"])}
+    for key in features:
+        if key.startswith("observation.images."):
+            frame[key] = obs["images"][key.removeprefix("observation.images.")]
+        elif key.startswith("observation.depth."):
+            d = np.asarray(obs["depth"][key.removeprefix("observation.depth.")])
+            frame[key] = d[..., None]
+        elif key == spec.STATE_FEATURE:
+            frame[key] = obs["state"]
+        elif key == spec.FORCE_FEATURE:
+            frame[key] = obs["force"]
+        elif key == spec.FORCE_TRUE_FEATURE:
+            if "force_true" not in info:
+                raise KeyError("the env's info lacks 'force_true' on this step")
+            frame[key] = info["force_true"]
+        elif key == spec.POINT_CLOUD_FEATURE:
+            frame[key] = obs["point_cloud"]
+        elif key == spec.ACTION_FEATURE:
+            frame[key] = action
+    return frame
+
+
+def _check_writable(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {out} exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as e:
+        raise PermissionError(f"--out {out} is not writable: {e}") from e
+
+
+def _gym_make(env_id: str, **kwargs: Any) -> Any:
+    import gymnasium as gym
+
+    import fdvla_gym  # noqa: F401  (registers the env ids)
+
+    return gym.make(env_id, **kwargs)
+
+
+def collect(
+    task: str,
+    episodes: int,
+    out: str | Path,
+    seed_start: int = 0,
+    appearance: str = "default",
+    image_size: int = spec.DEFAULT_IMAGE_SIZE,
+    force_window: int | None = None,
+    obs_mode: str = "rgb",
+    max_attempts: int | None = None,
+    progress: bool = True,
+    *,
+    force_sensor: str = "ur5e",
+    record_depth: bool = False,
+    env_factory: Callable[..., Any] | None = None,
+) -> dict[str, Any]:
+    """Record ``episodes`` successful scripted-expert episodes of ``task`` into ``out``.
+
+    Args:
+        task: ``"InsertPlug"``, ``"insert_plug"`` or ``"fdvla_gym/InsertPlug-v0"``.
+        episodes: the number of episodes the dataset should hold. An existing dataset at
+            ``out`` is resumed: only the missing episodes are recorded, with seeds continuing
+            after the last one tried (``max(seed_start, stored next seed)``).
+        out: dataset directory (created; must be empty or a dataset recorded by ``collect``).
+        seed_start: first env seed of a new dataset. Episode ``k`` uses the next untried seed;
+            failed episodes are dropped (and counted), each saved episode stores its seed in the
+            episodes table column ``seed``.
+        appearance, image_size, obs_mode, force_sensor: passed to ``gym.make``.
+        force_window: passed to ``gym.make`` when given (default: the env's window).
+        max_attempts: the most episodes tried in this call (default ``max(10, 3 * needed)``).
+        progress: tqdm progress bar (episodes/s, success so far).
+        record_depth: also store depth maps (``obs_mode`` rgbd / pointcloud) as
+            ``observation.depth.<cam>`` ``(H, W, 1)``; the point cloud is stored whenever the
+            observation has one (``obs_mode="pointcloud"``).
+        env_factory: ``env_factory(env_id, **make_kwargs) -> env`` (default ``gym.make``).
+
+    Frame ``t`` is the observation before action ``t``, action ``t`` and ``info["force_true"]``
+    of that observation. ``fps = spec.CONTROL_HZ``.
+
+    Returns a report dict (episodes saved / rejected, seeds, frames, rates, ``complete``).
+    Raises ``ValueError`` (unknown task, bad counts), ``PermissionError`` (``out`` not writable),
+    :class:`DatasetError` (``out`` is not a dataset, or one recorded with other settings).
+    """
+    name, env_id = resolve_task(task)
+    if int(episodes) != episodes or episodes < 0:
+        raise ValueError(f"episodes must be a non-negative integer, got {episodes!r}")
+    episodes = int(episodes)
+    if max_attempts is not None and max_attempts < 0:
+        raise ValueError(f"max_attempts must be >= 0, got {max_attempts}")
+    out = Path(out)
+    _check_writable(out)
+
+    existing_eps = 0
+    stored: dict[str, Any] = {}
+    if any(out.iterdir()):
+        from fdvla_gym.data.reader import LeRobotV3Dataset
+
+        if not (out / INFO_PATH).is_file():
+            raise DatasetError(
+                f"--out {out} is not empty and is not a LeRobot dataset ({INFO_PATH} is missing)"
+            )
+        meta = LeRobotV3Dataset(out, load_data=False)
+        existing_eps = meta.total_episodes
+        stored = dict(meta.info.get("fdvla_gym") or {})
+        seeds = [int(s) for s in meta.episodes["seed"]] if "seed" in meta.episodes else []
+        settings = {"env_id": env_id, "appearance": appearance, "force_sensor": force_sensor}
+        clash = {k: (stored[k], v) for k, v in settings.items() if k in stored and stored[k] != v}
+        if clash:
+            raise DatasetError(
+                f"{out} was recorded with other settings "
+                + ", ".join(f"{k}={a!r} (requested {b!r})" for k, (a, b) in clash.items())
+                + "; use another --out"
+            )
+        next_seed = max(int(stored.get("next_seed", 0)), max(seeds, default=-1) + 1, seed_start)
+    else:
+        next_seed = int(seed_start)
+
+    needed = max(0, episodes - existing_eps)
+    if max_attempts is None:
+        max_attempts = max(10, 3 * needed)
+    report: dict[str, Any] = {
+        "task": name,
+        "env_id": env_id,
+        "out": str(out),
+        "episodes_requested": episodes,
+        "episodes_before": existing_eps,
+        "episodes_saved": 0,
+        "episodes_total": existing_eps,
+        "attempts": 0,
+        "rejected": 0,
+        "saved_seeds": [],
+        "rejected_seeds": [],
+        "frames_saved": 0,
+        "success_rate": None,
+        "elapsed_s": 0.0,
+        "episodes_per_s": 0.0,
+        "frames_per_s": 0.0,
+        "complete": needed == 0,
+    }
+    if needed == 0:
+        return report
+
+    make_kwargs: dict[str, Any] = {
+        "obs_mode": obs_mode,
+        "image_size": image_size,
+        "appearance": appearance,
+        "force_sensor": force_sensor,
+    }
+    if force_window is not None:
+        make_kwargs["force_window"] = force_window
+    factory = env_factory or _gym_make
+
+    from tqdm.auto import tqdm
+
+    t0 = time.perf_counter()
+    frames_stepped = 0
+    writer: LeRobotV3Writer | None = None
+    env = factory(env_id, **make_kwargs)
+    bar = tqdm(total=needed, unit="ep", desc=f"collect {name}", disable=not progress)
+    try:
+        limit = getattr(getattr(env, "spec", None), "max_episode_steps", None) or FALLBACK_MAX_STEPS
+        seed = next_seed
+        while report["episodes_saved"] < needed and report["attempts"] < max_attempts:
+            report["attempts"] += 1
+            obs, info = env.reset(seed=seed)
+            if writer is None:
+                features = features_from_observation(obs, info, record_depth=record_depth)
+                writer = LeRobotV3Writer.open_or_create(out, spec.CONTROL_HZ, ROBOT_TYPE, features)
+            expert = env.unwrapped.make_expert(seed=seed)
+            expert.reset()
+            writer.discard_episode()
+            success = False
+            for _ in range(int(limit)):
+                action = np.asarray(expert.act(obs), dtype=np.float32)
+                writer.add_frame(frame_from_observation(obs, info, action, writer.user_features))
+                obs, _r, terminated, truncated, info = env.step(action)
+                frames_stepped += 1
+                success = bool(info.get("is_success", False))
+                if terminated or truncated:
+                    break
+            writer.extra_info.update(
+                env_id=env_id,
+                task=name,
+                appearance=appearance,
+                obs_mode=obs_mode,
+                force_sensor=force_sensor,
+                next_seed=seed + 1,
+            )
+            if success:
+                n = writer.buffered_frames
+                writer.save_episode(extra={"seed": seed})
+                report["episodes_saved"] += 1
+                report["saved_seeds"].append(seed)
+                report["frames_saved"] += n
+                bar.update(1)
+            else:
+                writer.discard_episode()
+                writer.update_extra_info()
+                report["rejected"] += 1
+                report["rejected_seeds"].append(seed)
+            seed += 1
+            elapsed = time.perf_counter() - t0
+            bar.set_postfix(
+                success=f"{report['episodes_saved']}/{report['attempts']}",
+                fps=f"{frames_stepped / max(elapsed, 1e-9):.1f}",
+            )
+    finally:
+        bar.close()
+        if writer is not None:
+            writer.discard_episode()
+            writer.close()
+        with contextlib.suppress(Exception):
+            env.close()
+    elapsed = time.perf_counter() - t0
+    report["episodes_total"] = existing_eps + report["episodes_saved"]
+    report["success_rate"] = (
+        report["episodes_saved"] / report["attempts"] if report["attempts"] else None
+    )
+    report["elapsed_s"] = elapsed
+    report["episodes_per_s"] = report["episodes_saved"] / elapsed if elapsed > 0 else 0.0
+    report["frames_per_s"] = frames_stepped / elapsed if elapsed > 0 else 0.0
+    report["frames_stepped"] = frames_stepped
+    report["complete"] = report["episodes_total"] >= episodes
+    return report
