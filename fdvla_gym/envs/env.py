@@ -1,0 +1,300 @@
+"""ContactRichEnv: one Gymnasium env that joins the sim, the UR5e, the F/T sensor, cameras and a task."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from fdvla_gym.envs import geometry as geo
+from fdvla_gym.envs.appearance import Look, apply_photometric, sample_look
+from fdvla_gym.envs.robot import UR5e
+from fdvla_gym.envs.sensors import MAIN_CAMERA, WRIST_CAMERA, CameraSpec, ForceTorqueSensor, depth_to_point_cloud
+from fdvla_gym.envs.sim import Sim, asset_path
+from fdvla_gym.envs.tasks.base import Task
+from fdvla_gym.spec import (
+    ACTION_DIM,
+    APPEARANCE_MODES,
+    CAMERA_NAMES,
+    CONTROL_HZ,
+    DEFAULT_FORCE_WINDOW,
+    DEFAULT_IMAGE_SIZE,
+    DEFAULT_POINT_CLOUD_SIZE,
+    OBS_MODES,
+    PHYSICS_HZ,
+    STATE_DIM,
+)
+
+INSTRUCTION_CHARSET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 ,.-'"
+
+# Per-step limits of the action (action 1.0 = this much per control step at 20 Hz).
+MAX_TRANSLATION_M = 0.015  # 0.3 m/s
+MAX_ROTATION_RAD = 0.05  # 1 rad/s
+# The controller target may lead the TCP by at most this much: bounds contact force to
+# about stiffness * offset (600 N/m * 0.05 m = 30 N).
+MAX_TARGET_OFFSET_M = 0.05
+# TCP workspace in the robot base frame (m).
+WORKSPACE_LOW = np.array([0.2, -0.35, -0.02])
+WORKSPACE_HIGH = np.array([0.75, 0.35, 0.5])
+# Point-cloud crop in the base frame: the workspace above the table top.
+POINT_CLOUD_LOW = np.array([0.15, -0.4, 0.003])
+POINT_CLOUD_HIGH = np.array([0.8, 0.4, 0.45])
+
+
+class ContactRichEnv(gym.Env):
+    """Base env; the registered tasks subclass it with their :class:`Task` (see their docstrings).
+
+    Args:
+        task: the :class:`Task` instance.
+        obs_mode: ``"rgb"`` (default: images, state, force, instruction), ``"rgbd"`` (+ depth),
+            ``"pointcloud"`` (+ depth and a workspace-cropped point cloud in the base frame),
+            ``"state"`` (no images: fast, for RL).
+        image_size: camera resolution (square), default 128.
+        force_sensor: ``"ur5e"`` (realistic noise, default), ``"ideal"`` or ``"none"``
+            (sensor-free deployment: no ``force`` key).
+        force_window: number of wrench samples (physics rate, 240 Hz) in ``obs["force"]``.
+        appearance: ``"default"``, ``"novel_background"`` or ``"visual_perturbation"``.
+        point_cloud_size: points in ``obs["point_cloud"]``.
+        render_mode: ``None`` or ``"rgb_array"`` (the main camera at 256 x 256).
+        renderer: ``"tiny"`` (TinyRenderer) or ``"egl"``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
+
+    def __init__(
+        self,
+        task: Task,
+        obs_mode: str = "rgb",
+        image_size: int = DEFAULT_IMAGE_SIZE,
+        force_sensor: str = "ur5e",
+        force_window: int = DEFAULT_FORCE_WINDOW,
+        appearance: str = "default",
+        point_cloud_size: int = DEFAULT_POINT_CLOUD_SIZE,
+        render_mode: str | None = None,
+        renderer: str = "tiny",
+    ) -> None:
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
+        if appearance not in APPEARANCE_MODES:
+            raise ValueError(f"appearance must be one of {APPEARANCE_MODES}, got {appearance!r}")
+        if not isinstance(image_size, (int, np.integer)) or image_size < 16:
+            raise ValueError(f"image_size must be an integer >= 16, got {image_size!r}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if point_cloud_size < 1:
+            raise ValueError(f"point_cloud_size must be >= 1, got {point_cloud_size}")
+        self.task = task
+        self.obs_mode = obs_mode
+        self.image_size = int(image_size)
+        self.force_sensor = force_sensor
+        self.appearance = appearance
+        self.point_cloud_size = int(point_cloud_size)
+        self.render_mode = render_mode
+        self.substeps = PHYSICS_HZ // CONTROL_HZ
+
+        self.sim = Sim(physics_hz=PHYSICS_HZ, renderer=renderer)
+        self._build_room()
+        self.robot = UR5e(self.sim, task.tool)
+        self.robot.max_translation_m = MAX_TRANSLATION_M
+        self.robot.max_rotation_rad = MAX_ROTATION_RAD
+        self.sensor = ForceTorqueSensor(self.sim, self.robot, force_sensor, force_window)
+        task.build(self.sim, self.robot, self.sensor)
+        self.robot.reset()
+        self._base_state = self.sim.save_state()
+        self._look = Look()
+        self._textures: dict[str, int] = {}
+        self._elapsed_steps = 0
+        self._task_rng = np.random.default_rng(0)
+        self._obs_rng = np.random.default_rng(0)
+
+        self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float32)
+        self.observation_space = self._make_observation_space(force_window)
+
+    # ------------------------------------------------------------------ construction
+
+    def _build_room(self) -> None:
+        sim = self.sim
+        # the robot stands on the table top (z = 0); objects sit at x ~ 0.3-0.6 m
+        self.table = sim.create_box((0.55, 0.6, 0.02), (0.35, 0.0, -0.02), rgba=(0.62, 0.6, 0.57, 1))
+        self.wall = sim.create_box((0.02, 1.2, 0.8), (-0.35, 0.0, 0.4), rgba=(0.85, 0.87, 0.9, 1), collide=False)
+        self.floor = sim.create_box((1.5, 1.5, 0.01), (0.3, 0.0, -0.75), rgba=(0.45, 0.45, 0.47, 1), collide=False)
+        sim.set_dynamics(self.table, -1, lateralFriction=0.6)
+
+    def _make_observation_space(self, force_window: int) -> spaces.Dict:
+        size = self.image_size
+        obs: dict[str, spaces.Space] = {}
+        if self.obs_mode != "state":
+            obs["images"] = spaces.Dict(
+                {c: spaces.Box(0, 255, (size, size, 3), dtype=np.uint8) for c in CAMERA_NAMES}
+            )
+        if self.obs_mode in ("rgbd", "pointcloud"):
+            obs["depth"] = spaces.Dict(
+                {
+                    c: spaces.Box(0.0, spec.far, (size, size), dtype=np.float32)
+                    for c, spec in zip(CAMERA_NAMES, (MAIN_CAMERA, WRIST_CAMERA))
+                }
+            )
+        if self.obs_mode == "pointcloud":
+            obs["point_cloud"] = spaces.Box(-np.inf, np.inf, (self.point_cloud_size, 3), dtype=np.float32)
+        obs["state"] = spaces.Box(-np.inf, np.inf, (STATE_DIM,), dtype=np.float32)
+        if self.force_sensor != "none":
+            obs["force"] = spaces.Box(-np.inf, np.inf, (force_window, 6), dtype=np.float32)
+        obs["instruction"] = spaces.Text(max_length=128, min_length=1, charset=INSTRUCTION_CHARSET)
+        return spaces.Dict(obs)
+
+    # ------------------------------------------------------------------ gym API
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        # independent streams: task state must not depend on appearance or observation noise
+        task_seed, sensor_seed, look_seed, obs_seed = self.np_random.integers(0, 2**63 - 1, size=4)
+        self._task_rng = np.random.default_rng(task_seed)
+        self._obs_rng = np.random.default_rng(obs_seed)
+        self.sim.restore_state(self._base_state)
+        tcp_pos, tcp_quat = self.task.reset(self._task_rng)
+        joints = self.robot.solve_ik(tcp_pos, tcp_quat)
+        self.robot.reset(joints)
+        self.robot.set_target(tcp_pos, tcp_quat)
+        self._look = sample_look(self.appearance, np.random.default_rng(look_seed))
+        self._apply_look()
+        # settle the controller, then start the sensor window from the settled wrench
+        for _ in range(self.substeps):
+            self.robot.apply_control()
+            self.task.on_physics_step()
+            self.sim.step()
+        self.sensor.reset(np.random.default_rng(sensor_seed))
+        self._elapsed_steps = 0
+        obs = self._observation()
+        return obs, self._info()
+
+    def step(self, action):
+        action = self._validate_action(action)
+        robot = self.robot
+        tcp_pos, _ = robot.tcp_pose()
+        target = robot.target_pos + action[:3] * MAX_TRANSLATION_M
+        # bound how far the target may lead the TCP (bounds contact force) and the workspace
+        lead = target - tcp_pos
+        lead_norm = np.linalg.norm(lead)
+        if lead_norm > MAX_TARGET_OFFSET_M:
+            target = tcp_pos + lead / lead_norm * MAX_TARGET_OFFSET_M
+        target = np.clip(target, WORKSPACE_LOW + robot.base_position, WORKSPACE_HIGH + robot.base_position)
+        quat = geo.quat_multiply(geo.quat_from_axis_angle(action[3:6] * MAX_ROTATION_RAD), robot.target_quat)
+        robot.set_target(target, quat)
+        robot.gripper = float(np.clip(action[6], -1.0, 1.0))
+        for _ in range(self.substeps):
+            robot.apply_control()
+            self.task.on_physics_step()
+            self.sim.step()
+            self.sensor.sample()
+        self.task.on_control_step()
+        self._elapsed_steps += 1
+        obs = self._observation()
+        reward = float(self.task.reward())
+        terminated = bool(self.task.is_success())
+        return obs, reward, terminated, False, self._info()
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        return self._render_camera(MAIN_CAMERA, 256, depth=False).rgb
+
+    def close(self) -> None:
+        self.sim.close()
+
+    # ------------------------------------------------------------------ experts
+
+    def make_expert(self, seed: int | None = None, use_force: bool = True):
+        """The task's scripted expert (privileged state). Call after :meth:`reset`."""
+        rng = np.random.default_rng(seed)
+        expert = self.task.make_expert(rng, use_force=use_force)
+        expert.reset()
+        return expert
+
+    # ------------------------------------------------------------------ internals
+
+    def _validate_action(self, action) -> np.ndarray:
+        try:
+            arr = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"action must be a numeric array of shape ({ACTION_DIM},): {err}") from err
+        if arr.shape != (ACTION_DIM,):
+            raise ValueError(
+                f"action must have shape ({ACTION_DIM},) (dx, dy, dz, drx, dry, drz, gripper), got shape {arr.shape}"
+            )
+        if not np.all(np.isfinite(arr)):
+            bad = [i for i in range(ACTION_DIM) if not np.isfinite(arr[i])]
+            raise ValueError(f"action contains non-finite values (NaN or inf) at indices {bad}: {arr.tolist()}")
+        return np.clip(arr, -1.0, 1.0)
+
+    def _state_vector(self) -> np.ndarray:
+        robot = self.robot
+        q, qd = robot.joint_state()
+        pos, quat = robot.tcp_pose()
+        pos = pos - robot.base_position
+        return np.concatenate([q, qd, robot.last_torques, pos, quat, [robot.gripper]]).astype(np.float32)
+
+    def _observation(self) -> dict[str, Any]:
+        obs: dict[str, Any] = {}
+        if self.obs_mode != "state":
+            want_depth = self.obs_mode in ("rgbd", "pointcloud")
+            main = self._render_camera(MAIN_CAMERA, self.image_size, depth=want_depth)
+            wrist = self._render_camera(WRIST_CAMERA, self.image_size, depth=want_depth)
+            obs["images"] = {"main": main.rgb, "wrist": wrist.rgb}
+            if want_depth:
+                obs["depth"] = {"main": main.depth, "wrist": wrist.depth}
+            if self.obs_mode == "pointcloud":
+                obs["point_cloud"] = self._point_cloud(main)
+        obs["state"] = self._state_vector()
+        if self.force_sensor != "none":
+            obs["force"] = self.sensor.measured_window()
+        obs["instruction"] = self.task.instruction
+        return obs
+
+    def _info(self) -> dict[str, Any]:
+        info = {"is_success": bool(self.task.is_success()), "force_true": self.sensor.true_window()}
+        info.update(self.task.metrics())
+        info["elapsed_steps"] = self._elapsed_steps
+        return info
+
+    def _camera_pose(self, spec: CameraSpec):
+        if spec.name == "main":
+            return (1.05, 0.42, 0.62), (0.45, 0.0, 0.05), (0.0, 0.0, 1.0)
+        pos, quat = self.sim.link_pose(self.robot.body, self.robot.wrist_camera_link)
+        rot = geo.quat_to_matrix(quat)
+        return pos, pos + rot[:, 2] * 0.2, -rot[:, 0]
+
+    def _render_camera(self, spec: CameraSpec, size: int, depth: bool):
+        eye, target, up = self._camera_pose(spec)
+        look = self._look
+        image = self.sim.render(
+            eye, target, up, spec.fov_deg, size, size, spec.near, spec.far, depth=depth,
+            light_direction=look.light_direction, light_color=look.light_color,
+            light_ambient=look.ambient, light_diffuse=look.diffuse,
+        )
+        if look.brightness != 0.0 or look.contrast != 1.0:
+            image = type(image)(apply_photometric(image.rgb, look), image.depth, image.view, image.proj)
+        return image
+
+    def _point_cloud(self, main_image) -> np.ndarray:
+        points = depth_to_point_cloud(main_image) - self.robot.base_position
+        keep = np.all((points >= POINT_CLOUD_LOW) & (points <= POINT_CLOUD_HIGH), axis=1)
+        points = points[keep]
+        n = self.point_cloud_size
+        if len(points) == 0:
+            return np.zeros((n, 3), dtype=np.float32)
+        idx = self._obs_rng.choice(len(points), size=n, replace=len(points) < n)
+        return points[np.sort(idx)].astype(np.float32)
+
+    def _apply_look(self) -> None:
+        look = self._look
+        self.sim.set_color(self.table, -1, look.table_rgba)
+        self.sim.set_color(self.wall, -1, look.wall_rgba)
+        self.sim.set_color(self.floor, -1, look.floor_rgba)
+        if look.table_texture is not None:
+            if look.table_texture not in self._textures:
+                self._textures[look.table_texture] = self.sim.load_texture(asset_path(look.table_texture))
+            self.sim.set_texture(self.table, -1, self._textures[look.table_texture])
+        elif self._textures:
+            self.sim.set_texture(self.table, -1, -1)

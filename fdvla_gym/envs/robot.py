@@ -1,0 +1,191 @@
+"""UR5e arm with a wrist F/T sensor and a compliant Cartesian impedance controller.
+
+The controller runs at physics rate and commands joint torques::
+
+    tau = J^T (K (x_target - x) - D xdot) + g(q) + c(q, qd)
+
+with the translational/rotational stiffness ``K`` in N/m and Nm/rad. Because the arm is
+compliant, pushing the target into a surface produces a physical contact force of about
+``K * penetration`` that the F/T sensor reads: this is what makes force informative.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fdvla_gym.envs import geometry as geo
+from fdvla_gym.envs.sim import Sim
+from fdvla_gym.spec import JOINT_NAMES
+
+# UR5e DH parameters (Universal Robots): a [m], d [m], alpha [rad]
+UR5E_DH_A = np.array([0.0, -0.425, -0.3922, 0.0, 0.0, 0.0])
+UR5E_DH_D = np.array([0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996])
+UR5E_DH_ALPHA = np.array([np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0])
+
+# Tool pointing down, elbow up, above the table centre.
+HOME_JOINTS = np.array([np.pi, -1.9, 1.9, -1.571, -1.571, 0.0])
+
+
+def dh_forward_kinematics(q: np.ndarray, flange_to_tcp: np.ndarray | None = None) -> np.ndarray:
+    """(4, 4) base->flange (or ->TCP with ``flange_to_tcp``) transform from the DH table."""
+    transform = np.eye(4)
+    for theta, a, d, alpha in zip(q, UR5E_DH_A, UR5E_DH_D, UR5E_DH_ALPHA):
+        ct, st, ca, sa = np.cos(theta), np.sin(theta), np.cos(alpha), np.sin(alpha)
+        transform = transform @ np.array(
+            [[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st], [0, sa, ca, d], [0, 0, 0, 1]]
+        )
+    if flange_to_tcp is not None:
+        transform = transform @ flange_to_tcp
+    return transform
+
+
+@dataclass
+class ControllerGains:
+    """Cartesian impedance gains; defaults give a compliant but accurate arm."""
+
+    translational_stiffness: float = 600.0  # N/m
+    rotational_stiffness: float = 30.0  # Nm/rad
+    translational_damping_ratio: float = 1.0
+    rotational_damping_ratio: float = 1.0
+    # effective masses used to turn damping ratios into damping (kg, kg m^2)
+    translational_mass: float = 3.0
+    rotational_inertia: float = 0.1
+
+
+class UR5e:
+    """The arm, its tool and its controller.
+
+    Args:
+        sim: the simulator.
+        tool: ``"pusher"``, ``"eraser"`` or ``"plug"`` (one URDF per tool).
+        base_position: where the robot base stands in the world.
+    """
+
+    def __init__(self, sim: Sim, tool: str, base_position=(0.0, 0.0, 0.0), gains: ControllerGains | None = None):
+        self.sim = sim
+        self.tool = tool
+        self.body = sim.load_urdf(f"ur5e_{tool}.urdf", base_position=base_position, fixed_base=True)
+        joints = sim.joint_index_by_name(self.body)
+        links = sim.link_index_by_name(self.body)
+        self.arm_joints = [joints[f"{n}_joint"] for n in JOINT_NAMES]
+        self.sensor_joint = joints["ft_sensor_joint"]
+        self.flange_link = links["flange"]
+        self.tool_link = links["tool_mount"]
+        self.tcp_link = links["tcp"]
+        self.wrist_camera_link = links["wrist_camera"]
+        self.n_dof = len(self.arm_joints)
+        # all non-fixed joints are the arm joints, in order: inverse dynamics takes exactly those
+        self.base_position = np.asarray(base_position, dtype=float)
+        sim.enable_ft_sensor(self.body, self.sensor_joint)
+        sim.disable_motors(self.body, self.arm_joints)
+        # mass beyond the sensor (tool + mount) for gravity compensation of the reading
+        self.tool_mass = sim.link_mass(self.body, self.tool_link) + sim.link_mass(self.body, self.tcp_link) + sim.link_mass(self.body, self.wrist_camera_link)
+        # centre of mass of what hangs beyond the sensor, in the sensor (tool mount) frame
+        self.tool_com_in_sensor_frame = sim.link_local_com(self.body, self.tool_link)
+        self.gains = gains or ControllerGains()
+        self._set_gain_matrices()
+        self.home_joints = HOME_JOINTS.copy()
+        self.target_pos = np.zeros(3)
+        self.target_quat = np.array([0.0, 0.0, 0.0, 1.0])
+        self.gripper = 0.0
+        self.last_torques = np.zeros(self.n_dof)
+        self.flange_to_tcp = self._flange_to_tcp()
+        self.model_refresh_steps = 3
+        self._zeros = [0.0] * self.n_dof
+        self._jac: np.ndarray | None = None
+        self._steps_since_refresh = 0
+
+    def _set_gain_matrices(self) -> None:
+        g = self.gains
+        kt, kr = g.translational_stiffness, g.rotational_stiffness
+        dt = 2.0 * g.translational_damping_ratio * np.sqrt(kt * g.translational_mass)
+        dr = 2.0 * g.rotational_damping_ratio * np.sqrt(kr * g.rotational_inertia)
+        self.stiffness = np.diag([kt, kt, kt, kr, kr, kr])
+        self.damping = np.diag([dt, dt, dt, dr, dr, dr])
+
+    def _flange_to_tcp(self) -> np.ndarray:
+        flange_pos, flange_quat = self.sim.link_pose(self.body, self.flange_link)
+        tcp_pos, tcp_quat = self.sim.link_pose(self.body, self.tcp_link)
+        return np.linalg.inv(geo.pose_matrix(flange_pos, flange_quat)) @ geo.pose_matrix(tcp_pos, tcp_quat)
+
+    # ------------------------------------------------------------------ state
+
+    def reset(self, joints: np.ndarray | None = None) -> None:
+        q = self.home_joints if joints is None else np.asarray(joints, dtype=float)
+        self.sim.reset_joints(self.body, self.arm_joints, q)
+        self.target_pos, self.target_quat = self.tcp_pose()
+        self.gripper = 0.0
+        self.last_torques = np.zeros(self.n_dof)
+        self._jac = None
+
+    def solve_ik(self, position: np.ndarray, quaternion: np.ndarray, tolerance_m: float = 1e-3) -> np.ndarray:
+        """Joint angles that put the TCP at the pose (elbow up, near the home posture)."""
+        self.sim.reset_joints(self.body, self.arm_joints, self.home_joints)
+        q = self.home_joints
+        for _ in range(4):
+            q = self.sim.inverse_kinematics(self.body, self.tcp_link, position, quaternion, self.home_joints, iterations=100)[: self.n_dof]
+            self.sim.reset_joints(self.body, self.arm_joints, q)
+            pos, _ = self.tcp_pose()
+            if np.linalg.norm(pos - position) < tolerance_m:
+                break
+        return np.asarray(q, dtype=float)
+
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.sim.joint_states(self.body, self.arm_joints)
+
+    def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """TCP position (3,) in the world and orientation quaternion (xyzw)."""
+        return self.sim.link_pose(self.body, self.tcp_link)
+
+    def tcp_velocity(self) -> tuple[np.ndarray, np.ndarray]:
+        _, _, lin, ang = self.sim.link_pose(self.body, self.tcp_link, velocity=True)
+        return lin, ang
+
+    def tool_frame_rotation(self) -> np.ndarray:
+        _, quat = self.sim.link_pose(self.body, self.tool_link)
+        return self.sim.quat_to_matrix(quat)
+
+    # ------------------------------------------------------------------ control
+
+    def set_target(self, position: np.ndarray, quaternion: np.ndarray) -> None:
+        self.target_pos = np.asarray(position, dtype=float)
+        self.target_quat = geo.normalize_quat(np.asarray(quaternion, dtype=float))
+        self._jac = None  # the pose error changed: refresh the linearisation
+
+    def apply_control(self) -> np.ndarray:
+        """Compute and apply the impedance torques for one physics step; returns them.
+
+        The Jacobian, the pose error and gravity/Coriolis torques are refreshed every
+        ``model_refresh_steps`` physics steps and linearised in between (e ~ e_ref - J dq):
+        this keeps the controller exact to first order while halving its cost.
+        """
+        q, qd = self.joint_state()
+        if self._steps_since_refresh >= self.model_refresh_steps or self._jac is None:
+            self._jac = self.sim.jacobian(self.body, self.tcp_link, q)
+            pos, quat = self.tcp_pose()
+            self._err_ref = np.concatenate([self.target_pos - pos, geo.quat_error(self.target_quat, quat)])
+            self._bias = self.sim.inverse_dynamics(self.body, q, qd, self._zeros)
+            self._q_ref = q
+            self._steps_since_refresh = 0
+        jac = self._jac
+        err = self._err_ref - jac @ (q - self._q_ref)
+        wrench = self.stiffness @ err - self.damping @ (jac @ qd)
+        # 6 joints, 6-D task: no redundancy, so no nullspace term
+        torques = np.clip(jac.T @ wrench + self._bias, -EFFORT_LIMITS, EFFORT_LIMITS)
+        self.sim.set_torques(self.body, self.arm_joints, torques)
+        self.last_torques = torques
+        self._steps_since_refresh += 1
+        return torques
+
+    def invalidate_model(self) -> None:
+        """Force a Jacobian/bias refresh at the next physics step (after a target or state change)."""
+        self._jac = None
+
+    def raw_sensor_wrench(self) -> np.ndarray:
+        """(6,) reaction wrench at the sensor joint, in the joint (= tool) frame."""
+        return self.sim.joint_reaction_wrench(self.body, self.sensor_joint)
+
+
+EFFORT_LIMITS = np.array([150.0, 150.0, 150.0, 28.0, 28.0, 28.0])

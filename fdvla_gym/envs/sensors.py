@@ -1,0 +1,190 @@
+"""Sensors: the wrist force-torque sensor (noise profiles) and the cameras.
+
+Wrench convention: the reading is the wrench exerted **on the tool by its surroundings**
+(contacts, held loads), in the tool frame (z along the tool axis, out of the flange), with
+the tool's own weight removed — what UR's "zero F/T sensor" gives. Pressing the tool straight
+down onto a table therefore reads ``fz < 0`` (the table pushes back along -z); a load hanging
+from a tool that points down reads ``fz = +m g``. Order: (fx, fy, fz, tx, ty, tz) [N, Nm].
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from fdvla_gym.envs.sim import CameraImage, Sim
+
+GRAVITY = 9.81
+
+
+@dataclass(frozen=True)
+class FTNoiseProfile:
+    """Parameters of the simulated sensor (per axis; force [N], torque [Nm]).
+
+    The ``ur5e`` profile follows the UR5e datasheet: range 50 N / 10 Nm, precision 3.5 N /
+    0.2 Nm (taken as 3 sigma of the white noise), accuracy 4.0 N / 0.3 Nm (3 sigma of white
+    noise and bias together, so bias sigma = sqrt(accuracy^2 - precision^2) / 3).
+    """
+
+    white_force_std: float
+    white_torque_std: float
+    bias_force_std: float  # stationary std of the Ornstein-Uhlenbeck bias (low-frequency drift)
+    bias_torque_std: float
+    bias_time_constant_s: float
+    vibration_gain: float  # ringing excited per newton of change of the true force
+    vibration_hz: float
+    vibration_decay_s: float
+    force_range: float  # saturation
+    torque_range: float
+    force_resolution: float  # quantisation step
+    torque_resolution: float
+
+    @classmethod
+    def ur5e(cls) -> FTNoiseProfile:
+        precision_f, precision_t, accuracy_f, accuracy_t = 3.5, 0.2, 4.0, 0.3
+        return cls(
+            white_force_std=precision_f / 3,
+            white_torque_std=precision_t / 3,
+            bias_force_std=float(np.sqrt(accuracy_f**2 - precision_f**2) / 3),
+            bias_torque_std=float(np.sqrt(accuracy_t**2 - precision_t**2) / 3),
+            bias_time_constant_s=20.0,
+            vibration_gain=0.6,
+            vibration_hz=35.0,
+            vibration_decay_s=0.06,
+            force_range=50.0,
+            torque_range=10.0,
+            force_resolution=0.05,
+            torque_resolution=0.002,
+        )
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class ForceTorqueSensor:
+    """Wrist F/T sensor on the robot's ``ft_sensor_joint``.
+
+    Args:
+        sim: simulator.
+        robot: the :class:`~fdvla_gym.envs.robot.UR5e` carrying the sensor.
+        profile: ``"ur5e"`` (realistic noise, default), ``"ideal"`` (noise-free) or ``"none"``.
+        window: number of most recent samples (physics rate) kept for ``obs["force"]``.
+    """
+
+    def __init__(self, sim: Sim, robot, profile: str, window: int) -> None:
+        if profile not in ("ur5e", "ideal", "none"):
+            raise ValueError(f"force_sensor must be 'ur5e', 'ideal' or 'none', got {profile!r}")
+        if window < 1:
+            raise ValueError(f"force_window must be >= 1, got {window}")
+        self.sim = sim
+        self.robot = robot
+        self.profile_name = profile
+        self.noise = FTNoiseProfile.ur5e() if profile == "ur5e" else None
+        self.window = window
+        self.dt = sim.dt
+        self.tool_mass = robot.tool_mass
+        self.tool_com = robot.tool_com_in_sensor_frame
+        self._true = np.zeros((window, 6))
+        self._measured = np.zeros((window, 6))
+        self._rng = np.random.default_rng(0)
+        self._bias = np.zeros(6)
+        self._vib = np.zeros((2, 6))
+        self._last_true = np.zeros(6)
+
+    def reset(self, rng: np.random.Generator) -> None:
+        """Clear the window and draw a new bias (seeded from the env's RNG)."""
+        self._rng = rng
+        self._true[:] = 0.0
+        self._measured[:] = 0.0
+        self._vib[:] = 0.0
+        if self.noise is not None:
+            std = self._bias_std()
+            self._bias = rng.normal(0.0, std)
+        self._last_true = self.true_wrench()
+        self._true[:] = self._last_true
+        self._measured[:] = self._corrupt(self._last_true) if self.noise is not None else self._last_true
+
+    def _bias_std(self) -> np.ndarray:
+        n = self.noise
+        return np.array([n.bias_force_std] * 3 + [n.bias_torque_std] * 3)
+
+    def true_wrench(self) -> np.ndarray:
+        """(6,) noise-free external wrench on the tool (tool weight compensated), tool frame."""
+        raw = self.robot.raw_sensor_wrench()
+        rot = self.robot.tool_frame_rotation()  # tool -> world
+        gravity_force = rot.T @ np.array([0.0, 0.0, -self.tool_mass * GRAVITY])
+        gravity_torque = np.cross(self.tool_com, gravity_force)
+        # PyBullet reports the wrench the flange exerts on the tool; statically that balances
+        # gravity plus the external load, so external = -raw - gravity.
+        return np.concatenate([-raw[:3] - gravity_force, -raw[3:] - gravity_torque])
+
+    def _corrupt(self, true: np.ndarray) -> np.ndarray:
+        n = self.noise
+        rng = self._rng
+        # low-frequency drift: Ornstein-Uhlenbeck bias
+        alpha = self.dt / n.bias_time_constant_s
+        self._bias = self._bias - alpha * self._bias + self._bias_std() * np.sqrt(2 * alpha) * rng.standard_normal(6)
+        # contact-excited ringing: a damped resonator driven by changes of the true wrench
+        omega = 2 * np.pi * n.vibration_hz * self.dt
+        r = np.exp(-self.dt / n.vibration_decay_s)
+        drive = n.vibration_gain * (true - self._last_true)
+        vib = 2 * r * np.cos(omega) * self._vib[0] - r * r * self._vib[1] + drive
+        self._vib[1] = self._vib[0]
+        self._vib[0] = vib
+        white = rng.standard_normal(6) * np.array([n.white_force_std] * 3 + [n.white_torque_std] * 3)
+        reading = true + self._bias + vib + white
+        reading[:3] = np.clip(reading[:3], -n.force_range, n.force_range)
+        reading[3:] = np.clip(reading[3:], -n.torque_range, n.torque_range)
+        reading[:3] = np.round(reading[:3] / n.force_resolution) * n.force_resolution
+        reading[3:] = np.round(reading[3:] / n.torque_resolution) * n.torque_resolution
+        return reading
+
+    def sample(self) -> None:
+        """Take one sample (call once per physics step)."""
+        true = self.true_wrench()
+        measured = self._corrupt(true) if self.noise is not None else true
+        self._last_true = true
+        self._true = np.roll(self._true, -1, axis=0)
+        self._true[-1] = true
+        self._measured = np.roll(self._measured, -1, axis=0)
+        self._measured[-1] = measured
+
+    def measured_window(self) -> np.ndarray:
+        """(window, 6) float32, newest last."""
+        return self._measured.astype(np.float32)
+
+    def true_window(self) -> np.ndarray:
+        return self._true.astype(np.float32)
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """Pinhole camera. ``fov_deg`` is the vertical field of view."""
+
+    name: str
+    fov_deg: float
+    near: float
+    far: float
+
+
+# Azure Kinect-like workspace camera and RealSense D405-like short-range wrist camera.
+MAIN_CAMERA = CameraSpec("main", fov_deg=58.0, near=0.1, far=3.0)
+WRIST_CAMERA = CameraSpec("wrist", fov_deg=62.0, near=0.03, far=1.0)
+
+
+def depth_to_point_cloud(image: CameraImage) -> np.ndarray:
+    """(H*W, 3) world-frame points of a depth image (far-plane pixels included)."""
+    h, w = image.depth.shape
+    # pixel centres in normalised device coordinates
+    xs = (np.arange(w) + 0.5) / w * 2 - 1
+    ys = 1 - (np.arange(h) + 0.5) / h * 2
+    ndc_x, ndc_y = np.meshgrid(xs, ys)
+    proj, view = image.proj, image.view
+    # depth (metres along the optical axis) -> camera-frame point (OpenGL camera looks along -z)
+    z_cam = -image.depth
+    x_cam = -ndc_x * z_cam / proj[0, 0]
+    y_cam = -ndc_y * z_cam / proj[1, 1]
+    cam = np.stack([x_cam, y_cam, z_cam, np.ones_like(z_cam)], axis=-1).reshape(-1, 4)
+    world = cam @ np.linalg.inv(view).T
+    return world[:, :3]

@@ -1,0 +1,421 @@
+"""The PyBullet wrapper: the only module of the package that imports pybullet.
+
+One :class:`Sim` owns one physics client in ``DIRECT`` mode (headless). Everything else (robot,
+sensors, tasks, env) talks to the simulator through this class, by body and link ids.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+import pybullet_data  # noqa: F401  (kept for users extending scenes with pybullet_data assets)
+
+from fdvla_gym.spec import PHYSICS_HZ
+
+
+def asset_path(name: str) -> str:
+    """Absolute path of a packaged URDF/texture in ``fdvla_gym/urdf`` (via importlib.resources)."""
+    ref = resources.files("fdvla_gym") / "urdf" / name
+    path = Path(str(ref))
+    if not path.exists():
+        raise FileNotFoundError(f"packaged asset {name!r} not found at {path}")
+    return str(path)
+
+
+@dataclass(frozen=True)
+class CameraImage:
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth: np.ndarray | None  # (H, W) float32 metres along the optical axis, or None
+    view: np.ndarray  # (4, 4) view matrix (OpenGL, column-major flattened -> reshaped)
+    proj: np.ndarray  # (4, 4) projection matrix
+
+
+class Sim:
+    """A headless PyBullet world at ``physics_hz`` with deterministic solver settings.
+
+    Args:
+        physics_hz: physics rate; >= 240 Hz keeps contacts and the F/T reading steady.
+        solver_iterations: constraint solver iterations (>= 50 avoids F/T jitter).
+        renderer: ``"tiny"`` (TinyRenderer, CPU) or ``"egl"`` (EGL plugin; llvmpipe on CPU).
+    """
+
+    def __init__(
+        self, physics_hz: int = PHYSICS_HZ, solver_iterations: int = 60, renderer: str = "tiny"
+    ) -> None:
+        if physics_hz < 240:
+            raise ValueError(f"physics_hz must be >= 240 for steady contacts, got {physics_hz}")
+        if renderer not in ("tiny", "egl"):
+            raise ValueError(f"renderer must be 'tiny' or 'egl', got {renderer!r}")
+        self.client = p.connect(p.DIRECT)
+        self.physics_hz = physics_hz
+        self.dt = 1.0 / physics_hz
+        p.resetSimulation(physicsClientId=self.client)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=self.dt,
+            numSolverIterations=solver_iterations,
+            numSubSteps=0,
+            deterministicOverlappingPairs=1,
+            physicsClientId=self.client,
+        )
+        p.setGravity(0, 0, -9.81, physicsClientId=self.client)
+        self._renderer = p.ER_TINY_RENDERER
+        self._egl_plugin = None
+        if renderer == "egl":
+            import pkgutil
+
+            egl = pkgutil.get_loader("eglRenderer")
+            self._egl_plugin = p.loadPlugin(
+                egl.get_filename() if egl else "eglRendererPlugin", "_eglRendererPlugin",
+                physicsClientId=self.client,
+            )
+            self._renderer = p.ER_BULLET_HARDWARE_OPENGL
+        self._closed = False
+
+    # ------------------------------------------------------------------ lifetime
+
+    def close(self) -> None:
+        if not self._closed:
+            if self._egl_plugin is not None:
+                p.unloadPlugin(self._egl_plugin, physicsClientId=self.client)
+            p.disconnect(physicsClientId=self.client)
+            self._closed = True
+
+    def __del__(self) -> None:  # a forgotten env must not leak its physics server
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def save_state(self) -> int:
+        return p.saveState(physicsClientId=self.client)
+
+    def restore_state(self, state_id: int) -> None:
+        p.restoreState(stateId=state_id, physicsClientId=self.client)
+
+    def step(self) -> None:
+        p.stepSimulation(physicsClientId=self.client)
+
+    # ------------------------------------------------------------------ bodies
+
+    def load_urdf(
+        self, name: str, base_position=(0, 0, 0), base_orientation=(0, 0, 0, 1), fixed_base: bool = True
+    ) -> int:
+        return p.loadURDF(
+            asset_path(name),
+            basePosition=base_position,
+            baseOrientation=base_orientation,
+            useFixedBase=fixed_base,
+            flags=p.URDF_USE_INERTIA_FROM_FILE,
+            physicsClientId=self.client,
+        )
+
+    def create_box(
+        self,
+        half_extents,
+        position,
+        orientation=(0, 0, 0, 1),
+        mass: float = 0.0,
+        rgba=(0.7, 0.7, 0.7, 1),
+        collide: bool = True,
+    ) -> int:
+        """A box body; ``mass=0`` makes it static."""
+        col = (
+            p.createCollisionShape(p.GEOM_BOX, halfExtents=half_extents, physicsClientId=self.client)
+            if collide
+            else -1
+        )
+        vis = p.createVisualShape(
+            p.GEOM_BOX, halfExtents=half_extents, rgbaColor=rgba, physicsClientId=self.client
+        )
+        return p.createMultiBody(
+            baseMass=mass,
+            baseCollisionShapeIndex=col,
+            baseVisualShapeIndex=vis,
+            basePosition=position,
+            baseOrientation=orientation,
+            physicsClientId=self.client,
+        )
+
+    def create_compound(
+        self,
+        boxes: list[tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, ...]]],
+        position,
+        orientation=(0, 0, 0, 1),
+        mass: float = 0.0,
+    ) -> int:
+        """A static/dynamic body made of boxes: ``[(half_extents, local_position, rgba), ...]``."""
+        half = [b[0] for b in boxes]
+        pos = [b[1] for b in boxes]
+        col = p.createCollisionShapeArray(
+            [p.GEOM_BOX] * len(boxes), halfExtents=half, collisionFramePositions=pos,
+            physicsClientId=self.client,
+        )
+        vis = p.createVisualShapeArray(
+            [p.GEOM_BOX] * len(boxes), halfExtents=half, visualFramePositions=pos,
+            rgbaColors=[b[2] for b in boxes], physicsClientId=self.client,
+        )
+        return p.createMultiBody(
+            baseMass=mass, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
+            basePosition=position, baseOrientation=orientation, physicsClientId=self.client,
+        )
+
+    def create_slider_body(
+        self,
+        base_half_extents,
+        base_position,
+        cap_half_extents,
+        cap_offset: float,
+        cap_mass: float,
+        travel: float,
+        base_rgba=(0.9, 0.8, 0.1, 1),
+        cap_rgba=(0.85, 0.05, 0.05, 1),
+    ) -> int:
+        """A static housing with a cap on a vertical prismatic joint (joint 0), e.g. a push button.
+
+        The cap rests at joint position 0 and can be pushed down by ``travel`` metres.
+        """
+        base_col = p.createCollisionShape(p.GEOM_BOX, halfExtents=base_half_extents, physicsClientId=self.client)
+        base_vis = p.createVisualShape(p.GEOM_BOX, halfExtents=base_half_extents, rgbaColor=base_rgba, physicsClientId=self.client)
+        cap_col = p.createCollisionShape(p.GEOM_CYLINDER, radius=cap_half_extents[0], height=2 * cap_half_extents[2], physicsClientId=self.client)
+        cap_vis = p.createVisualShape(p.GEOM_CYLINDER, radius=cap_half_extents[0], length=2 * cap_half_extents[2], rgbaColor=cap_rgba, physicsClientId=self.client)
+        body = p.createMultiBody(
+            baseMass=0.0,
+            baseCollisionShapeIndex=base_col,
+            baseVisualShapeIndex=base_vis,
+            basePosition=base_position,
+            linkMasses=[cap_mass],
+            linkCollisionShapeIndices=[cap_col],
+            linkVisualShapeIndices=[cap_vis],
+            linkPositions=[(0, 0, cap_offset)],
+            linkOrientations=[(0, 0, 0, 1)],
+            linkInertialFramePositions=[(0, 0, 0)],
+            linkInertialFrameOrientations=[(0, 0, 0, 1)],
+            linkParentIndices=[0],
+            linkJointTypes=[p.JOINT_PRISMATIC],
+            linkJointAxis=[(0, 0, 1)],
+            physicsClientId=self.client,
+        )
+        p.changeDynamics(body, 0, jointLowerLimit=-travel, jointUpperLimit=0.0, physicsClientId=self.client)
+        # the cap is moved only by the spring/latch forces the task applies (no default motor)
+        p.setJointMotorControl2(body, 0, p.VELOCITY_CONTROL, force=0.0, physicsClientId=self.client)
+        return body
+
+    def remove_collisions_between(self, body_a: int, body_b: int, link_a: int = -1, link_b: int = -1) -> None:
+        p.setCollisionFilterPair(body_a, body_b, link_a, link_b, 0, physicsClientId=self.client)
+
+    def set_dynamics(self, body: int, link: int = -1, **kwargs) -> None:
+        """Forward to ``changeDynamics`` (lateralFriction, restitution, contactStiffness, ...)."""
+        p.changeDynamics(body, link, physicsClientId=self.client, **kwargs)
+
+    def set_color(self, body: int, link: int, rgba) -> None:
+        p.changeVisualShape(body, link, rgbaColor=rgba, physicsClientId=self.client)
+
+    def load_texture(self, path: str) -> int:
+        return p.loadTexture(path, physicsClientId=self.client)
+
+    def set_texture(self, body: int, link: int, texture_id: int) -> None:
+        p.changeVisualShape(body, link, textureUniqueId=texture_id, physicsClientId=self.client)
+
+    def body_pose(self, body: int) -> tuple[np.ndarray, np.ndarray]:
+        pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=self.client)
+        return np.asarray(pos), np.asarray(orn)
+
+    def reset_body_pose(self, body: int, position, orientation=(0, 0, 0, 1)) -> None:
+        p.resetBasePositionAndOrientation(body, position, orientation, physicsClientId=self.client)
+
+    def num_joints(self, body: int) -> int:
+        return p.getNumJoints(body, physicsClientId=self.client)
+
+    def joint_index_by_name(self, body: int) -> dict[str, int]:
+        return {
+            p.getJointInfo(body, j, physicsClientId=self.client)[1].decode(): j
+            for j in range(self.num_joints(body))
+        }
+
+    def link_index_by_name(self, body: int) -> dict[str, int]:
+        return {
+            p.getJointInfo(body, j, physicsClientId=self.client)[12].decode(): j
+            for j in range(self.num_joints(body))
+        }
+
+    def link_mass(self, body: int, link: int) -> float:
+        return float(p.getDynamicsInfo(body, link, physicsClientId=self.client)[0])
+
+    def link_local_com(self, body: int, link: int) -> np.ndarray:
+        """Centre of mass of a link in its URDF link frame."""
+        return np.asarray(p.getDynamicsInfo(body, link, physicsClientId=self.client)[3])
+
+    def attach_fixed(self, parent_body: int, parent_link: int, child_body: int, parent_offset=(0, 0, 0), max_force: float = 1e4) -> int:
+        """Rigidly attach ``child_body`` (its base) to a link, e.g. a load hung on the tool."""
+        cid = p.createConstraint(
+            parent_body, parent_link, child_body, -1, p.JOINT_FIXED, (0, 0, 0),
+            list(parent_offset), (0, 0, 0), physicsClientId=self.client,
+        )
+        p.changeConstraint(cid, maxForce=max_force, physicsClientId=self.client)
+        return cid
+
+    def remove_constraint(self, cid: int) -> None:
+        p.removeConstraint(cid, physicsClientId=self.client)
+
+    # ------------------------------------------------------------------ joints
+
+    def reset_joints(self, body: int, joints, positions, velocities=None) -> None:
+        velocities = np.zeros(len(joints)) if velocities is None else velocities
+        for j, q, qd in zip(joints, positions, velocities):
+            p.resetJointState(body, j, float(q), float(qd), physicsClientId=self.client)
+
+    def disable_motors(self, body: int, joints) -> None:
+        """Turn off PyBullet's default velocity motors so joints are torque driven."""
+        p.setJointMotorControlArray(
+            body, list(joints), p.VELOCITY_CONTROL, forces=[0.0] * len(joints),
+            physicsClientId=self.client,
+        )
+
+    def joint_states(self, body: int, joints) -> tuple[np.ndarray, np.ndarray]:
+        states = p.getJointStates(body, joints, physicsClientId=self.client)
+        return (
+            np.fromiter((s[0] for s in states), float, len(joints)),
+            np.fromiter((s[1] for s in states), float, len(joints)),
+        )
+
+    def set_torques(self, body: int, joints, torques) -> None:
+        p.setJointMotorControlArray(
+            body, joints, p.TORQUE_CONTROL, forces=list(map(float, torques)),
+            physicsClientId=self.client,
+        )
+
+    def set_joint_force(self, body: int, joint: int, force: float) -> None:
+        p.setJointMotorControl2(body, joint, p.TORQUE_CONTROL, force=float(force), physicsClientId=self.client)
+
+    def hold_joint(self, body: int, joint: int, position: float, max_force: float) -> None:
+        """Position-hold a joint with a force cap (e.g. a latch)."""
+        p.setJointMotorControl2(
+            body, joint, p.POSITION_CONTROL, targetPosition=float(position), force=float(max_force),
+            positionGain=1.0, velocityGain=1.0, physicsClientId=self.client,
+        )
+
+    def release_joint(self, body: int, joint: int) -> None:
+        p.setJointMotorControl2(body, joint, p.VELOCITY_CONTROL, force=0.0, physicsClientId=self.client)
+
+    def joint_position(self, body: int, joint: int) -> tuple[float, float]:
+        s = p.getJointState(body, joint, physicsClientId=self.client)
+        return float(s[0]), float(s[1])
+
+    def enable_ft_sensor(self, body: int, joint: int) -> None:
+        p.enableJointForceTorqueSensor(body, joint, True, physicsClientId=self.client)
+
+    def joint_reaction_wrench(self, body: int, joint: int) -> np.ndarray:
+        """(6,) reaction force/torque of a joint with the F/T sensor enabled (joint frame)."""
+        return np.asarray(p.getJointState(body, joint, physicsClientId=self.client)[2], dtype=float)
+
+    def inverse_dynamics(self, body: int, q, qd, qdd) -> np.ndarray:
+        return np.asarray(
+            p.calculateInverseDynamics(body, list(q), list(qd), list(qdd), physicsClientId=self.client)
+        )
+
+    def jacobian(self, body: int, link: int, q, local_point=(0, 0, 0)) -> np.ndarray:
+        """(6, n_dof) geometric Jacobian (linear; angular) of ``local_point`` on ``link``."""
+        zeros = [0.0] * len(q)
+        lin, ang = p.calculateJacobian(
+            body, link, list(local_point), list(q), zeros, zeros, physicsClientId=self.client
+        )
+        return np.vstack([np.asarray(lin), np.asarray(ang)])
+
+    def link_pose(self, body: int, link: int, velocity: bool = False):
+        """World pose of a link's URDF frame: (pos (3,), quat xyzw (4,)[, lin vel, ang vel])."""
+        s = p.getLinkState(
+            body, link, computeLinkVelocity=int(velocity), computeForwardKinematics=1,
+            physicsClientId=self.client,
+        )
+        if velocity:
+            return np.asarray(s[4]), np.asarray(s[5]), np.asarray(s[6]), np.asarray(s[7])
+        return np.asarray(s[4]), np.asarray(s[5])
+
+    def inverse_kinematics(self, body: int, link: int, position, orientation, rest_poses, iterations: int = 50):
+        return np.asarray(
+            p.calculateInverseKinematics(
+                body, link, list(position), list(orientation), restPoses=list(rest_poses),
+                maxNumIterations=iterations, residualThreshold=1e-5, physicsClientId=self.client,
+            )
+        )
+
+    # ------------------------------------------------------------------ contacts
+
+    def contacts(self, body_a: int, body_b: int, link_a: int | None = None, link_b: int | None = None) -> list[tuple]:
+        kwargs = {}
+        if link_a is not None:
+            kwargs["linkIndexA"] = link_a
+        if link_b is not None:
+            kwargs["linkIndexB"] = link_b
+        return p.getContactPoints(bodyA=body_a, bodyB=body_b, physicsClientId=self.client, **kwargs)
+
+    @staticmethod
+    def contact_position_on_b(contact: tuple) -> np.ndarray:
+        return np.asarray(contact[6])
+
+    @staticmethod
+    def contact_normal_force(contact: tuple) -> float:
+        return float(contact[9])
+
+    # ------------------------------------------------------------------ math helpers
+
+    @staticmethod
+    def quat_to_matrix(quat) -> np.ndarray:
+        return np.asarray(p.getMatrixFromQuaternion(quat)).reshape(3, 3)
+
+    @staticmethod
+    def euler_to_quat(euler) -> np.ndarray:
+        return np.asarray(p.getQuaternionFromEuler(euler))
+
+    # ------------------------------------------------------------------ rendering
+
+    def render(
+        self,
+        eye,
+        target,
+        up,
+        fov_deg: float,
+        width: int,
+        height: int,
+        near: float,
+        far: float,
+        depth: bool = False,
+        light_direction=(0.4, -0.6, 1.0),
+        light_color=(1.0, 1.0, 1.0),
+        light_ambient: float = 0.6,
+        light_diffuse: float = 0.5,
+    ) -> CameraImage:
+        """Render one camera with shadows off (rendering dominates step time)."""
+        view = p.computeViewMatrix(eye, target, up, physicsClientId=self.client)
+        proj = p.computeProjectionMatrixFOV(fov_deg, width / height, near, far, physicsClientId=self.client)
+        flags = p.ER_NO_SEGMENTATION_MASK
+        _, _, rgba, depth_buf, _ = p.getCameraImage(
+            width,
+            height,
+            viewMatrix=view,
+            projectionMatrix=proj,
+            renderer=self._renderer,
+            shadow=0,
+            lightDirection=list(light_direction),
+            lightColor=list(light_color),
+            lightAmbientCoeff=light_ambient,
+            lightDiffuseCoeff=light_diffuse,
+            lightSpecularCoeff=0.05,
+            flags=flags,
+            physicsClientId=self.client,
+        )
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
+        depth_m = None
+        if depth:
+            zbuf = np.asarray(depth_buf, dtype=np.float32).reshape(height, width)
+            depth_m = (far * near / (far - (far - near) * zbuf)).astype(np.float32)
+        return CameraImage(
+            rgb=np.ascontiguousarray(rgb),
+            depth=depth_m,
+            view=np.asarray(view, dtype=np.float64).reshape(4, 4, order="F"),
+            proj=np.asarray(proj, dtype=np.float64).reshape(4, 4, order="F"),
+        )

@@ -1,0 +1,115 @@
+"""The hooks every task fills: scene, randomisation, per-step physics, reward, success, expert."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from fdvla_gym.envs.robot import UR5e
+    from fdvla_gym.envs.sensors import ForceTorqueSensor
+    from fdvla_gym.envs.sim import Sim
+
+# Tool pointing straight down (tool z = world -z, tool x = world -y): the home orientation.
+DOWN_QUAT = np.array([np.sqrt(0.5), -np.sqrt(0.5), 0.0, 0.0])
+
+
+class Task(ABC):
+    """One contact-rich task. The env calls the hooks in this order::
+
+        build(sim, robot, sensor)            once, before the base state is saved
+        reset(rng) -> (tcp_position, quat)   every episode, after the base state is restored
+        on_physics_step()                    every physics step (springs, latches)
+        on_control_step()                    every control step (erasing, bookkeeping)
+        reward(), is_success(), metrics()    after each control step
+    """
+
+    name: str = ""
+    instruction: str = ""
+    tool: str = ""
+
+    def __init__(self) -> None:
+        self.sim: Sim | None = None
+        self.robot: UR5e | None = None
+        self.sensor: ForceTorqueSensor | None = None
+        self.params: dict[str, float] = {}
+
+    def build(self, sim: Sim, robot: UR5e, sensor: ForceTorqueSensor) -> None:
+        self.sim, self.robot, self.sensor = sim, robot, sensor
+        self.build_scene()
+
+    @abstractmethod
+    def build_scene(self) -> None:
+        """Create the task's bodies (called once)."""
+
+    @abstractmethod
+    def reset(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Randomise the scene; return the robot's initial TCP (position, xyzw quaternion)."""
+
+    def on_physics_step(self) -> None:
+        """Called before every physics step."""
+
+    def on_control_step(self) -> None:
+        """Called after the physics steps of each control step."""
+
+    @abstractmethod
+    def reward(self) -> float: ...
+
+    @abstractmethod
+    def is_success(self) -> bool: ...
+
+    @abstractmethod
+    def metrics(self) -> dict[str, Any]: ...
+
+    @abstractmethod
+    def make_expert(self, rng: np.random.Generator, use_force: bool = True) -> Expert:
+        """Scripted expert from privileged state. ``use_force=False`` gives the open-loop variant
+        that runs on the task's nominal physical parameters and never reads the F/T sensor."""
+
+    def background_bodies(self) -> list[tuple[int, int]]:
+        """(body, link) pairs whose colour the appearance modes may change (task objects excluded)."""
+        return []
+
+
+class Expert(ABC):
+    """A scripted policy with access to the task (privileged state)."""
+
+    def __init__(self, task: Task, rng: np.random.Generator, use_force: bool = True) -> None:
+        self.task = task
+        self.rng = rng
+        self.use_force = use_force
+
+    def reset(self) -> None:
+        """Restart the script (the env must have been reset)."""
+
+    @abstractmethod
+    def act(self, obs: dict) -> np.ndarray:
+        """(7,) action in [-1, 1]."""
+
+    # helpers shared by the experts -------------------------------------------------------
+
+    def move_toward(self, target_pos: np.ndarray, max_step_m: float, gain: float = 1.0) -> np.ndarray:
+        """Action translating the controller target toward ``target_pos`` (capped per step)."""
+        robot = self.task.robot
+        delta = (np.asarray(target_pos) - robot.target_pos) * gain
+        norm = np.linalg.norm(delta)
+        if norm > max_step_m:
+            delta = delta / norm * max_step_m
+        action = np.zeros(7)
+        action[:3] = delta / robot.max_translation_m
+        return np.clip(action, -1.0, 1.0)
+
+    def orientation_hold(self, action: np.ndarray, target_quat: np.ndarray = DOWN_QUAT) -> np.ndarray:
+        """Add a rotation command that keeps the target orientation at ``target_quat``."""
+        from fdvla_gym.envs import geometry as geo
+
+        robot = self.task.robot
+        err = geo.quat_error(target_quat, robot.target_quat)
+        action[3:6] = np.clip(err / robot.max_rotation_rad, -1.0, 1.0)
+        return action
+
+    def contact_force(self, obs: dict) -> np.ndarray:
+        """(6,) mean of the measured wrench window (what a force-aware controller filters)."""
+        return np.asarray(obs["force"], dtype=float).mean(axis=0)

@@ -1,0 +1,84 @@
+"""Shared facts about observations, actions and dataset features.
+
+Every part of the package (envs, data, agents) takes these names and sizes from here, so the
+observation an env produces, the columns a dataset stores and the tensors an agent consumes agree.
+
+Env observation (``gymnasium.spaces.Dict``)::
+
+    obs["images"]["main"]    (H, W, 3) uint8     fixed workspace camera
+    obs["images"]["wrist"]   (H, W, 3) uint8     camera on the tool
+    obs["depth"][cam]        (H, W) float32 [m]  only with obs_mode "rgbd" / "pointcloud"
+    obs["point_cloud"]       (N_points, 3) float32, robot base frame, workspace-cropped;
+                             only with obs_mode "pointcloud"
+    obs["state"]             (STATE_DIM,) float32, order STATE_NAMES
+    obs["force"]             (force_window, 6) float32 wrench [N, Nm] in the tool frame, newest
+                             last; absent with force_sensor="none"
+    obs["instruction"]       str
+
+Training sample from :class:`fdvla_gym.data.DemoDataset` (LeRobot feature names, raw units;
+agents normalise with the dataset stats themselves)::
+
+    "observation.images.main"   (3, H, W) float32 in [0, 1]   ((T_obs, 3, H, W) if n_obs_steps > 1)
+    "observation.images.wrist"  (3, H, W) float32 in [0, 1]
+    "observation.state"         (STATE_DIM,)  ((T_obs, STATE_DIM) if n_obs_steps > 1)
+    "observation.force"         (force_window, 6)
+    "observation.point_cloud"   (N_points, 3)   when the dataset has it
+    "action"                    (chunk_size, ACTION_DIM)
+    "action_is_pad"             (chunk_size,) bool, True past the episode end
+    "task"                      str, the instruction
+"""
+
+from __future__ import annotations
+
+CAMERA_NAMES: tuple[str, ...] = ("main", "wrist")
+
+JOINT_NAMES: tuple[str, ...] = (
+    "shoulder_pan",
+    "shoulder_lift",
+    "elbow",
+    "wrist_1",
+    "wrist_2",
+    "wrist_3",
+)
+
+STATE_NAMES: tuple[str, ...] = (
+    *(f"{j}.pos" for j in JOINT_NAMES),
+    *(f"{j}.vel" for j in JOINT_NAMES),
+    *(f"{j}.torque" for j in JOINT_NAMES),
+    "tcp.x",
+    "tcp.y",
+    "tcp.z",
+    "tcp.qx",
+    "tcp.qy",
+    "tcp.qz",
+    "tcp.qw",
+    "gripper",
+)
+STATE_DIM: int = len(STATE_NAMES)  # 26
+
+ACTION_NAMES: tuple[str, ...] = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")
+ACTION_DIM: int = len(ACTION_NAMES)  # 7
+
+WRENCH_NAMES: tuple[str, ...] = ("fx", "fy", "fz", "tx", "ty", "tz")
+
+CONTROL_HZ: int = 20
+PHYSICS_HZ: int = 240
+# Sensor samples at physics rate; the default window is the last 0.1 s.
+DEFAULT_FORCE_WINDOW: int = 24
+DEFAULT_IMAGE_SIZE: int = 128
+DEFAULT_POINT_CLOUD_SIZE: int = 1024
+
+OBS_MODES: tuple[str, ...] = ("state", "rgb", "rgbd", "pointcloud")
+FORCE_SENSOR_PROFILES: tuple[str, ...] = ("ur5e", "ideal", "none")
+APPEARANCE_MODES: tuple[str, ...] = ("default", "novel_background", "visual_perturbation")
+
+# Dataset feature keys (LeRobot naming).
+IMAGE_FEATURES: tuple[str, ...] = tuple(f"observation.images.{c}" for c in CAMERA_NAMES)
+STATE_FEATURE = "observation.state"
+FORCE_FEATURE = "observation.force"
+FORCE_TRUE_FEATURE = "observation.force_true"
+POINT_CLOUD_FEATURE = "observation.point_cloud"
+ACTION_FEATURE = "action"
+
+# Short task names used by the CLIs -> registered env ids.
+TASK_NAMES: tuple[str, ...] = ("InsertPlug", "CleanWhiteboard", "PressButton")
