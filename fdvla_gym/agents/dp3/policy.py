@@ -1,0 +1,501 @@
+"""The DP3-style agent: point cloud + state -> DDIM-sampled action chunk.
+
+Inference (``act``)::
+
+    obs["point_cloud"] (N, 3) --crop (optional)--> FPS --> (num_points, 3) --+
+    obs["state"] (26,) --min/max to [-1, 1]-----------------------------------+--> history of
+    the last n_obs_steps (=2) steps (the first repeated at episode start) --> encoder -->
+    global condition (B, 2 * 128) --> DDIM (10 steps, diffusers) on the U-Net --> (16, 7)
+    normalised chunk --> unnormalise --> queue the first n_action_steps (=8) --> pop one,
+    clip to [-1, 1].
+
+Training (``compute_loss``): the target is the normalised chunk of ``horizon`` actions starting at
+the current frame (what the data loader yields), noised with the scheduler's ``add_noise`` at a
+uniformly drawn train step; the U-Net predicts the clean sample (``prediction_type="sample"``);
+the MSE is masked by ``action_is_pad``. Noise and timesteps come from torch's global RNG, so the
+trainer's ``torch.manual_seed`` makes a run reproducible. After every optimiser step the trainer
+must call :meth:`DP3Agent.after_optimizer_step` to update the EMA weights that ``act`` and
+``save`` use.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from diffusers import DDIMScheduler
+from torch import nn
+from torch.optim.swa_utils import AveragedModel
+
+from fdvla_gym.agents.base import (
+    STATS_FILE,
+    WEIGHTS_FILE,
+    CheckpointError,
+    check_required_keys,
+    load_safetensors_checked,
+    write_checkpoint_config,
+)
+from fdvla_gym.agents.dp3.config import DP3Config
+from fdvla_gym.agents.dp3.encoder import DP3Encoder
+from fdvla_gym.agents.dp3.pointcloud import crop_mask, farthest_point_sample_batch
+from fdvla_gym.agents.dp3.unet import ConditionalUnet1D
+from fdvla_gym.spec import ACTION_FEATURE, POINT_CLOUD_FEATURE, STATE_FEATURE
+
+MODEL_PREFIX = "model."
+EMA_PREFIX = "ema."
+EMA_COUNT_KEY = "ema_meta.n_averaged"
+
+
+# ----------------------------------------------------------------------------- normaliser
+
+
+class MinMaxNormalizer:
+    """Per-dimension affine map of [min, max] onto [-1, 1].
+
+    A dimension whose range is below ``eps`` (constant in the data) is only shifted, so its
+    constant value maps to 0 instead of dividing by ~0; ``unnormalize`` inverts exactly.
+    """
+
+    def __init__(self, minimum: np.ndarray, maximum: np.ndarray, eps: float = 1e-6):
+        mn = np.asarray(minimum, dtype=np.float64).reshape(-1)
+        mx = np.asarray(maximum, dtype=np.float64).reshape(-1)
+        if mn.shape != mx.shape:
+            raise ValueError(f"min and max shapes differ: {mn.shape} vs {mx.shape}")
+        if not (np.all(np.isfinite(mn)) and np.all(np.isfinite(mx))):
+            raise ValueError("min/max statistics must be finite")
+        if np.any(mx < mn):
+            raise ValueError("max is below min in some dimension")
+        rng = mx - mn
+        constant = rng < eps
+        scale = np.where(constant, 1.0, 2.0 / np.where(constant, 1.0, rng))
+        offset = np.where(constant, -mn, -1.0 - mn * scale)
+        self.scale = torch.as_tensor(scale, dtype=torch.float32)
+        self.offset = torch.as_tensor(offset, dtype=torch.float32)
+
+    @classmethod
+    def identity(cls, dim: int) -> MinMaxNormalizer:
+        return cls(-np.ones(dim), np.ones(dim))
+
+    @property
+    def dim(self) -> int:
+        return int(self.scale.numel())
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        """x (..., dim) raw -> (..., dim) in [-1, 1] on the data range."""
+        return x * self.scale.to(x.device) + self.offset.to(x.device)
+
+    def unnormalize(self, y: torch.Tensor) -> torch.Tensor:
+        return (y - self.offset.to(y.device)) / self.scale.to(y.device)
+
+
+def _stat_vector(stats: Mapping[str, Any], feature: str, key: str) -> np.ndarray:
+    try:
+        value = stats[feature][key]
+    except (KeyError, TypeError) as err:
+        raise ValueError(
+            f"stats lack {feature!r} -> {key!r} (a LeRobot-style stats dict is needed)"
+        ) from err
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu().numpy()
+    return np.asarray(value, dtype=np.float64)
+
+
+# ----------------------------------------------------------------------------- network
+
+
+class DP3Model(nn.Module):
+    """Observation encoder + conditional U-Net (everything with trainable weights)."""
+
+    def __init__(self, config: DP3Config):
+        super().__init__()
+        self.n_obs_steps = config.n_obs_steps
+        self.encoder = DP3Encoder(
+            state_dim=config.state_dim,
+            pointnet_dims=config.pointnet_dims,
+            pointnet_out_dim=config.pointnet_out_dim,
+            state_mlp_dims=config.state_mlp_dims,
+        )
+        self.unet = ConditionalUnet1D(
+            input_dim=config.action_dim,
+            global_cond_dim=config.global_cond_dim,
+            diffusion_step_embed_dim=config.diffusion_step_embed_dim,
+            down_dims=config.down_dims,
+            kernel_size=config.kernel_size,
+            n_groups=config.n_groups,
+        )
+
+    def encode_obs(self, points: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """points (B, T, n, 3), normalised state (B, T, D) -> global condition (B, T * 128)."""
+        b, t = state.shape[:2]
+        feat = self.encoder(points.flatten(0, 1), state.flatten(0, 1))  # (B*T, F)
+        return feat.reshape(b, t * feat.shape[-1])
+
+    def forward(
+        self, trajectory: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor
+    ) -> torch.Tensor:
+        """trajectory (B, H, A), timestep (B,) or scalar, global_cond (B, C) -> (B, H, A)."""
+        return self.unet(trajectory, timestep, global_cond)
+
+
+def make_noise_scheduler(config: DP3Config) -> DDIMScheduler:
+    """diffusers' DDIM scheduler with DP3's settings (no hand-written schedule anywhere)."""
+    return DDIMScheduler(
+        num_train_timesteps=config.num_train_timesteps,
+        beta_schedule=config.beta_schedule,
+        clip_sample=config.clip_sample,
+        prediction_type=config.prediction_type,
+        set_alpha_to_one=True,
+        steps_offset=0,
+    )
+
+
+# ----------------------------------------------------------------------------- agent
+
+
+class DP3Agent:
+    """DP3-style point-cloud diffusion policy behind the :class:`~fdvla_gym.agents.base.Agent` protocol."""
+
+    name = "dp3"
+    requires = frozenset({"point_cloud", "state"})
+
+    def __init__(self, config: DP3Config | None = None):
+        self.config = config if config is not None else DP3Config()
+        cfg = self.config
+        self.model = DP3Model(cfg)
+        self.noise_scheduler = make_noise_scheduler(cfg)
+        self.ema: AveragedModel | None = None
+        if cfg.use_ema:
+            self.ema = AveragedModel(self.model, multi_avg_fn=self._ema_update)
+            self.ema.requires_grad_(False)
+            self.ema.eval()
+        self._stats: dict[str, dict[str, list]] | None = None
+        self.state_normalizer = MinMaxNormalizer.identity(cfg.state_dim)
+        self.action_normalizer = MinMaxNormalizer.identity(cfg.action_dim)
+        self.point_normalizer: MinMaxNormalizer | None = None
+        self._obs_history: deque[tuple[torch.Tensor, torch.Tensor]] = deque(maxlen=cfg.n_obs_steps)
+        self._action_queue: deque[np.ndarray] = deque()
+        self._generator = torch.Generator().manual_seed(0)
+        self.num_replans = 0  # chunks sampled by ``act`` since construction (diagnostics)
+
+    # ------------------------------------------------------------------ EMA
+    def ema_decay(self, step: int) -> float:
+        """DP3's warm-up EMA decay for the ``step``-th update (0 for the first two updates)."""
+        cfg = self.config
+        step = max(0, step - 1)
+        if step <= 0:
+            return 0.0
+        value = 1.0 - (1.0 + step / cfg.ema_inv_gamma) ** -cfg.ema_power
+        return float(min(max(value, cfg.ema_min_decay), cfg.ema_max_decay))
+
+    def _ema_update(
+        self, ema_params: list, model_params: list, n_averaged: torch.Tensor | int
+    ) -> None:
+        decay = self.ema_decay(int(n_averaged))
+        torch._foreach_lerp_(ema_params, model_params, 1.0 - decay)
+
+    def after_optimizer_step(self) -> None:
+        """Update the EMA weights; the trainer must call this after every ``optimizer.step()``."""
+        if self.ema is not None:
+            self.ema.update_parameters(self.model)
+
+    @property
+    def inference_model(self) -> DP3Model:
+        """The EMA weights when enabled (as DP3 evaluates), else the raw model."""
+        return self.ema.module if self.ema is not None else self.model  # type: ignore[return-value]
+
+    # ------------------------------------------------------------------ training interface
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """Parameters the optimiser updates (the EMA copy is not among them)."""
+        return [p for p in self.model.parameters() if p.requires_grad]
+
+    def to(self, device: str | torch.device) -> DP3Agent:
+        self.model.to(device)
+        if self.ema is not None:
+            self.ema.to(device)
+        return self
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    @property
+    def has_stats(self) -> bool:
+        return self._stats is not None
+
+    def set_stats(self, stats: Mapping[str, Any]) -> None:
+        """Set normalisation from LeRobot-style stats ``{feature: {"min", "max", ...}}``.
+
+        "observation.state" and "action" are required (min/max of sizes state_dim / action_dim);
+        "observation.point_cloud" is optional (per-xyz min/max; identity without it).
+        """
+        cfg = self.config
+        kept: dict[str, dict[str, list]] = {}
+        for feature, dim in ((STATE_FEATURE, cfg.state_dim), (ACTION_FEATURE, cfg.action_dim)):
+            mn, mx = _stat_vector(stats, feature, "min"), _stat_vector(stats, feature, "max")
+            if mn.size != dim or mx.size != dim:
+                raise ValueError(
+                    f"stats[{feature!r}] min/max have {mn.size}/{mx.size} values, expected {dim}"
+                )
+        state_norm = MinMaxNormalizer(
+            _stat_vector(stats, STATE_FEATURE, "min"), _stat_vector(stats, STATE_FEATURE, "max")
+        )
+        action_norm = MinMaxNormalizer(
+            _stat_vector(stats, ACTION_FEATURE, "min"), _stat_vector(stats, ACTION_FEATURE, "max")
+        )
+        point_norm = None
+        if POINT_CLOUD_FEATURE in stats and "min" in stats[POINT_CLOUD_FEATURE]:
+            mn = _stat_vector(stats, POINT_CLOUD_FEATURE, "min")
+            mx = _stat_vector(stats, POINT_CLOUD_FEATURE, "max")
+            if mn.size % 3 or mx.size % 3:
+                raise ValueError(f"stats[{POINT_CLOUD_FEATURE!r}] min/max must be per-xyz")
+            point_norm = MinMaxNormalizer(mn.reshape(-1, 3).min(0), mx.reshape(-1, 3).max(0))
+            kept[POINT_CLOUD_FEATURE] = {
+                "min": mn.reshape(-1, 3).min(0),
+                "max": mx.reshape(-1, 3).max(0),
+            }
+        for feature in (STATE_FEATURE, ACTION_FEATURE):
+            entry = {}
+            for key, value in stats[feature].items():
+                if isinstance(value, torch.Tensor):
+                    value = value.detach().cpu().numpy()
+                entry[key] = np.asarray(value, dtype=np.float64)
+            kept[feature] = entry
+        self.state_normalizer, self.action_normalizer = state_norm, action_norm
+        self.point_normalizer = point_norm
+        self._stats = {
+            f: {k: np.asarray(v).tolist() for k, v in e.items()} for f, e in kept.items()
+        }
+
+    def prepare_points(self, points: torch.Tensor) -> torch.Tensor:
+        """Raw clouds (B, N, C>=3) -> (B, num_points, 3): optional crop, FPS, optional normalisation.
+
+        Clouds that already have exactly ``num_points`` points (and no crop is configured) are
+        taken as already sampled. Used identically by ``act`` and ``compute_loss``.
+        """
+        cfg = self.config
+        points = points[..., :3].float()
+        mask = crop_mask(points, cfg.crop_bounds) if cfg.crop_bounds is not None else None
+        if mask is not None or points.shape[1] != cfg.num_points:
+            points = farthest_point_sample_batch(
+                points, cfg.num_points, mask=mask, start_index=cfg.fps_start_index
+            )
+        if self.point_normalizer is not None:
+            points = self.point_normalizer.normalize(points)
+        return points
+
+    def _global_cond(
+        self, model: DP3Model, points: torch.Tensor, state: torch.Tensor
+    ) -> torch.Tensor:
+        """Raw points (B, T, N, C), raw state (B, T, D) -> global condition (B, T * 128)."""
+        b, t, n, c = points.shape
+        pts = self.prepare_points(points.reshape(b * t, n, c)).reshape(b, t, -1, 3)
+        return model.encode_obs(pts, self.state_normalizer.normalize(state.float()))
+
+    def _obs_tensors(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+        device = self.device
+        points = torch.as_tensor(batch[POINT_CLOUD_FEATURE]).to(device)
+        state = torch.as_tensor(batch[STATE_FEATURE]).to(device)
+        if points.ndim == 3:  # (B, N, 3): a single observation step
+            points = points[:, None]
+        if state.ndim == 2:
+            state = state[:, None]
+        n = self.config.n_obs_steps
+        if points.ndim != 4 or state.ndim != 3:
+            raise ValueError(
+                f"expected {POINT_CLOUD_FEATURE} (B, T_obs, N, 3) and {STATE_FEATURE} (B, T_obs, D), "
+                f"got {tuple(points.shape)} and {tuple(state.shape)}"
+            )
+        if points.shape[1] < n or state.shape[1] < n:
+            raise ValueError(
+                f"need n_obs_steps={n} observation steps, got point_cloud T={points.shape[1]}, "
+                f"state T={state.shape[1]}"
+            )
+        if state.shape[-1] != self.config.state_dim:
+            raise ValueError(
+                f"state has {state.shape[-1]} dims, config.state_dim is {self.config.state_dim}"
+            )
+        return points[:, -n:], state[:, -n:]
+
+    def compute_loss(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """Masked diffusion loss for one batch.
+
+        batch: "observation.point_cloud" (B, T_obs, N, 3), "observation.state" (B, T_obs, D),
+        "action" (B, >=horizon, A) raw, optional "action_is_pad" (B, >=horizon) bool.
+        Returns {"loss": scalar}.
+        """
+        cfg = self.config
+        self.model.train()
+        points, state = self._obs_tensors(batch)
+        device = points.device
+        action = torch.as_tensor(batch[ACTION_FEATURE]).to(device).float()
+        if action.ndim != 3 or action.shape[1] < cfg.horizon or action.shape[-1] != cfg.action_dim:
+            raise ValueError(
+                f"action must be (B, >={cfg.horizon}, {cfg.action_dim}), got {tuple(action.shape)}"
+            )
+        action = action[:, : cfg.horizon]
+        pad = batch.get("action_is_pad")
+        if pad is None:
+            valid = torch.ones(action.shape[:2], device=device)
+        else:
+            valid = (~torch.as_tensor(pad).to(device).bool())[:, : cfg.horizon].float()
+
+        global_cond = self._global_cond(self.model, points, state)
+        target_sample = self.action_normalizer.normalize(action)
+        noise = torch.randn_like(target_sample)
+        timesteps = torch.randint(0, cfg.num_train_timesteps, (action.shape[0],), device=device)
+        noisy = self.noise_scheduler.add_noise(target_sample, noise, timesteps)
+        pred = self.model(noisy, timesteps, global_cond)
+        if cfg.prediction_type == "sample":
+            target = target_sample
+        elif cfg.prediction_type == "epsilon":
+            target = noise
+        else:
+            target = self.noise_scheduler.get_velocity(target_sample, noise, timesteps)
+        mse = (pred - target) ** 2  # (B, H, A)
+        denom = (valid.sum() * cfg.action_dim).clamp_min(1.0)
+        loss = (mse * valid[..., None]).sum() / denom
+        return {"loss": loss}
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def predict_action_chunk(
+        self, batch: Mapping[str, Any], generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """Raw observations (as in ``compute_loss``) -> raw action chunk (B, horizon, A).
+
+        Runs DDIM with ``num_inference_steps`` on the inference (EMA) model; initial noise from
+        ``generator`` (the agent's own one by default).
+        """
+        cfg = self.config
+        model = self.inference_model
+        model.eval()
+        points, state = self._obs_tensors(batch)
+        global_cond = self._global_cond(model, points, state)
+        gen = generator if generator is not None else self._generator
+        b = global_cond.shape[0]
+        traj = torch.randn((b, cfg.horizon, cfg.action_dim), generator=gen, device=gen.device)
+        traj = traj.to(global_cond.device)
+        scheduler = self.noise_scheduler
+        scheduler.set_timesteps(cfg.num_inference_steps, device=global_cond.device)
+        for t in scheduler.timesteps:
+            out = model(traj, t, global_cond)
+            traj = scheduler.step(out, t, traj, generator=gen).prev_sample
+        return self.action_normalizer.unnormalize(traj)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Clear the observation history and the action queue; reseed the sampling noise."""
+        self._obs_history.clear()
+        self._action_queue.clear()
+        if seed is not None:
+            self._generator.manual_seed(int(seed))
+
+    def act(self, obs: Mapping[str, Any]) -> np.ndarray:
+        """One action (7,) float32 in [-1, 1]; samples a new chunk every ``n_action_steps`` calls."""
+        check_required_keys(self.name, self.requires, obs)
+        cfg = self.config
+        points = np.asarray(obs["point_cloud"], dtype=np.float32)
+        state = np.asarray(obs["state"], dtype=np.float32).reshape(-1)
+        if points.ndim != 2 or points.shape[-1] < 3 or points.shape[0] == 0:
+            raise ValueError(f'obs["point_cloud"] must be (N, 3) with N > 0, got {points.shape}')
+        if state.shape != (cfg.state_dim,):
+            raise ValueError(f'obs["state"] must have shape ({cfg.state_dim},), got {state.shape}')
+        step = (torch.from_numpy(points), torch.from_numpy(state))
+        if not self._obs_history:
+            self._obs_history.extend([step] * cfg.n_obs_steps)
+        else:
+            self._obs_history.append(step)
+        if not self._action_queue:
+            batch = {
+                POINT_CLOUD_FEATURE: torch.stack([p for p, _ in self._obs_history])[None],
+                STATE_FEATURE: torch.stack([s for _, s in self._obs_history])[None],
+            }
+            chunk = self.predict_action_chunk(batch)[0].cpu().numpy()  # (H, A)
+            self._action_queue.extend(chunk[: cfg.n_action_steps])
+            self.num_replans += 1
+        action = self._action_queue.popleft()
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        """Flat tensor dict for safetensors: model weights, EMA weights and the EMA step count."""
+        tensors = {
+            MODEL_PREFIX + k: v.detach().cpu().contiguous()
+            for k, v in self.model.state_dict().items()
+        }
+        if self.ema is not None:
+            for k, v in self.ema.module.state_dict().items():
+                tensors[EMA_PREFIX + k] = v.detach().cpu().contiguous()
+            tensors[EMA_COUNT_KEY] = self.ema.n_averaged.detach().cpu().reshape(1).clone()
+        return tensors
+
+    def save(self, directory: str | Path) -> Path:
+        """Write config.json, model.safetensors (model + EMA) and stats.json into ``directory``."""
+        from safetensors.torch import save_file
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        weights = directory / WEIGHTS_FILE
+        tmp = weights.with_suffix(".safetensors.tmp")
+        save_file(self.state_tensors(), str(tmp), metadata={"agent": self.name})
+        tmp.replace(weights)
+        stats_path = directory / STATS_FILE
+        stats_tmp = stats_path.with_suffix(".json.tmp")
+        stats_tmp.write_text(json.dumps({"stats": self._stats}, indent=2))
+        stats_tmp.replace(stats_path)
+        # config last: a save interrupted before this point is not a loadable checkpoint
+        write_checkpoint_config(directory, self.name, self.config.to_dict())
+        return directory
+
+    def load_state_tensors(
+        self, tensors: Mapping[str, torch.Tensor], source: str = "weights"
+    ) -> None:
+        model_sd = {
+            k[len(MODEL_PREFIX) :]: v for k, v in tensors.items() if k.startswith(MODEL_PREFIX)
+        }
+        ema_sd = {k[len(EMA_PREFIX) :]: v for k, v in tensors.items() if k.startswith(EMA_PREFIX)}
+        try:
+            self.model.load_state_dict(model_sd, strict=True)
+            if self.ema is not None:
+                if not ema_sd:
+                    raise CheckpointError(f"{source} lack the EMA weights ('{EMA_PREFIX}*' keys)")
+                self.ema.module.load_state_dict(ema_sd, strict=True)
+                if EMA_COUNT_KEY in tensors:
+                    self.ema.n_averaged.fill_(int(tensors[EMA_COUNT_KEY].reshape(-1)[0]))
+        except RuntimeError as err:
+            raise CheckpointError(f"{source} do not match the DP3 config: {err}") from err
+
+
+def load_dp3(directory: Path, payload: dict) -> DP3Agent:
+    """Registry loader: rebuild the agent from ``config.json`` and fill in weights and stats."""
+    directory = Path(directory)
+    try:
+        config = DP3Config.from_dict(dict(payload["config"]))
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(
+            f"{directory / 'config.json'} holds an invalid DP3 config: {err}"
+        ) from err
+    agent = DP3Agent(config)
+    tensors = load_safetensors_checked(directory / WEIGHTS_FILE)
+    agent.load_state_tensors(tensors, source=str(directory / WEIGHTS_FILE))
+    stats_path = directory / STATS_FILE
+    if stats_path.exists():
+        try:
+            stats = json.loads(stats_path.read_text()).get("stats")
+        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as err:
+            raise CheckpointError(f"{stats_path} is not valid stats JSON: {err}") from err
+        if stats is not None:
+            try:
+                agent.set_stats(stats)
+            except ValueError as err:
+                raise CheckpointError(f"{stats_path} holds invalid stats: {err}") from err
+    return agent
+
+
+def make_dp3(preset: str = "cpu", **overrides: Any) -> DP3Agent:
+    """Registry factory: ``make("dp3", preset="tiny", num_points=128, ...)``."""
+    return DP3Agent(DP3Config.from_preset(preset, **overrides))
