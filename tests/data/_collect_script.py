@@ -1,0 +1,20 @@
+"""Run by test_data_collect: a collection with the fake env that pauses mid-episode.
+
+usage: python _collect_script.py OUT EPISODES PAUSE_SEED PAUSE_STEP MARKER
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from _data_fakes import fake_env_factory  # noqa: E402
+
+from fdvla_gym.data import collect  # noqa: E402
+
+if __name__ == "__main__":
+    out, episodes, seed, step, marker = sys.argv[1:6]
+    factory = fake_env_factory(pause=(int(seed), int(step), marker, 60.0))
+    collect("PressButton", int(episodes), out, image_size=16, progress=False, env_factory=factory)
