@@ -224,7 +224,7 @@ def test_overfit_one_batch_reduces_loss_by_90_percent():
             return float(np.mean([agent.compute_loss(batch)["loss"].item() for _ in range(4)]))
 
     before = eval_loss()
-    train_steps(agent, batch, steps=120)
+    train_steps(agent, batch, steps=90)
     after = eval_loss()
     assert after < 0.1 * before, (before, after)
     # the (EMA) policy now reproduces the memorised chunks by DDIM sampling
@@ -248,6 +248,19 @@ def test_loss_is_masked_by_action_is_pad(monkeypatch):
     torch.testing.assert_close(agent.compute_loss(changed)["loss"], expected)
     unmasked = dict(changed, action_is_pad=torch.zeros(4, 16, dtype=torch.bool))
     assert agent.compute_loss(unmasked)["loss"] > 100.0
+
+
+def test_single_step_cloud_is_repeated_over_the_observation_steps():
+    agent = tiny_agent()
+    batch = make_batch()
+    single = dict(batch, **{"observation.point_cloud": batch["observation.point_cloud"][:, 1]})
+    repeated = batch["observation.point_cloud"][:, 1:].expand(-1, 2, -1, -1)
+    with pytest.warns(UserWarning, match="repeating"):
+        torch.manual_seed(3)
+        a = agent.compute_loss(single)["loss"]
+    torch.manual_seed(3)
+    b = agent.compute_loss(dict(batch, **{"observation.point_cloud": repeated}))["loss"]
+    torch.testing.assert_close(a, b)
 
 
 def test_ema_follows_the_model_and_is_not_trained_directly():

@@ -21,6 +21,7 @@ must call :meth:`DP3Agent.after_optimizer_step` to update the EMA weights that `
 from __future__ import annotations
 
 import json
+import warnings
 from collections import deque
 from collections.abc import Mapping
 from pathlib import Path
@@ -180,6 +181,7 @@ class DP3Agent:
         self._obs_history: deque[tuple[torch.Tensor, torch.Tensor]] = deque(maxlen=cfg.n_obs_steps)
         self._action_queue: deque[np.ndarray] = deque()
         self._generator = torch.Generator().manual_seed(0)
+        self._warned_single_cloud = False
         self.num_replans = 0  # chunks sampled by ``act`` since construction (diagnostics)
 
     # ------------------------------------------------------------------ EMA
@@ -300,11 +302,21 @@ class DP3Agent:
         device = self.device
         points = torch.as_tensor(batch[POINT_CLOUD_FEATURE]).to(device)
         state = torch.as_tensor(batch[STATE_FEATURE]).to(device)
-        if points.ndim == 3:  # (B, N, 3): a single observation step
-            points = points[:, None]
+        n = self.config.n_obs_steps
         if state.ndim == 2:
             state = state[:, None]
-        n = self.config.n_obs_steps
+        if points.ndim == 3:
+            # (B, N, 3): the current frame's cloud only (DemoDataset stores no cloud history).
+            # Repeat it over the observation steps so the batch still trains; act() feeds the
+            # real previous cloud, so a data loader that stacks the history is preferable.
+            if n > 1 and not self._warned_single_cloud:
+                warnings.warn(
+                    f"{POINT_CLOUD_FEATURE} has no observation-step axis (B, N, 3); repeating the "
+                    f"current cloud for all n_obs_steps={n} steps",
+                    stacklevel=3,
+                )
+                self._warned_single_cloud = True
+            points = points[:, None].expand(-1, n, -1, -1)
         if points.ndim != 4 or state.ndim != 3:
             raise ValueError(
                 f"expected {POINT_CLOUD_FEATURE} (B, T_obs, N, 3) and {STATE_FEATURE} (B, T_obs, D), "
