@@ -181,13 +181,14 @@ class ContactRichEnv(gym.Env):
             target = tcp_pos + lead / lead_norm * MAX_TARGET_OFFSET_M
         target = np.clip(target, WORKSPACE_LOW + robot.base_position, WORKSPACE_HIGH + robot.base_position)
         quat = geo.quat_multiply(geo.quat_from_axis_angle(action[3:6] * MAX_ROTATION_RAD), robot.target_quat)
-        robot.set_target(target, quat)
+        robot.set_target(target, quat, duration_s=1.0 / CONTROL_HZ)
         robot.gripper = float(np.clip(action[6], -1.0, 1.0))
         for _ in range(self.substeps):
             robot.apply_control()
             self.task.on_physics_step()
             self.sim.step()
-            self.sensor.sample()
+            self.sensor.record()
+        self.sensor.update()
         self.task.on_control_step()
         self._elapsed_steps += 1
         obs = self._observation()

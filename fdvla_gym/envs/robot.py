@@ -45,8 +45,8 @@ def dh_forward_kinematics(q: np.ndarray, flange_to_tcp: np.ndarray | None = None
 class ControllerGains:
     """Cartesian impedance gains; defaults give a compliant but accurate arm."""
 
-    translational_stiffness: float = 600.0  # N/m
-    rotational_stiffness: float = 30.0  # Nm/rad
+    translational_stiffness: float = 800.0  # N/m
+    rotational_stiffness: float = 40.0  # Nm/rad
     translational_damping_ratio: float = 1.0
     rotational_damping_ratio: float = 1.0
     # effective masses used to turn damping ratios into damping (kg, kg m^2)
@@ -89,6 +89,10 @@ class UR5e:
         self.home_joints = HOME_JOINTS.copy()
         self.target_pos = np.zeros(3)
         self.target_quat = np.array([0.0, 0.0, 0.0, 1.0])
+        self._ref_pos = np.zeros(3)
+        self._ff_lin = np.zeros(3)
+        self._ff_ang = np.zeros(3)
+        self._ff_steps_left = 0
         self.gripper = 0.0
         self.last_torques = np.zeros(self.n_dof)
         self.flange_to_tcp = self._flange_to_tcp()
@@ -100,10 +104,12 @@ class UR5e:
     def _set_gain_matrices(self) -> None:
         g = self.gains
         kt, kr = g.translational_stiffness, g.rotational_stiffness
-        dt = 2.0 * g.translational_damping_ratio * np.sqrt(kt * g.translational_mass)
-        dr = 2.0 * g.rotational_damping_ratio * np.sqrt(kr * g.rotational_inertia)
-        self.stiffness = np.diag([kt, kt, kt, kr, kr, kr])
-        self.damping = np.diag([dt, dt, dt, dr, dr, dr])
+        self._k_diag = np.array([kt, kt, kt, kr, kr, kr])
+        self._zeta = np.array([g.translational_damping_ratio] * 3 + [g.rotational_damping_ratio] * 3)
+        # until the first model refresh: damping for nominal effective masses
+        nominal = np.array([g.translational_mass] * 3 + [g.rotational_inertia] * 3)
+        self._damping = 2.0 * self._zeta * np.sqrt(self._k_diag * nominal)
+        self._no_ff = np.zeros(6)
 
     def _flange_to_tcp(self) -> np.ndarray:
         flange_pos, flange_quat = self.sim.link_pose(self.body, self.flange_link)
@@ -116,6 +122,10 @@ class UR5e:
         q = self.home_joints if joints is None else np.asarray(joints, dtype=float)
         self.sim.reset_joints(self.body, self.arm_joints, q)
         self.target_pos, self.target_quat = self.tcp_pose()
+        self._ref_pos = self.target_pos.copy()
+        self._ff_lin = np.zeros(3)
+        self._ff_ang = np.zeros(3)
+        self._ff_steps_left = 0
         self.gripper = 0.0
         self.last_torques = np.zeros(self.n_dof)
         self._jac = None
@@ -149,32 +159,70 @@ class UR5e:
 
     # ------------------------------------------------------------------ control
 
-    def set_target(self, position: np.ndarray, quaternion: np.ndarray) -> None:
-        self.target_pos = np.asarray(position, dtype=float)
-        self.target_quat = geo.normalize_quat(np.asarray(quaternion, dtype=float))
+    def set_target(self, position: np.ndarray, quaternion: np.ndarray, duration_s: float | None = None) -> None:
+        """New impedance target. With ``duration_s`` the reference moves to it linearly over that
+        time with matching velocity feed-forward (no tracking lag in free motion)."""
+        position = np.asarray(position, dtype=float)
+        quaternion = geo.normalize_quat(np.asarray(quaternion, dtype=float))
+        if duration_s is None or duration_s <= 0:
+            self._ref_pos = position.copy()
+            self._ff_lin = np.zeros(3)
+            self._ff_ang = np.zeros(3)
+            self._ff_steps_left = 0
+        else:
+            steps = max(int(round(duration_s / self.sim.dt)), 1)
+            self._ff_lin = (position - self._ref_pos) / (steps * self.sim.dt)
+            self._ff_ang = geo.quat_error(quaternion, self.target_quat) / (steps * self.sim.dt)
+            self._ff_steps_left = steps
+        self.target_pos = position
+        self.target_quat = quaternion
         self._jac = None  # the pose error changed: refresh the linearisation
 
     def apply_control(self) -> np.ndarray:
         """Compute and apply the impedance torques for one physics step; returns them.
 
-        The Jacobian, the pose error and gravity/Coriolis torques are refreshed every
-        ``model_refresh_steps`` physics steps and linearised in between (e ~ e_ref - J dq):
-        this keeps the controller exact to first order while halving its cost.
+        The Jacobian, task-space inertia, pose error and gravity/Coriolis torques are refreshed
+        every ``model_refresh_steps`` physics steps and linearised in between
+        (e ~ e_ref - J dq): exact to first order at a third of the cost.
         """
+        sim = self.sim
+        if self._ff_steps_left > 0:
+            self._ref_pos = self._ref_pos + self._ff_lin * sim.dt
+            self._ff_steps_left -= 1
+            ff = np.concatenate([self._ff_lin, self._ff_ang])
+            if self._ff_steps_left == 0:
+                self._ref_pos = self.target_pos.copy()
+        else:
+            ff = self._no_ff
         q, qd = self.joint_state()
         if self._steps_since_refresh >= self.model_refresh_steps or self._jac is None:
-            self._jac = self.sim.jacobian(self.body, self.tcp_link, q)
+            jac = sim.jacobian(self.body, self.tcp_link, q)
             pos, quat = self.tcp_pose()
-            self._err_ref = np.concatenate([self.target_pos - pos, geo.quat_error(self.target_quat, quat)])
-            self._bias = self.sim.inverse_dynamics(self.body, q, qd, self._zeros)
+            # orientation reference trails the target like the position reference
+            rot_err = geo.quat_error(self.target_quat, quat) - self._ff_ang * self._ff_steps_left * sim.dt
+            self._err_ref = np.concatenate([self._ref_pos - pos, rot_err])
+            self._ref_at_refresh = self._ref_pos.copy()
+            self._ang_steps_at_refresh = self._ff_steps_left
+            self._bias = sim.inverse_dynamics(self.body, q, qd, self._zeros)
+            # damping from the task-space inertia Lambda = (J M^-1 J^T)^-1: a critically damped
+            # response in every direction whatever the arm's configuration
+            mass = sim.mass_matrix(self.body, q)
+            try:
+                lam = np.linalg.inv(jac @ np.linalg.solve(mass, jac.T))
+                self._damping = 2.0 * self._zeta * np.sqrt(self._k_diag * np.clip(np.diag(lam), 1e-4, None))
+            except np.linalg.LinAlgError:
+                pass
+            self._jac = jac
             self._q_ref = q
             self._steps_since_refresh = 0
         jac = self._jac
         err = self._err_ref - jac @ (q - self._q_ref)
-        wrench = self.stiffness @ err - self.damping @ (jac @ qd)
+        err[:3] += self._ref_pos - self._ref_at_refresh
+        err[3:] += self._ff_ang * (self._ang_steps_at_refresh - self._ff_steps_left) * sim.dt
+        wrench = self._k_diag * err + self._damping * (ff - jac @ qd)
         # 6 joints, 6-D task: no redundancy, so no nullspace term
-        torques = np.clip(jac.T @ wrench + self._bias, -EFFORT_LIMITS, EFFORT_LIMITS)
-        self.sim.set_torques(self.body, self.arm_joints, torques)
+        torques = np.minimum(np.maximum(jac.T @ wrench + self._bias, -EFFORT_LIMITS), EFFORT_LIMITS)
+        sim.set_torques(self.body, self.arm_joints, torques)
         self.last_torques = torques
         self._steps_since_refresh += 1
         return torques

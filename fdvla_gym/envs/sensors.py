@@ -91,64 +91,97 @@ class ForceTorqueSensor:
         self._bias = np.zeros(6)
         self._vib = np.zeros((2, 6))
         self._last_true = np.zeros(6)
+        self._pending_raw: list[np.ndarray] = []
+        self._pending_quat: list[np.ndarray] = []
 
     def reset(self, rng: np.random.Generator) -> None:
         """Clear the window and draw a new bias (seeded from the env's RNG)."""
         self._rng = rng
-        self._true[:] = 0.0
-        self._measured[:] = 0.0
         self._vib[:] = 0.0
+        self._pending_raw.clear()
+        self._pending_quat.clear()
         if self.noise is not None:
-            std = self._bias_std()
-            self._bias = rng.normal(0.0, std)
-        self._last_true = self.true_wrench()
-        self._true[:] = self._last_true
-        self._measured[:] = self._corrupt(self._last_true) if self.noise is not None else self._last_true
+            self._bias = rng.normal(0.0, self._bias_std())
+        raw = self.robot.raw_sensor_wrench()
+        _, quat = self.sim.link_pose(self.robot.body, self.robot.tool_link)
+        true = self._compensate(raw[None], np.asarray(quat)[None])[0]
+        self._last_true = true
+        self._true[:] = true
+        self._measured[:] = self._corrupt(np.repeat(true[None], self.window, axis=0)) if self.noise is not None else true
 
     def _bias_std(self) -> np.ndarray:
         n = self.noise
         return np.array([n.bias_force_std] * 3 + [n.bias_torque_std] * 3)
 
-    def true_wrench(self) -> np.ndarray:
-        """(6,) noise-free external wrench on the tool (tool weight compensated), tool frame."""
-        raw = self.robot.raw_sensor_wrench()
-        rot = self.robot.tool_frame_rotation()  # tool -> world
-        gravity_force = rot.T @ np.array([0.0, 0.0, -self.tool_mass * GRAVITY])
+    def _compensate(self, raw: np.ndarray, quats: np.ndarray) -> np.ndarray:
+        """(N, 6) external wrench on the tool from raw joint readings (N, 6) and tool quats (N, 4)."""
+        x, y, z, w = quats.T
+        # third row of each tool->world rotation = world z expressed in the tool frame
+        world_z_in_tool = np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1)
+        gravity_force = -self.tool_mass * GRAVITY * world_z_in_tool
         gravity_torque = np.cross(self.tool_com, gravity_force)
         # PyBullet reports the wrench the flange exerts on the tool; statically that balances
         # gravity plus the external load, so external = -raw - gravity.
-        return np.concatenate([-raw[:3] - gravity_force, -raw[3:] - gravity_torque])
+        return np.concatenate([-raw[:, :3] - gravity_force, -raw[:, 3:] - gravity_torque], axis=1)
+
+    def true_wrench(self) -> np.ndarray:
+        """(6,) noise-free external wrench on the tool now (tool weight compensated), tool frame."""
+        raw = self.robot.raw_sensor_wrench()
+        _, quat = self.sim.link_pose(self.robot.body, self.robot.tool_link)
+        return self._compensate(raw[None], np.asarray(quat)[None])[0]
 
     def _corrupt(self, true: np.ndarray) -> np.ndarray:
+        """(N, 6) readings for N consecutive true samples; advances the noise processes."""
         n = self.noise
         rng = self._rng
-        # low-frequency drift: Ornstein-Uhlenbeck bias
+        count = len(true)
+        white = rng.standard_normal((count, 6)) * np.array([n.white_force_std] * 3 + [n.white_torque_std] * 3)
+        kicks = rng.standard_normal((count, 6))
         alpha = self.dt / n.bias_time_constant_s
-        self._bias = self._bias - alpha * self._bias + self._bias_std() * np.sqrt(2 * alpha) * rng.standard_normal(6)
-        # contact-excited ringing: a damped resonator driven by changes of the true wrench
+        bias_step = self._bias_std() * np.sqrt(2 * alpha)
         omega = 2 * np.pi * n.vibration_hz * self.dt
         r = np.exp(-self.dt / n.vibration_decay_s)
-        drive = n.vibration_gain * (true - self._last_true)
-        vib = 2 * r * np.cos(omega) * self._vib[0] - r * r * self._vib[1] + drive
-        self._vib[1] = self._vib[0]
-        self._vib[0] = vib
-        white = rng.standard_normal(6) * np.array([n.white_force_std] * 3 + [n.white_torque_std] * 3)
-        reading = true + self._bias + vib + white
-        reading[:3] = np.clip(reading[:3], -n.force_range, n.force_range)
-        reading[3:] = np.clip(reading[3:], -n.torque_range, n.torque_range)
-        reading[:3] = np.round(reading[:3] / n.force_resolution) * n.force_resolution
-        reading[3:] = np.round(reading[3:] / n.torque_resolution) * n.torque_resolution
-        return reading
+        c1, c2 = 2 * r * np.cos(omega), r * r
+        out = np.empty_like(true)
+        previous = self._last_true
+        for i in range(count):
+            # low-frequency drift: Ornstein-Uhlenbeck bias
+            self._bias = (1 - alpha) * self._bias + bias_step * kicks[i]
+            # contact-excited ringing: a damped resonator driven by changes of the true wrench
+            vib = c1 * self._vib[0] - c2 * self._vib[1] + n.vibration_gain * (true[i] - previous)
+            self._vib[1] = self._vib[0]
+            self._vib[0] = vib
+            previous = true[i]
+            out[i] = true[i] + self._bias + vib
+        out += white
+        np.clip(out[:, :3], -n.force_range, n.force_range, out=out[:, :3])
+        np.clip(out[:, 3:], -n.torque_range, n.torque_range, out=out[:, 3:])
+        out[:, :3] = np.round(out[:, :3] / n.force_resolution) * n.force_resolution
+        out[:, 3:] = np.round(out[:, 3:] / n.torque_resolution) * n.torque_resolution
+        return out
+
+    def record(self) -> None:
+        """Store this physics step's raw reading (cheap); :meth:`update` turns them into samples."""
+        self._pending_raw.append(self.robot.raw_sensor_wrench())
+        self._pending_quat.append(self.sim.link_pose(self.robot.body, self.robot.tool_link)[1])
+
+    def update(self) -> None:
+        """Process the readings recorded since the last update into the sample windows."""
+        if not self._pending_raw:
+            return
+        true = self._compensate(np.asarray(self._pending_raw), np.asarray(self._pending_quat))
+        self._pending_raw.clear()
+        self._pending_quat.clear()
+        measured = self._corrupt(true) if self.noise is not None else true
+        self._last_true = true[-1]
+        count = min(len(true), self.window)
+        self._true = np.concatenate([self._true[count:], true[-count:]])
+        self._measured = np.concatenate([self._measured[count:], measured[-count:]])
 
     def sample(self) -> None:
-        """Take one sample (call once per physics step)."""
-        true = self.true_wrench()
-        measured = self._corrupt(true) if self.noise is not None else true
-        self._last_true = true
-        self._true = np.roll(self._true, -1, axis=0)
-        self._true[-1] = true
-        self._measured = np.roll(self._measured, -1, axis=0)
-        self._measured[-1] = measured
+        """Take one sample now (record + update)."""
+        self.record()
+        self.update()
 
     def measured_window(self) -> np.ndarray:
         """(window, 6) float32, newest last."""

@@ -277,10 +277,8 @@ class Sim:
 
     def joint_states(self, body: int, joints) -> tuple[np.ndarray, np.ndarray]:
         states = p.getJointStates(body, joints, physicsClientId=self.client)
-        return (
-            np.fromiter((s[0] for s in states), float, len(joints)),
-            np.fromiter((s[1] for s in states), float, len(joints)),
-        )
+        q, qd = zip(*[(s[0], s[1]) for s in states])
+        return np.array(q), np.array(qd)
 
     def set_torques(self, body: int, joints, torques) -> None:
         p.setJointMotorControlArray(
@@ -310,12 +308,15 @@ class Sim:
 
     def joint_reaction_wrench(self, body: int, joint: int) -> np.ndarray:
         """(6,) reaction force/torque of a joint with the F/T sensor enabled (joint frame)."""
-        return np.asarray(p.getJointState(body, joint, physicsClientId=self.client)[2], dtype=float)
+        return np.array(p.getJointState(body, joint, physicsClientId=self.client)[2])
 
     def inverse_dynamics(self, body: int, q, qd, qdd) -> np.ndarray:
         return np.asarray(
             p.calculateInverseDynamics(body, list(q), list(qd), list(qdd), physicsClientId=self.client)
         )
+
+    def mass_matrix(self, body: int, q) -> np.ndarray:
+        return np.asarray(p.calculateMassMatrix(body, list(q), physicsClientId=self.client))
 
     def jacobian(self, body: int, link: int, q, local_point=(0, 0, 0)) -> np.ndarray:
         """(6, n_dof) geometric Jacobian (linear; angular) of ``local_point`` on ``link``."""

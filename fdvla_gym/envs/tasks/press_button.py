@@ -12,13 +12,14 @@ HOUSING_HALF = (0.04, 0.04, 0.025)
 CAP_RADIUS = 0.022
 CAP_HALF_HEIGHT = 0.01
 CAP_PROTRUSION = 0.015  # cap top above the housing top at rest
-TRAVEL_M = 0.013  # hard stop
-LATCH_DEPTH_M = 0.009
+TRAVEL_BEYOND_LATCH_M = 0.004  # hard stop below the latch
+LATCH_DEPTH_M = 0.009  # nominal; the real latch depth is hidden and randomised
+LATCH_DEPTH_RANGE = (0.006, 0.012)
 LATCHED_SPRING_N_PER_M = 150.0  # weak spring below the latch
 DETENT_N = 3.0  # extra resistance just before the latch gives
 PRELOAD_N = 3.0
-NOMINAL_STIFFNESS = 600.0
-STIFFNESS_RANGE = (300.0, 1200.0)  # N/m, the hidden parameter force reveals
+NOMINAL_STIFFNESS = 800.0
+STIFFNESS_RANGE = (300.0, 2000.0)  # N/m, the hidden parameter force reveals
 CAP_MASS = 0.1
 CAP_DAMPING = 4.0  # N s/m
 
@@ -26,8 +27,8 @@ CAP_DAMPING = 4.0  # N s/m
 class PressButtonTask(Task):
     """Emergency-stop button on a spring (stiffness randomised) that latches past its latch depth.
 
-    Randomisation: button position on the table (x, y), housing height, spring stiffness
-    (300-1200 N/m) and preload, initial TCP pose. Success: the cap is pressed past the latch
+    Randomisation: button position on the table (x, y), housing height, and the hidden
+    mechanics: spring stiffness (300-2000 N/m), preload, latch depth (6-12 mm); initial TCP pose. Success: the cap is pressed past the latch
     depth, is still latched (held down, no rebound) and the tool has let go of it (>= 5 mm above).
     """
 
@@ -42,8 +43,10 @@ class PressButtonTask(Task):
             (CAP_RADIUS, CAP_RADIUS, CAP_HALF_HEIGHT),
             cap_offset=HOUSING_HALF[2] + CAP_PROTRUSION - CAP_HALF_HEIGHT,
             cap_mass=CAP_MASS,
-            travel=TRAVEL_M,
+            travel=LATCH_DEPTH_M + TRAVEL_BEYOND_LATCH_M,
         )
+        self.latch_depth = LATCH_DEPTH_M
+        self.travel = LATCH_DEPTH_M + TRAVEL_BEYOND_LATCH_M
         self.sim.set_dynamics(self.button, 0, lateralFriction=0.8)
         self.latched = False
         self.max_depth = 0.0
@@ -58,11 +61,14 @@ class PressButtonTask(Task):
             "housing_half_height": housing_half_height,
             "stiffness": rng.uniform(*STIFFNESS_RANGE),
             "preload": rng.uniform(2.0, 4.0),
+            "latch_depth": rng.uniform(*LATCH_DEPTH_RANGE),
         }
+        self.latch_depth = self.params["latch_depth"]
+        self.travel = self.latch_depth + TRAVEL_BEYOND_LATCH_M
         # the housing sits on the table; a taller housing is modelled by raising the body
         base_z = housing_half_height
         self.sim.reset_body_pose(self.button, (x, y, base_z + (housing_half_height - HOUSING_HALF[2])))
-        self.sim.set_dynamics(self.button, 0, jointLowerLimit=-TRAVEL_M, jointUpperLimit=0.0)
+        self.sim.set_dynamics(self.button, 0, jointLowerLimit=-self.travel, jointUpperLimit=0.0)
         self.sim.reset_joints(self.button, [0], [0.0])
         self.sim.release_joint(self.button, 0)
         self.latched = False
@@ -84,15 +90,16 @@ class PressButtonTask(Task):
         depth, velocity = self.sim.joint_position(self.button, 0)
         depth = -depth
         self.max_depth = max(self.max_depth, depth)
-        if not self.latched and depth >= LATCH_DEPTH_M:
+        latch = self.latch_depth
+        if not self.latched and depth >= latch:
             self.latched = True
             # the latch: the cap can no longer come back above the latch depth
-            self.sim.set_dynamics(self.button, 0, jointLowerLimit=-TRAVEL_M, jointUpperLimit=-LATCH_DEPTH_M + 2e-4)
+            self.sim.set_dynamics(self.button, 0, jointLowerLimit=-self.travel, jointUpperLimit=-latch + 2e-4)
         if self.latched:
-            up_force = LATCHED_SPRING_N_PER_M * max(depth - LATCH_DEPTH_M, 0.0)
+            up_force = LATCHED_SPRING_N_PER_M * max(depth - latch, 0.0)
         else:
             k = self.params["stiffness"]
-            detent = DETENT_N * np.clip((depth - 0.6 * LATCH_DEPTH_M) / (0.4 * LATCH_DEPTH_M), 0.0, 1.0)
+            detent = DETENT_N * min(max((depth - 0.6 * latch) / (0.4 * latch), 0.0), 1.0)
             up_force = self.params["preload"] + k * max(depth, 0.0) + detent
         self.sim.set_joint_force(self.button, 0, up_force - CAP_DAMPING * velocity)
 
@@ -103,14 +110,14 @@ class PressButtonTask(Task):
         return float(tcp[2] - (self.cap_top_z() - self.depth()))
 
     def is_success(self) -> bool:
-        return bool(self.latched and self.depth() >= LATCH_DEPTH_M - 1e-3 and self.tool_clearance() > 0.005)
+        return bool(self.latched and self.depth() >= self.latch_depth - 1e-3 and self.tool_clearance() > 0.005)
 
     def reward(self) -> float:
         tcp, _ = self.robot.tcp_pose()
         pos, _ = self.sim.body_pose(self.button)
         lateral = np.linalg.norm(tcp[:2] - pos[:2])
         reach = -lateral - 0.5 * max(self.tool_clearance(), 0.0)
-        press = 2.0 * min(self.max_depth / LATCH_DEPTH_M, 1.0)
+        press = 2.0 * min(self.max_depth / self.latch_depth, 1.0)
         return float(reach + press + (3.0 if self.latched else 0.0) + (5.0 if self.is_success() else 0.0))
 
     def metrics(self) -> dict[str, Any]:
@@ -119,6 +126,7 @@ class PressButtonTask(Task):
             "button_latched": bool(self.latched),
             "max_button_depth_m": self.max_depth,
             "button_stiffness": self.params.get("stiffness", 0.0),
+            "latch_depth_m": self.latch_depth,
         }
 
     def make_expert(self, rng: np.random.Generator, use_force: bool = True) -> Expert:
@@ -163,14 +171,14 @@ class PressButtonExpert(Expert):
             self.peak_force = max(self.peak_force, push)
             if self.use_force:
                 self.press_offset += self.press_rate
-                gave_way = self.peak_force > 4.0 and push < 0.5 * self.peak_force
+                gave_way = self.peak_force > 6.0 and push < 0.4 * self.peak_force
                 if gave_way or self.press_offset > 0.045:
                     self.phase = "release"
             else:
                 nominal_force = self.task_nominal_latch_force()
                 # target depth for the nominal spring: latch depth + controller deflection + margin
-                goal = LATCH_DEPTH_M + nominal_force / robot.gains.translational_stiffness + 0.002
-                self.press_offset = min(self.press_offset + 0.002, goal)
+                goal = LATCH_DEPTH_M + nominal_force / robot.gains.translational_stiffness + 0.001
+                self.press_offset = min(self.press_offset + self.press_rate, goal)
                 if self.press_offset >= goal:
                     self.hold_steps += 1
                     if self.hold_steps > 10:
@@ -209,10 +217,10 @@ def _env_class():
         ``force`` (window, 6) (absent with ``force_sensor="none"``); ``instruction``; plus
         ``depth`` / ``point_cloud`` by ``obs_mode``. See :mod:`fdvla_gym.spec`.
 
-        **Randomisation.** Button x/y, housing height, spring stiffness 300-1200 N/m, preload,
-        initial TCP pose.
+        **Randomisation.** Button x/y, housing height; hidden: spring stiffness 300-2000 N/m,
+        preload 2-4 N, latch depth 6-12 mm; initial TCP pose.
 
-        **Success.** Cap pressed past the 9 mm latch depth, still latched, tool >= 5 mm clear.
+        **Success.** Cap pressed past its latch depth, still latched, tool >= 5 mm clear.
         Episode ends (terminated) on success; 150 steps (7.5 s) limit.
 
         **Arguments.** As :class:`~fdvla_gym.envs.env.ContactRichEnv`.

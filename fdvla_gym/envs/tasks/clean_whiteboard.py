@@ -1,0 +1,369 @@
+"""CleanWhiteboard: wipe every marker scribble off a whiteboard whose height is hidden."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from fdvla_gym.envs import geometry as geo
+from fdvla_gym.envs.tasks.base import DOWN_QUAT, Expert, Task
+
+BOARD_HALF_XY = (0.15, 0.20)  # 30 x 40 cm
+BOARD_HALF_THICKNESS = 0.03  # the box sinks into the table when the board is low
+NOMINAL_SURFACE_Z = 0.03  # board surface height (world z) the open-loop expert assumes
+SURFACE_Z_RANGE = 0.02  # +- around the nominal: the hidden parameter force reveals
+BOARD_RGBA = (0.96, 0.96, 0.95, 1.0)
+BOARD_FRICTION = 0.6  # combined with the felt's default 0.5 -> mu ~ 0.3
+# the felt is compliant: a soft, damped contact instead of PyBullet's rigid default
+FELT_CONTACT_STIFFNESS = 1.5e4  # N/m
+FELT_CONTACT_DAMPING = 300.0  # N s/m
+
+N_MARKS = 30
+MARK_HALF = (0.005, 0.005, 0.0005)  # 1 cm squares, 1 mm thick, visual only
+MARK_LIFT = 0.0007  # mark centre above the surface
+MARK_REGION_HALF = (0.08, 0.12)  # scribbles stay inside this part of the board (board frame)
+MARKER_COLOURS = ((0.05, 0.05, 0.07, 1.0), (0.05, 0.15, 0.6, 1.0), (0.7, 0.05, 0.05, 1.0), (0.05, 0.45, 0.15, 1.0))
+
+# eraser felt face: 80 mm along tool x, 50 mm along tool y (tool x = world -y when pointing down)
+ERASER_HALF = (0.04, 0.025)
+ERASE_FORCE_N = 4.5  # minimum normal force between felt and board for a mark to be erased
+ERASE_CHECK_EVERY = 3  # physics steps between erase checks (80 Hz)
+
+
+class CleanWhiteboardTask(Task):
+    """A whiteboard lying on the table with random marker scribbles.
+
+    A mark is erased only while the eraser's felt face covers its centre and the felt presses on
+    the board with a total contact normal force of at least 4.5 N. Randomisation: board x/y,
+    board surface height (nominal 3 cm +- 2 cm, invisible at 128 px), 2-4 scribble strokes made
+    of 30 marks (shape, position, colour), initial TCP pose. Success: every mark erased.
+    """
+
+    name = "CleanWhiteboard"
+    instruction = "clean the whiteboard"
+    tool = "eraser"
+
+    def build_scene(self) -> None:
+        sim = self.sim
+        half = (*BOARD_HALF_XY, BOARD_HALF_THICKNESS)
+        self.board = sim.create_box(half, (0.45, 0.0, NOMINAL_SURFACE_Z - BOARD_HALF_THICKNESS), rgba=BOARD_RGBA)
+        sim.set_dynamics(
+            self.board, -1, lateralFriction=BOARD_FRICTION,
+            contactStiffness=FELT_CONTACT_STIFFNESS, contactDamping=FELT_CONTACT_DAMPING,
+        )
+        self.marks = [
+            sim.create_box(MARK_HALF, (0.45, 0.0, NOMINAL_SURFACE_Z + MARK_LIFT), rgba=MARKER_COLOURS[0], collide=False)
+            for _ in range(N_MARKS)
+        ]
+        self.mark_pos = np.zeros((N_MARKS, 3))
+        self.mark_rgba = [MARKER_COLOURS[0]] * N_MARKS
+        self.erased = np.zeros(N_MARKS, dtype=bool)
+        self.surface_z = NOMINAL_SURFACE_Z
+        self.board_xy = np.array([0.45, 0.0])
+        self.normal_force = 0.0
+        self.max_normal_force = 0.0
+        self._physics_count = 0
+
+    # ------------------------------------------------------------------ randomisation
+
+    def reset(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        x = rng.uniform(0.42, 0.48)
+        y = rng.uniform(-0.06, 0.06)
+        surface = NOMINAL_SURFACE_Z + rng.uniform(-SURFACE_Z_RANGE, SURFACE_Z_RANGE)
+        self.board_xy = np.array([x, y])
+        self.surface_z = float(surface)
+        self.sim.reset_body_pose(self.board, (x, y, surface - BOARD_HALF_THICKNESS))
+        n_strokes = int(rng.integers(2, 5))
+        self.mark_pos = self._scribble(rng, n_strokes)
+        self.erased = np.zeros(N_MARKS, dtype=bool)
+        strokes = np.array_split(np.arange(N_MARKS), n_strokes)
+        self.mark_rgba = [MARKER_COLOURS[0]] * N_MARKS
+        for stroke in strokes:
+            colour = MARKER_COLOURS[int(rng.integers(len(MARKER_COLOURS)))]
+            for k, i in enumerate(stroke):
+                self.mark_rgba[i] = colour
+                j = stroke[min(k + 1, len(stroke) - 1)] if len(stroke) > 1 else i
+                a, b = (self.mark_pos[i], self.mark_pos[j]) if j != i else (self.mark_pos[stroke[k - 1]], self.mark_pos[i])
+                d = b - a
+                heading = float(np.arctan2(d[1], d[0]))
+                quat = geo.quat_from_axis_angle(np.array([0.0, 0.0, heading]))
+                self.sim.reset_body_pose(self.marks[i], self.mark_pos[i], quat)
+        for i, body in enumerate(self.marks):
+            # restoreState does not restore colours: set them every episode
+            self.sim.set_color(body, -1, self.mark_rgba[i])
+        self.normal_force = 0.0
+        self.max_normal_force = 0.0
+        self._physics_count = 0
+        self.params = {
+            "board_x": x,
+            "board_y": y,
+            "surface_z": self.surface_z,
+            "surface_offset": self.surface_z - NOMINAL_SURFACE_Z,
+            "n_strokes": float(n_strokes),
+        }
+        start = np.array(
+            [x + rng.uniform(-0.08, 0.08), y + rng.uniform(-0.1, 0.1), rng.uniform(0.17, 0.24)]
+        )
+        return start, DOWN_QUAT.copy()
+
+    def _scribble(self, rng: np.random.Generator, n_strokes: int) -> np.ndarray:
+        """(N_MARKS, 3) world positions of marks along ``n_strokes`` smooth random strokes."""
+        hx, hy = MARK_REGION_HALF
+        points = []
+        for stroke in np.array_split(np.arange(N_MARKS), n_strokes):
+            n = len(stroke)
+            spacing = rng.uniform(0.009, 0.013)
+            start = np.array([rng.uniform(-hx, hx), rng.uniform(-hy, hy)])
+            heading = rng.uniform(-np.pi, np.pi)
+            curvature = rng.uniform(-12.0, 12.0)  # 1/m
+            p = start.copy()
+            for _ in range(n):
+                points.append(p.copy())
+                heading += curvature * spacing + rng.normal(0.0, 0.08)
+                step = spacing * np.array([np.cos(heading), np.sin(heading)])
+                nxt = p + step
+                if abs(nxt[0]) > hx or abs(nxt[1]) > hy:  # bounce off the region edge
+                    heading += np.pi * 0.6
+                    nxt = np.clip(p + spacing * np.array([np.cos(heading), np.sin(heading)]), [-hx, -hy], [hx, hy])
+                p = nxt
+        local = np.asarray(points)
+        z = np.full((N_MARKS, 1), self.surface_z + MARK_LIFT)
+        return np.hstack([local + self.board_xy, z])
+
+    # ------------------------------------------------------------------ physics
+
+    def contact_normal_force(self) -> float:
+        """Total normal force between the eraser (tool link) and the board [N] (privileged)."""
+        contacts = self.sim.contacts(self.robot.body, self.board, link_a=self.robot.tool_link)
+        return float(sum(self.sim.contact_normal_force(c) for c in contacts))
+
+    def footprint_mask(self) -> np.ndarray:
+        """(N_MARKS,) bool: mark centres under the felt face (within 1 cm of it vertically)."""
+        tcp, quat = self.robot.tcp_pose()
+        rot = self.sim.quat_to_matrix(quat)
+        d = self.mark_pos - tcp
+        lx, ly = d @ rot[:, 0], d @ rot[:, 1]
+        return (np.abs(lx) <= ERASER_HALF[0]) & (np.abs(ly) <= ERASER_HALF[1]) & (np.abs(d[:, 2]) < 0.01)
+
+    def _erase_check(self) -> None:
+        force = self.contact_normal_force()
+        self.normal_force = force
+        self.max_normal_force = max(self.max_normal_force, force)
+        if force < ERASE_FORCE_N:
+            return
+        newly = self.footprint_mask() & ~self.erased
+        for i in np.flatnonzero(newly):
+            self.sim.set_color(self.marks[i], -1, BOARD_RGBA)
+        self.erased |= newly
+
+    def on_physics_step(self) -> None:
+        self._physics_count += 1
+        if self._physics_count % ERASE_CHECK_EVERY == 0:
+            self._erase_check()
+
+    def on_control_step(self) -> None:
+        self._erase_check()
+
+    # ------------------------------------------------------------------ outcome
+
+    def erased_fraction(self) -> float:
+        return float(self.erased.mean())
+
+    def is_success(self) -> bool:
+        return bool(self.erased.all())
+
+    def reward(self) -> float:
+        tcp, _ = self.robot.tcp_pose()
+        remaining = self.mark_pos[~self.erased]
+        reach = 0.0
+        if len(remaining):
+            reach = -float(np.min(np.linalg.norm(remaining[:, :2] - tcp[:2], axis=1)))
+        height = -0.5 * max(float(tcp[2] - self.surface_z), 0.0)
+        contact = 0.5 if ERASE_FORCE_N <= self.normal_force <= 30.0 else 0.0
+        return float(reach + height + contact + 3.0 * self.erased_fraction() + (5.0 if self.is_success() else 0.0))
+
+    def metrics(self) -> dict[str, Any]:
+        return {
+            "erased_fraction": self.erased_fraction(),
+            "marks_remaining": int((~self.erased).sum()),
+            "normal_force_n": self.normal_force,
+            "surface_z": self.surface_z,
+        }
+
+    def make_expert(self, rng: np.random.Generator, use_force: bool = True) -> Expert:
+        return CleanWhiteboardExpert(self, rng, use_force)
+
+
+class CleanWhiteboardExpert(Expert):
+    """Approach, find the board by touch, wipe lanes over the marks at a regulated force, lift.
+
+    Privileged: mark positions and board x/y (not its height). With force: tare the sensor while
+    hovering, descend until the averaged reading shows contact, then wipe back-and-forth lanes
+    (strokes along world x, lanes 6 cm apart in y so the 8 cm felt overlaps) while a proportional
+    law moves the target height to hold the push force at a target (7.5-10 N); remaining marks are
+    then visited one by one. Open loop: wipe at the press depth that gives the target force on
+    the nominal board height, never reading the sensor.
+    """
+
+    def reset(self) -> None:
+        task: CleanWhiteboardTask = self.task
+        rng = self.rng
+        self.phase = "approach"
+        self.speed = rng.uniform(0.010, 0.014)
+        self.wipe_speed = rng.uniform(0.008, 0.0115)
+        self.force_target = rng.uniform(7.5, 10.0)
+        self.gain = rng.uniform(0.12, 0.2)
+        self.feel_speed = rng.uniform(0.0015, 0.0025)
+        self.hover_z = NOMINAL_SURFACE_Z + SURFACE_Z_RANGE + rng.uniform(0.025, 0.035)
+        self.tare = np.zeros(6)
+        self.tare_steps = 0
+        self.z_cmd = self.hover_z
+        self.waypoints = self._plan_lanes(task.mark_pos[~task.erased])
+        self.wp_index = 0
+        stiffness = task.robot.gains.translational_stiffness
+        self.nominal_press_z = NOMINAL_SURFACE_Z - self.force_target / stiffness
+
+    def _plan_lanes(self, marks: np.ndarray) -> list[np.ndarray]:
+        """Boustrophedon over the marks: strokes along x, lanes along y (xy waypoints)."""
+        if len(marks) == 0:
+            return []
+        rng = self.rng
+        y_lo, y_hi = marks[:, 1].min(), marks[:, 1].max()
+        span = y_hi - y_lo
+        n_lanes = max(1, int(np.ceil((span + 0.012) / 0.06)))
+        if n_lanes == 1:
+            lanes = np.array([(y_lo + y_hi) / 2])
+        else:
+            lanes = np.linspace(y_lo + 0.028, y_hi - 0.028, n_lanes)
+        lanes = lanes + rng.uniform(-0.004, 0.004, size=n_lanes)
+        if rng.random() < 0.5:
+            lanes = lanes[::-1]
+        forward = rng.random() < 0.5
+        waypoints = []
+        for lane in lanes:
+            band = marks[np.abs(marks[:, 1] - lane) <= ERASER_HALF[0] + 0.002]
+            if len(band) == 0:
+                continue
+            margin = rng.uniform(0.0, 0.008)
+            x0, x1 = band[:, 0].min() - margin, band[:, 0].max() + margin
+            ends = (x0, x1) if forward else (x1, x0)
+            waypoints += [np.array([ends[0], lane]), np.array([ends[1], lane])]
+            forward = not forward
+        return waypoints
+
+    # ------------------------------------------------------------------ control
+
+    def push_force(self) -> float:
+        """Measured push (N, positive into the board) from the sensor window minus the tare."""
+        window = np.asarray(self.task.sensor.measured_window(), dtype=float)[-12:]  # one control step
+        return float(-(window[:, 2].mean() - self.tare[2]))
+
+    def act(self, obs: dict) -> np.ndarray:
+        task: CleanWhiteboardTask = self.task
+        robot = task.robot
+        tcp, _ = robot.tcp_pose()
+        if self.phase in ("wipe", "revisit") and task.is_success():
+            self.phase = "lift"
+        if self.phase == "approach":
+            first = self.waypoints[0] if self.waypoints else task.board_xy
+            above = np.array([first[0], first[1], self.hover_z])
+            action = self.move_toward(above, self.speed)
+            if np.linalg.norm(robot.target_pos - above) < 0.002 and np.linalg.norm(tcp - above) < 0.004:
+                self.phase = "tare" if self.use_force else "descend"
+        elif self.phase == "tare":  # hold still and zero the sensor (UR's "zero F/T sensor")
+            action = self.move_toward(robot.target_pos, 0.0)
+            self.tare_steps += 1
+            if self.tare_steps >= 2:
+                self.tare = np.asarray(task.sensor.measured_window(), dtype=float).mean(axis=0)
+                self.phase = "descend"
+        elif self.phase == "descend":
+            goal = robot.target_pos.copy()
+            if self.use_force:
+                # fast down to just above the highest board the prior allows, then feel for it
+                near = NOMINAL_SURFACE_Z + SURFACE_Z_RANGE + 0.005
+                goal[2] -= 0.006 if goal[2] > near else self.feel_speed
+                action = self.move_toward(goal, 0.006)
+                if self.push_force() > 3.0:
+                    self.z_cmd = robot.target_pos[2]
+                    self.phase = "wipe"
+            else:
+                goal[2] = self.nominal_press_z
+                action = self.move_toward(goal, 0.006)
+                if abs(robot.target_pos[2] - goal[2]) < 1e-3:
+                    self.z_cmd = self.nominal_press_z
+                    self.phase = "wipe"
+        elif self.phase in ("wipe", "revisit"):
+            if self.use_force:
+                error = self.push_force() - self.force_target
+                step = np.clip(self.gain * error / robot.gains.translational_stiffness, -0.0015, 0.0015)
+                self.z_cmd += step
+            waypoint = self._current_waypoint()
+            if waypoint is None:
+                self.phase = "lift"
+                return self.orientation_hold(self.move_toward(robot.target_pos, 0.0))
+            goal = np.array([waypoint[0], waypoint[1], self.z_cmd])
+            lateral = goal[:2] - robot.target_pos[:2]
+            action = self.move_toward(np.array([*robot.target_pos[:2], goal[2]]), 0.004)
+            dist = np.linalg.norm(lateral)
+            if dist > 1e-9:
+                move = lateral * min(1.0, self.wipe_speed / dist)
+                action[:2] = move / robot.max_translation_m
+            if dist < 1e-3 and np.linalg.norm(tcp[:2] - waypoint) < 0.006:
+                self.wp_index += 1
+        else:  # lift off and stay clear
+            above = np.array([tcp[0], tcp[1], self.hover_z])
+            action = self.move_toward(above, self.speed)
+        return self.orientation_hold(np.clip(action, -1.0, 1.0))
+
+    def _current_waypoint(self) -> np.ndarray | None:
+        task: CleanWhiteboardTask = self.task
+        if self.wp_index < len(self.waypoints):
+            return self.waypoints[self.wp_index]
+        # lanes done: visit the nearest remaining mark (privileged), centred under the felt
+        self.phase = "revisit"
+        remaining = task.mark_pos[~task.erased]
+        if len(remaining) == 0:
+            return None
+        pos = task.robot.target_pos[:2]
+        nearest = remaining[np.argmin(np.linalg.norm(remaining[:, :2] - pos, axis=1)), :2]
+        self.waypoints.append(nearest.copy())
+        return self.waypoints[self.wp_index]
+
+
+def _env_class():
+    from fdvla_gym.envs.env import ContactRichEnv
+
+    class CleanWhiteboardEnv(ContactRichEnv):
+        """Wipe marker scribbles off a whiteboard (``fdvla_gym/CleanWhiteboard-v0``).
+
+        **Description.** A UR5e with an 80 x 50 mm felt eraser must erase every mark of a few
+        random marker strokes on a whiteboard lying on the table. A mark is erased only where
+        the felt covers it while pressing on the board with at least 4.5 N of normal force. The
+        board's height is hidden and randomised (+- 2 cm), so only the F/T reading tells whether
+        the eraser presses hard enough.
+
+        **Action space.** ``Box(-1, 1, (7,))``: TCP delta translation (x 1.5 cm), delta rotation
+        axis-angle (x 0.05 rad), gripper (unused by the eraser, reported in the state).
+
+        **Observation space.** ``Dict``: ``images`` {main, wrist} (H, W, 3) uint8; ``state`` (26,);
+        ``force`` (window, 6) (absent with ``force_sensor="none"``); ``instruction``; plus
+        ``depth`` / ``point_cloud`` by ``obs_mode``. See :mod:`fdvla_gym.spec`.
+
+        **Randomisation.** Board x/y and surface height (3 cm +- 2 cm), 2-4 strokes of 30 marks
+        in total (shape, position, colour), initial TCP pose.
+
+        **Success.** Every mark erased. ``info`` metrics: ``erased_fraction``,
+        ``marks_remaining``, ``normal_force_n`` (eraser-board contact force, privileged),
+        ``surface_z``. Episode ends (terminated) on success; 300 steps (15 s) limit.
+
+        **Arguments.** As :class:`~fdvla_gym.envs.env.ContactRichEnv`.
+        """
+
+        def __init__(self, **kwargs):
+            super().__init__(CleanWhiteboardTask(), **kwargs)
+
+    return CleanWhiteboardEnv
+
+
+CleanWhiteboardEnv = _env_class()
