@@ -420,3 +420,12 @@ class Sim:
             view=np.asarray(view, dtype=np.float64).reshape(4, 4, order="F"),
             proj=np.asarray(proj, dtype=np.float64).reshape(4, 4, order="F"),
         )
+
+    # ------------------------------------------------------------------ visual queries (appended)
+
+    def visual_rgba(self, body: int, link: int = -1) -> np.ndarray:
+        """(4,) current RGBA colour of the first visual shape of a body link."""
+        for shape in p.getVisualShapeData(body, physicsClientId=self.client):
+            if shape[1] == link:
+                return np.asarray(shape[7], dtype=float)
+        raise ValueError(f"body {body} has no visual shape on link {link}")

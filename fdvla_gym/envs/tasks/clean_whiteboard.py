@@ -23,19 +23,27 @@ N_MARKS = 30
 MARK_HALF = (0.005, 0.005, 0.0005)  # 1 cm squares, 1 mm thick, visual only
 MARK_LIFT = 0.0007  # mark centre above the surface
 MARK_REGION_HALF = (0.08, 0.12)  # scribbles stay inside this part of the board (board frame)
-MARKER_COLOURS = ((0.05, 0.05, 0.07, 1.0), (0.05, 0.15, 0.6, 1.0), (0.7, 0.05, 0.05, 1.0), (0.05, 0.45, 0.15, 1.0))
+MARKER_COLOURS = (
+    (0.05, 0.05, 0.07, 1.0),
+    (0.05, 0.15, 0.6, 1.0),
+    (0.7, 0.05, 0.05, 1.0),
+    (0.05, 0.45, 0.15, 1.0),
+)
 
 # eraser felt face: 80 mm along tool x, 50 mm along tool y (tool x = world -y when pointing down)
 ERASER_HALF = (0.04, 0.025)
-ERASE_FORCE_N = 4.5  # minimum normal force between felt and board for a mark to be erased
+ERASE_FORCE_N = 5.0  # minimum normal force between felt and board for a mark to be erased
 ERASE_CHECK_EVERY = 3  # physics steps between erase checks (80 Hz)
+# erasing needs sustained pressure: the force is averaged over the last 100 ms (24 physics
+# steps), so the brief force transient of a light touch does not erase
+FORCE_AVERAGE_STEPS = 24
 
 
 class CleanWhiteboardTask(Task):
     """A whiteboard lying on the table with random marker scribbles.
 
     A mark is erased only while the eraser's felt face covers its centre and the felt presses on
-    the board with a total contact normal force of at least 4.5 N. Randomisation: board x/y,
+    the board with a total contact normal force of at least 5 N (averaged over 100 ms). Randomisation: board x/y,
     board surface height (nominal 3 cm +- 2 cm, invisible at 128 px), 2-4 scribble strokes made
     of 30 marks (shape, position, colour), initial TCP pose. Success: every mark erased.
     """
@@ -47,13 +55,23 @@ class CleanWhiteboardTask(Task):
     def build_scene(self) -> None:
         sim = self.sim
         half = (*BOARD_HALF_XY, BOARD_HALF_THICKNESS)
-        self.board = sim.create_box(half, (0.45, 0.0, NOMINAL_SURFACE_Z - BOARD_HALF_THICKNESS), rgba=BOARD_RGBA)
+        self.board = sim.create_box(
+            half, (0.45, 0.0, NOMINAL_SURFACE_Z - BOARD_HALF_THICKNESS), rgba=BOARD_RGBA
+        )
         sim.set_dynamics(
-            self.board, -1, lateralFriction=BOARD_FRICTION,
-            contactStiffness=FELT_CONTACT_STIFFNESS, contactDamping=FELT_CONTACT_DAMPING,
+            self.board,
+            -1,
+            lateralFriction=BOARD_FRICTION,
+            contactStiffness=FELT_CONTACT_STIFFNESS,
+            contactDamping=FELT_CONTACT_DAMPING,
         )
         self.marks = [
-            sim.create_box(MARK_HALF, (0.45, 0.0, NOMINAL_SURFACE_Z + MARK_LIFT), rgba=MARKER_COLOURS[0], collide=False)
+            sim.create_box(
+                MARK_HALF,
+                (0.45, 0.0, NOMINAL_SURFACE_Z + MARK_LIFT),
+                rgba=MARKER_COLOURS[0],
+                collide=False,
+            )
             for _ in range(N_MARKS)
         ]
         self.mark_pos = np.zeros((N_MARKS, 3))
@@ -64,6 +82,7 @@ class CleanWhiteboardTask(Task):
         self.normal_force = 0.0
         self.max_normal_force = 0.0
         self._physics_count = 0
+        self._force_history = np.zeros(FORCE_AVERAGE_STEPS)
 
     # ------------------------------------------------------------------ randomisation
 
@@ -84,7 +103,11 @@ class CleanWhiteboardTask(Task):
             for k, i in enumerate(stroke):
                 self.mark_rgba[i] = colour
                 j = stroke[min(k + 1, len(stroke) - 1)] if len(stroke) > 1 else i
-                a, b = (self.mark_pos[i], self.mark_pos[j]) if j != i else (self.mark_pos[stroke[k - 1]], self.mark_pos[i])
+                a, b = (
+                    (self.mark_pos[i], self.mark_pos[j])
+                    if j != i
+                    else (self.mark_pos[stroke[k - 1]], self.mark_pos[i])
+                )
                 d = b - a
                 heading = float(np.arctan2(d[1], d[0]))
                 quat = geo.quat_from_axis_angle(np.array([0.0, 0.0, heading]))
@@ -95,6 +118,7 @@ class CleanWhiteboardTask(Task):
         self.normal_force = 0.0
         self.max_normal_force = 0.0
         self._physics_count = 0
+        self._force_history = np.zeros(FORCE_AVERAGE_STEPS)
         self.params = {
             "board_x": x,
             "board_y": y,
@@ -125,7 +149,11 @@ class CleanWhiteboardTask(Task):
                 nxt = p + step
                 if abs(nxt[0]) > hx or abs(nxt[1]) > hy:  # bounce off the region edge
                     heading += np.pi * 0.6
-                    nxt = np.clip(p + spacing * np.array([np.cos(heading), np.sin(heading)]), [-hx, -hy], [hx, hy])
+                    nxt = np.clip(
+                        p + spacing * np.array([np.cos(heading), np.sin(heading)]),
+                        [-hx, -hy],
+                        [hx, hy],
+                    )
                 p = nxt
         local = np.asarray(points)
         z = np.full((N_MARKS, 1), self.surface_z + MARK_LIFT)
@@ -144,12 +172,14 @@ class CleanWhiteboardTask(Task):
         rot = self.sim.quat_to_matrix(quat)
         d = self.mark_pos - tcp
         lx, ly = d @ rot[:, 0], d @ rot[:, 1]
-        return (np.abs(lx) <= ERASER_HALF[0]) & (np.abs(ly) <= ERASER_HALF[1]) & (np.abs(d[:, 2]) < 0.01)
+        return (
+            (np.abs(lx) <= ERASER_HALF[0])
+            & (np.abs(ly) <= ERASER_HALF[1])
+            & (np.abs(d[:, 2]) < 0.01)
+        )
 
     def _erase_check(self) -> None:
-        force = self.contact_normal_force()
-        self.normal_force = force
-        self.max_normal_force = max(self.max_normal_force, force)
+        force = self.normal_force
         if force < ERASE_FORCE_N:
             return
         newly = self.footprint_mask() & ~self.erased
@@ -158,12 +188,15 @@ class CleanWhiteboardTask(Task):
         self.erased |= newly
 
     def on_physics_step(self) -> None:
+        # contacts of the last physics step; the erase force is their 100 ms moving average
+        instant = self.contact_normal_force()
+        self.max_normal_force = max(self.max_normal_force, instant)
+        history = self._force_history
+        history[self._physics_count % FORCE_AVERAGE_STEPS] = instant
+        self.normal_force = float(history.mean())
         self._physics_count += 1
         if self._physics_count % ERASE_CHECK_EVERY == 0:
             self._erase_check()
-
-    def on_control_step(self) -> None:
-        self._erase_check()
 
     # ------------------------------------------------------------------ outcome
 
@@ -181,7 +214,13 @@ class CleanWhiteboardTask(Task):
             reach = -float(np.min(np.linalg.norm(remaining[:, :2] - tcp[:2], axis=1)))
         height = -0.5 * max(float(tcp[2] - self.surface_z), 0.0)
         contact = 0.5 if ERASE_FORCE_N <= self.normal_force <= 30.0 else 0.0
-        return float(reach + height + contact + 3.0 * self.erased_fraction() + (5.0 if self.is_success() else 0.0))
+        return float(
+            reach
+            + height
+            + contact
+            + 3.0 * self.erased_fraction()
+            + (5.0 if self.is_success() else 0.0)
+        )
 
     def metrics(self) -> dict[str, Any]:
         return {
@@ -256,7 +295,8 @@ class CleanWhiteboardExpert(Expert):
 
     def push_force(self) -> float:
         """Measured push (N, positive into the board) from the sensor window minus the tare."""
-        window = np.asarray(self.task.sensor.measured_window(), dtype=float)[-12:]  # one control step
+        # the newest control step (12 samples at 240 Hz): little lag, noise ~1.2 / sqrt(12) N
+        window = np.asarray(self.task.sensor.measured_window(), dtype=float)[-12:]
         return float(-(window[:, 2].mean() - self.tare[2]))
 
     def act(self, obs: dict) -> np.ndarray:
@@ -269,7 +309,10 @@ class CleanWhiteboardExpert(Expert):
             first = self.waypoints[0] if self.waypoints else task.board_xy
             above = np.array([first[0], first[1], self.hover_z])
             action = self.move_toward(above, self.speed)
-            if np.linalg.norm(robot.target_pos - above) < 0.002 and np.linalg.norm(tcp - above) < 0.004:
+            if (
+                np.linalg.norm(robot.target_pos - above) < 0.002
+                and np.linalg.norm(tcp - above) < 0.004
+            ):
                 self.phase = "tare" if self.use_force else "descend"
         elif self.phase == "tare":  # hold still and zero the sensor (UR's "zero F/T sensor")
             action = self.move_toward(robot.target_pos, 0.0)
@@ -296,7 +339,9 @@ class CleanWhiteboardExpert(Expert):
         elif self.phase in ("wipe", "revisit"):
             if self.use_force:
                 error = self.push_force() - self.force_target
-                step = np.clip(self.gain * error / robot.gains.translational_stiffness, -0.0015, 0.0015)
+                step = np.clip(
+                    self.gain * error / robot.gains.translational_stiffness, -0.0015, 0.0015
+                )
                 self.z_cmd += step
             waypoint = self._current_waypoint()
             if waypoint is None:
@@ -339,7 +384,7 @@ def _env_class():
 
         **Description.** A UR5e with an 80 x 50 mm felt eraser must erase every mark of a few
         random marker strokes on a whiteboard lying on the table. A mark is erased only where
-        the felt covers it while pressing on the board with at least 4.5 N of normal force. The
+        the felt covers it while pressing on the board with at least 5 N of normal force. The
         board's height is hidden and randomised (+- 2 cm), so only the F/T reading tells whether
         the eraser presses hard enough.
 
