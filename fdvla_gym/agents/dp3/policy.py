@@ -203,6 +203,9 @@ class DP3Agent:
     def after_optimizer_step(self) -> None:
         """Update the EMA weights; the trainer must call this after every ``optimizer.step()``."""
         if self.ema is not None:
+            device = self.device
+            if next(self.ema.parameters()).device != device:  # trainer moved only agent.model
+                self.ema.to(device)
             self.ema.update_parameters(self.model)
 
     @property
@@ -298,8 +301,10 @@ class DP3Agent:
         pts = self.prepare_points(points.reshape(b * t, n, c)).reshape(b, t, -1, 3)
         return model.encode_obs(pts, self.state_normalizer.normalize(state.float()))
 
-    def _obs_tensors(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
-        device = self.device
+    def _obs_tensors(
+        self, batch: Mapping[str, Any], device: torch.device | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        device = self.device if device is None else device
         points = torch.as_tensor(batch[POINT_CLOUD_FEATURE]).to(device)
         state = torch.as_tensor(batch[STATE_FEATURE]).to(device)
         n = self.config.n_obs_steps
@@ -386,7 +391,7 @@ class DP3Agent:
         cfg = self.config
         model = self.inference_model
         model.eval()
-        points, state = self._obs_tensors(batch)
+        points, state = self._obs_tensors(batch, device=next(model.parameters()).device)
         global_cond = self._global_cond(model, points, state)
         gen = generator if generator is not None else self._generator
         b = global_cond.shape[0]
