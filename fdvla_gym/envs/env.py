@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -13,7 +13,6 @@ from fdvla_gym.envs.appearance import Look, apply_photometric, sample_look
 from fdvla_gym.envs.robot import UR5e
 from fdvla_gym.envs.sensors import MAIN_CAMERA, WRIST_CAMERA, CameraSpec, ForceTorqueSensor, depth_to_point_cloud
 from fdvla_gym.envs.sim import Sim, asset_path
-from fdvla_gym.envs.tasks.base import Task
 from fdvla_gym.spec import (
     ACTION_DIM,
     APPEARANCE_MODES,
@@ -26,6 +25,9 @@ from fdvla_gym.spec import (
     PHYSICS_HZ,
     STATE_DIM,
 )
+
+if TYPE_CHECKING:  # tasks import this module to subclass the env
+    from fdvla_gym.envs.tasks.base import Task
 
 INSTRUCTION_CHARSET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 ,.-'"
 

@@ -119,10 +119,13 @@ class ForceTorqueSensor:
         # third row of each tool->world rotation = world z expressed in the tool frame
         world_z_in_tool = np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1)
         gravity_force = -self.tool_mass * GRAVITY * world_z_in_tool
-        gravity_torque = np.cross(self.tool_com, gravity_force)
-        # PyBullet reports the wrench the flange exerts on the tool; statically that balances
-        # gravity plus the external load, so external = -raw - gravity.
-        return np.concatenate([-raw[:, :3] - gravity_force, -raw[:, 3:] - gravity_torque], axis=1)
+        # PyBullet reports the wrench the flange exerts on the tool, about the tool's centre of
+        # mass. Statically it balances gravity (no moment about the COM) plus the external load:
+        force = -raw[:, :3] - gravity_force
+        torque_about_com = -raw[:, 3:]
+        # moments are reported about the sensor origin (the flange), like a real wrist sensor
+        torque = torque_about_com + np.cross(self.tool_com, force)
+        return np.concatenate([force, torque], axis=1)
 
     def true_wrench(self) -> np.ndarray:
         """(6,) noise-free external wrench on the tool now (tool weight compensated), tool frame."""
