@@ -1,0 +1,197 @@
+"""The agent interface, the agent registry and the checkpoint directory format.
+
+Every policy (scripted, random, RL, DP3, the VLA family) implements :class:`Agent`::
+
+    agent = fdvla_gym.agents.make("fdvla", preset="tiny")
+    agent.reset(seed=0)
+    action = agent.act(obs)          # (7,) float32 in [-1, 1]
+
+A checkpoint is a directory::
+
+    config.json         {"format": "fdvla-gym-checkpoint", "format_version": 1,
+                         "agent": <registered name>, "config": {...}}
+    model.safetensors   network weights (safetensors, never pickle)
+    stats.json          normalisation statistics (optional for agents without any)
+    (extra files an agent declares, e.g. SB3's own zip for the RL agents)
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+CHECKPOINT_FORMAT = "fdvla-gym-checkpoint"
+CHECKPOINT_FORMAT_VERSION = 1
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+STATS_FILE = "stats.json"
+
+
+class CheckpointError(ValueError):
+    """A directory is not a valid fdvla-gym checkpoint (missing, truncated, corrupt or pickle)."""
+
+
+class MissingObservationKeyError(KeyError):
+    """An observation lacks a key the agent requires (e.g. ``force`` in the sensor-free profile)."""
+
+    def __str__(self) -> str:  # KeyError quotes its argument; keep the message readable
+        return str(self.args[0]) if self.args else "missing observation key"
+
+
+@runtime_checkable
+class Agent(Protocol):
+    """What every policy offers. ``requires`` names the observation keys ``act`` reads."""
+
+    name: str
+    requires: frozenset[str]
+
+    def reset(self, seed: int | None = None) -> None: ...
+
+    def act(self, obs: Mapping[str, Any]) -> np.ndarray: ...
+
+
+def check_required_keys(agent_name: str, requires: frozenset[str], obs: Mapping[str, Any]) -> None:
+    """Raise :class:`MissingObservationKeyError` naming every required key ``obs`` lacks."""
+    missing = sorted(k for k in requires if k not in obs)
+    if missing:
+        hint = ""
+        if "force" in missing:
+            hint = (
+                " (this agent reads the F/T sensor; the env was probably made with "
+                'force_sensor="none". Use a sensor-free agent such as "fdvla".)'
+            )
+        raise MissingObservationKeyError(
+            f"agent {agent_name!r} requires observation key(s) {missing} that the observation "
+            f"does not have; it has {sorted(obs)}{hint}"
+        )
+
+
+# ----------------------------------------------------------------------------- registry
+
+AgentFactory = Callable[..., Any]
+AgentLoader = Callable[[Path, dict], Any]
+
+_FACTORIES: dict[str, AgentFactory] = {}
+_LOADERS: dict[str, AgentLoader] = {}
+_DESCRIPTIONS: dict[str, str] = {}
+
+
+def register_agent(
+    name: str, factory: AgentFactory, loader: AgentLoader | None = None, description: str = ""
+) -> None:
+    """Register ``factory(**overrides) -> Agent`` and ``loader(dir, config_json) -> Agent``."""
+    if name in _FACTORIES and _FACTORIES[name] is not factory:
+        raise ValueError(f"agent name {name!r} is already registered")
+    _FACTORIES[name] = factory
+    if loader is not None:
+        _LOADERS[name] = loader
+    _DESCRIPTIONS[name] = description
+
+
+def available() -> list[str]:
+    """Names accepted by :func:`make`, sorted."""
+    _ensure_builtin_agents()
+    return sorted(_FACTORIES)
+
+
+def describe() -> dict[str, str]:
+    _ensure_builtin_agents()
+    return {k: _DESCRIPTIONS[k] for k in sorted(_FACTORIES)}
+
+
+def make(name: str, **overrides: Any) -> Any:
+    """Build a registered agent; ``overrides`` go to its config (e.g. ``preset="tiny"``)."""
+    _ensure_builtin_agents()
+    if name not in _FACTORIES:
+        raise ValueError(f"unknown agent {name!r}; available agents: {', '.join(available())}")
+    return _FACTORIES[name](**overrides)
+
+
+def _ensure_builtin_agents() -> None:
+    # Importing the agent modules registers them; done lazily so `import fdvla_gym` stays light.
+    from fdvla_gym.agents import _builtin  # noqa: F401
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def write_checkpoint_config(directory: str | Path, agent_name: str, config: Mapping[str, Any]) -> Path:
+    """Write ``config.json`` (format marker, version, agent name, config) into ``directory``."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": CHECKPOINT_FORMAT_VERSION,
+        "agent": agent_name,
+        "config": dict(config),
+    }
+    path = directory / CONFIG_FILE
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(payload, indent=2, sort_keys=True))
+    tmp.replace(path)  # atomic: an interrupted save never leaves half a config
+    return path
+
+
+def read_checkpoint_config(directory: str | Path) -> dict[str, Any]:
+    """Validate a checkpoint directory's ``config.json`` and return it; clear errors otherwise."""
+    directory = Path(directory)
+    if not directory.exists():
+        raise CheckpointError(f"checkpoint directory {str(directory)!r} does not exist")
+    if not directory.is_dir():
+        raise CheckpointError(
+            f"{str(directory)!r} is a file, not a checkpoint directory (expected a directory with "
+            f"{CONFIG_FILE} and {WEIGHTS_FILE}); pickle files are never loaded"
+        )
+    pickles = [p.name for p in directory.iterdir() if p.suffix in {".pkl", ".pickle", ".pt", ".pth", ".bin"}]
+    path = directory / CONFIG_FILE
+    if not path.exists():
+        extra = f"; it holds {pickles}, which is pickle-based and refused" if pickles else ""
+        raise CheckpointError(f"{str(directory)!r} is not an fdvla-gym checkpoint: no {CONFIG_FILE}{extra}")
+    try:
+        payload = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CheckpointError(f"{path} is not valid JSON ({err}); the checkpoint is corrupt") from err
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not an fdvla-gym checkpoint config (no format marker)")
+    version = payload.get("format_version")
+    if version != CHECKPOINT_FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path} has checkpoint format version {version!r}; this fdvla-gym reads version "
+            f"{CHECKPOINT_FORMAT_VERSION}"
+        )
+    if "agent" not in payload or "config" not in payload:
+        raise CheckpointError(f"{path} lacks the 'agent' or 'config' entry")
+    return payload
+
+
+def load_safetensors_checked(path: str | Path) -> dict[str, Any]:
+    """Load a safetensors file as torch tensors, turning truncation or corruption into CheckpointError."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"checkpoint weights {str(path)!r} are missing")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as err:
+        raise CheckpointError(
+            f"checkpoint weights {str(path)!r} are corrupt or truncated and cannot be read: {err}"
+        ) from err
+
+
+def load(directory: str | Path) -> Any:
+    """Restore an agent saved with ``agent.save(directory)``."""
+    _ensure_builtin_agents()
+    payload = read_checkpoint_config(directory)
+    name = payload["agent"]
+    if name not in _LOADERS:
+        raise CheckpointError(
+            f"checkpoint {str(directory)!r} is for agent {name!r}, which has no loader; "
+            f"loadable agents: {sorted(_LOADERS)}"
+        )
+    return _LOADERS[name](Path(directory), payload)
