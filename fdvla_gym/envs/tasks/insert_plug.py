@@ -68,7 +68,13 @@ class InsertPlugTask(Task):
         self.params = {"socket_x": x, "socket_y": y, "socket_top": top}
         self.sim.reset_body_pose(self.socket, (x, y, top))
         self.max_depth = 0.0
-        start = np.array([x + rng.uniform(-0.06, 0.06), y + rng.uniform(-0.06, 0.06), top + rng.uniform(0.05, 0.12)])
+        start = np.array(
+            [
+                x + rng.uniform(-0.06, 0.06),
+                y + rng.uniform(-0.06, 0.06),
+                top + rng.uniform(0.05, 0.12),
+            ]
+        )
         return start, DOWN_QUAT.copy()
 
     # ------------------------------------------------------------------ state
@@ -86,7 +92,8 @@ class InsertPlugTask(Task):
         """How far the peg tip is below the hole mouth, counted only while the tip is in the hole."""
         tcp, _ = self.robot.tcp_pose()
         hole = self.socket_position()
-        if np.max(np.abs(tcp[:2] - hole[:2])) > HOLE_HALF:
+        # a peg in the hole is off centre by at most the clearance (+ margin for penetration)
+        if np.max(np.abs(tcp[:2] - hole[:2])) > CLEARANCE_M + 0.001:
             return 0.0
         return float(np.clip(hole[2] - tcp[2], 0.0, HOLE_DEPTH_M))
 
@@ -100,7 +107,10 @@ class InsertPlugTask(Task):
     # ------------------------------------------------------------------ outcome
 
     def is_seated(self) -> bool:
-        return bool(self.insertion_depth() >= HOLE_DEPTH_M - SEAT_TOLERANCE_M and self.tilt_deg() < MAX_TILT_DEG)
+        return bool(
+            self.insertion_depth() >= HOLE_DEPTH_M - SEAT_TOLERANCE_M
+            and self.tilt_deg() < MAX_TILT_DEG
+        )
 
     def is_success(self) -> bool:
         return self.is_seated()
@@ -152,7 +162,7 @@ class InsertPlugExpert(Expert):
         self.contact_n = rng.uniform(2.5, 3.5)
         self.search_press = rng.uniform(0.006, 0.008)  # target below the rim: ~4 N at 600 N/m
         self.spiral_pitch = rng.uniform(0.0018, 0.0024)
-        self.spiral_speed = rng.uniform(0.0015, 0.0025)
+        self.spiral_speed = rng.uniform(0.001, 0.0015)
         self.insert_rate = rng.uniform(0.0015, 0.0025)
         self.seat_n = rng.uniform(5.0, 7.0)
         self.theta = 0.0
@@ -182,11 +192,16 @@ class InsertPlugExpert(Expert):
         tcp, _ = robot.tcp_pose()
         self.steps += 1
         # open loop: hover high enough for the tallest socket (it cannot know the height)
-        hover = self.hover if self.use_force else self.hover + SOCKET_TOP_RANGE[1] - NOMINAL_SOCKET_TOP
+        hover = (
+            self.hover if self.use_force else self.hover + SOCKET_TOP_RANGE[1] - NOMINAL_SOCKET_TOP
+        )
         above = np.array([est_xy[0], est_xy[1], est_top + hover])
         if self.phase == "approach":
             action = self.move_toward(above, self.speed)
-            if np.linalg.norm(robot.target_pos - above) < 0.001 and np.linalg.norm(tcp - above) < 0.002:
+            if (
+                np.linalg.norm(robot.target_pos - above) < 0.001
+                and np.linalg.norm(tcp - above) < 0.002
+            ):
                 self.phase = "settle"
         elif self.phase == "settle":  # let the arm settle; with force, zero the sensor (drift bias)
             action = self.move_toward(above, self.speed)
@@ -210,7 +225,9 @@ class InsertPlugExpert(Expert):
                     self.phase = "search"
         elif self.phase == "search":
             push = self.push_force()
-            if tcp[2] < self.contact_z - 0.003 and push < 0.5 * self.contact_n:
+            drop = self.contact_z - float(tcp[2])
+            # in the hole: the tip sank below the rim and the rim's reaction force is gone
+            if (drop > 0.003 and push < self.contact_n) or drop > 0.006:
                 self._start_insert(tcp)
                 action = self.move_toward(np.array([tcp[0], tcp[1], self.push_z]), 0.01)
             else:
@@ -230,7 +247,9 @@ class InsertPlugExpert(Expert):
                 self.phase = "hold"
                 self.goal_z = float(tcp[2]) - 0.003
         else:  # hold: a light push on the seated plug
-            action = self.move_toward(np.array([self.hole_xy[0], self.hole_xy[1], self.goal_z]), 0.005)
+            action = self.move_toward(
+                np.array([self.hole_xy[0], self.hole_xy[1], self.goal_z]), 0.005
+            )
         return self.orientation_hold(action)
 
     def _start_insert(self, tcp: np.ndarray) -> None:
