@@ -209,10 +209,12 @@ class LeRobotV3Dataset:
                 stats = None
         # stats.json is written just before info.json: after a crash between the two it may
         # count one episode more than was committed. Re-aggregate from the episodes table then.
+        # (Numeric counts are frame counts; image counts may be a sample in LeRobot's own files.)
         expected = self.total_frames
         ok = stats is not None and all(
             int(np.asarray(st.get("count", [-1])).reshape(-1)[0]) == expected
-            for st in stats.values()
+            for key, st in stats.items()
+            if self.features.get(key, {}).get("dtype") not in ("image", "video")
         )
         if stats is not None and self.total_episodes == 0:
             return {}
@@ -500,8 +502,11 @@ class DemoDataset(torch.utils.data.Dataset):
         out: dict[str, Any] = {}
         for key in self.image_keys:
             imgs = np.stack([self._image(key, int(j)) for j in hist])  # (T, H, W, 3)
-            x = torch.from_numpy(imgs).permute(0, 3, 1, 2).float().div_(255.0)
-            out[key] = x if t > 1 else x[0]
+            # numpy, not torch: per-sample torch ops spawn intra-op threads that thrash when the
+            # loader runs in the main process next to a training step
+            x = np.ascontiguousarray(imgs.transpose(0, 3, 1, 2), dtype=np.float32)
+            np.divide(x, 255.0, out=x)
+            out[key] = torch.from_numpy(x if t > 1 else x[0])
         for key, arr in self._arrays.items():
             if key == spec.POINT_CLOUD_FEATURE:
                 out[key] = torch.from_numpy(arr[i].copy())
