@@ -16,7 +16,9 @@ def main() -> None:
     Image.fromarray(wood).save(out / "texture_wood.png")
     # two-tone checker
     checker = ((x // 8 + y // 8) % 2).astype(np.float32)
-    rgb = np.stack([60 + 150 * checker, 120 + 40 * checker, 170 - 100 * checker], axis=-1).astype(np.uint8)
+    rgb = np.stack([60 + 150 * checker, 120 + 40 * checker, 170 - 100 * checker], axis=-1).astype(
+        np.uint8
+    )
     Image.fromarray(rgb).save(out / "texture_checker.png")
 
 

@@ -25,11 +25,25 @@ UR5E_DH = (
     (0.0, 0.0996, 0.0, 0.365, (0.0, 0.0, -0.001159)),
 )
 JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
-LINK_NAMES = ("shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link", "wrist_2_link", "wrist_3_link")
+LINK_NAMES = (
+    "shoulder_link",
+    "upper_arm_link",
+    "forearm_link",
+    "wrist_1_link",
+    "wrist_2_link",
+    "wrist_3_link",
+)
 # UR5e limits: +-2 pi for all joints (elbow +-pi), 150 / 150 / 150 / 28 / 28 / 28 Nm.
 EFFORT = (150.0, 150.0, 150.0, 28.0, 28.0, 28.0)
 VELOCITY = (3.14, 3.14, 3.14, 6.28, 6.28, 6.28)
-LIMITS = ((-6.283, 6.283), (-6.283, 6.283), (-3.14159, 3.14159), (-6.283, 6.283), (-6.283, 6.283), (-6.283, 6.283))
+LIMITS = (
+    (-6.283, 6.283),
+    (-6.283, 6.283),
+    (-3.14159, 3.14159),
+    (-6.283, 6.283),
+    (-6.283, 6.283),
+    (-6.283, 6.283),
+)
 LINK_RADIUS = (0.06, 0.054, 0.04, 0.035, 0.035, 0.032)
 # Reflected rotor inertia of the harmonic drives (kg m^2 about each joint axis). PyBullet has no
 # armature, so it is added to the link inertia about the joint axis; it stabilises the
@@ -90,7 +104,11 @@ def _link(name: str, mass: float, com, inertia, visuals: str, collisions: str) -
 
 
 def _shape(kind: str, geometry: str, xyz, rpy=(0, 0, 0), rgba=None) -> str:
-    material = f'\n      <material name="rgba_{"_".join(f"{c:.2f}" for c in rgba)}"><color rgba="{_fmt(rgba)}"/></material>' if rgba else ""
+    material = (
+        f'\n      <material name="rgba_{"_".join(f"{c:.2f}" for c in rgba)}"><color rgba="{_fmt(rgba)}"/></material>'
+        if rgba
+        else ""
+    )
     return f"""    <{kind}>
       <origin xyz="{_fmt(xyz)}" rpy="{_fmt(rpy)}"/>
       <geometry>{geometry}</geometry>{material}
@@ -151,7 +169,12 @@ def make_urdf(tool: str) -> str:
         end = _apply(static, (0, 0, 0))
         length = math.sqrt(sum(c * c for c in end))
         radius = LINK_RADIUS[i]
-        visuals = _shape("visual", f'<cylinder radius="{radius}" length="{2 * radius + 0.01:.4g}"/>', (0, 0, 0), rgba=blue)
+        visuals = _shape(
+            "visual",
+            f'<cylinder radius="{radius}" length="{2 * radius + 0.01:.4g}"/>',
+            (0, 0, 0),
+            rgba=blue,
+        )
         collisions = ""
         if length > 1e-6:
             mid = tuple(c / 2 for c in end)
@@ -159,10 +182,21 @@ def make_urdf(tool: str) -> str:
             dx, dy, dz = (c / length for c in end)
             pitch = math.acos(max(-1.0, min(1.0, dz)))
             yaw = math.atan2(dy, dx)
-            seg = _shape("visual", f'<cylinder radius="{radius * 0.85:.4g}" length="{length:.4g}"/>', mid, (0, pitch, yaw), rgba=grey)
+            seg = _shape(
+                "visual",
+                f'<cylinder radius="{radius * 0.85:.4g}" length="{length:.4g}"/>',
+                mid,
+                (0, pitch, yaw),
+                rgba=grey,
+            )
             visuals += seg
             if i in (1, 2):  # long links collide as segments; small wrist links are skipped
-                collisions += _shape("collision", f'<cylinder radius="{radius * 0.85:.4g}" length="{max(length - 2 * radius, 0.01):.4g}"/>', mid, (0, pitch, yaw))
+                collisions += _shape(
+                    "collision",
+                    f'<cylinder radius="{radius * 0.85:.4g}" length="{max(length - 2 * radius, 0.01):.4g}"/>',
+                    mid,
+                    (0, pitch, yaw),
+                )
         ixx, iyy, izz = _cylinder_inertia(mass, radius, max(length, 2 * radius))
         # a rotor disk about z: (I/2, I/2, I) keeps the triangle inequality
         inertia = (ixx + ARMATURE[i] / 2, iyy + ARMATURE[i] / 2, izz + ARMATURE[i])
@@ -205,15 +239,31 @@ def make_urdf(tool: str) -> str:
     )
     tool_mass, parts, tcp_z = _tool_parts(tool)
     mount_mass = 0.1
-    mount_visual = _shape("visual", f'<cylinder radius="0.035" length="{TOOL_MOUNT_LENGTH}"/>', (0, 0, TOOL_MOUNT_LENGTH / 2), rgba=sensor)
+    mount_visual = _shape(
+        "visual",
+        f'<cylinder radius="0.035" length="{TOOL_MOUNT_LENGTH}"/>',
+        (0, 0, TOOL_MOUNT_LENGTH / 2),
+        rgba=sensor,
+    )
     total = mount_mass + tool_mass
     # tool mount carries the tool's mass too (rigidly joined); centre of mass along z
     tool_com_z = TOOL_MOUNT_LENGTH + sum(p[1][2] for p in parts) / len(parts)
     com_z = (mount_mass * TOOL_MOUNT_LENGTH / 2 + tool_mass * tool_com_z) / total
-    tool_visuals = "".join(_shape("visual", g, (x, y, z + TOOL_MOUNT_LENGTH), rgba=c) for g, (x, y, z), c in parts)
-    tool_collisions = "".join(_shape("collision", g, (x, y, z + TOOL_MOUNT_LENGTH)) for g, (x, y, z), c in parts)
+    tool_visuals = "".join(
+        _shape("visual", g, (x, y, z + TOOL_MOUNT_LENGTH), rgba=c) for g, (x, y, z), c in parts
+    )
+    tool_collisions = "".join(
+        _shape("collision", g, (x, y, z + TOOL_MOUNT_LENGTH)) for g, (x, y, z), c in parts
+    )
     out.append(
-        _link("tool_mount", total, (0, 0, com_z), (4e-4, 4e-4, 2e-4), mount_visual + tool_visuals, tool_collisions)
+        _link(
+            "tool_mount",
+            total,
+            (0, 0, com_z),
+            (4e-4, 4e-4, 2e-4),
+            mount_visual + tool_visuals,
+            tool_collisions,
+        )
     )
     out.append(
         f"""  <joint name="tcp_joint" type="fixed">
@@ -232,7 +282,16 @@ def make_urdf(tool: str) -> str:
   </joint>
 """
     )
-    out.append(_link("wrist_camera", 0.001, (0, 0, 0), (1e-7, 1e-7, 1e-7), _shape("visual", '<box size="0.02 0.04 0.02"/>', (0, 0, 0), rgba=dark_rgba()), ""))
+    out.append(
+        _link(
+            "wrist_camera",
+            0.001,
+            (0, 0, 0),
+            (1e-7, 1e-7, 1e-7),
+            _shape("visual", '<box size="0.02 0.04 0.02"/>', (0, 0, 0), rgba=dark_rgba()),
+            "",
+        )
+    )
     out.append("</robot>\n")
     return "".join(out)
 

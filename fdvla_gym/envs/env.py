@@ -11,7 +11,13 @@ from gymnasium import spaces
 from fdvla_gym.envs import geometry as geo
 from fdvla_gym.envs.appearance import Look, apply_photometric, sample_look
 from fdvla_gym.envs.robot import UR5e
-from fdvla_gym.envs.sensors import MAIN_CAMERA, WRIST_CAMERA, CameraSpec, ForceTorqueSensor, depth_to_point_cloud
+from fdvla_gym.envs.sensors import (
+    MAIN_CAMERA,
+    WRIST_CAMERA,
+    CameraSpec,
+    ForceTorqueSensor,
+    depth_to_point_cloud,
+)
 from fdvla_gym.envs.sim import Sim, asset_path
 from fdvla_gym.spec import (
     ACTION_DIM,
@@ -119,9 +125,15 @@ class ContactRichEnv(gym.Env):
     def _build_room(self) -> None:
         sim = self.sim
         # the robot stands on the table top (z = 0); objects sit at x ~ 0.3-0.6 m
-        self.table = sim.create_box((0.55, 0.6, 0.02), (0.35, 0.0, -0.02), rgba=(0.62, 0.6, 0.57, 1))
-        self.wall = sim.create_box((0.02, 1.2, 0.8), (-0.35, 0.0, 0.4), rgba=(0.85, 0.87, 0.9, 1), collide=False)
-        self.floor = sim.create_box((1.5, 1.5, 0.01), (0.3, 0.0, -0.75), rgba=(0.45, 0.45, 0.47, 1), collide=False)
+        self.table = sim.create_box(
+            (0.55, 0.6, 0.02), (0.35, 0.0, -0.02), rgba=(0.62, 0.6, 0.57, 1)
+        )
+        self.wall = sim.create_box(
+            (0.02, 1.2, 0.8), (-0.35, 0.0, 0.4), rgba=(0.85, 0.87, 0.9, 1), collide=False
+        )
+        self.floor = sim.create_box(
+            (1.5, 1.5, 0.01), (0.3, 0.0, -0.75), rgba=(0.45, 0.45, 0.47, 1), collide=False
+        )
         sim.set_dynamics(self.table, -1, lateralFriction=0.6)
 
     def _make_observation_space(self, force_window: int) -> spaces.Dict:
@@ -139,7 +151,9 @@ class ContactRichEnv(gym.Env):
                 }
             )
         if self.obs_mode == "pointcloud":
-            obs["point_cloud"] = spaces.Box(-np.inf, np.inf, (self.point_cloud_size, 3), dtype=np.float32)
+            obs["point_cloud"] = spaces.Box(
+                -np.inf, np.inf, (self.point_cloud_size, 3), dtype=np.float32
+            )
         obs["state"] = spaces.Box(-np.inf, np.inf, (STATE_DIM,), dtype=np.float32)
         if self.force_sensor != "none":
             obs["force"] = spaces.Box(-np.inf, np.inf, (force_window, 6), dtype=np.float32)
@@ -181,8 +195,12 @@ class ContactRichEnv(gym.Env):
         lead_norm = np.linalg.norm(lead)
         if lead_norm > MAX_TARGET_OFFSET_M:
             target = tcp_pos + lead / lead_norm * MAX_TARGET_OFFSET_M
-        target = np.clip(target, WORKSPACE_LOW + robot.base_position, WORKSPACE_HIGH + robot.base_position)
-        quat = geo.quat_multiply(geo.quat_from_axis_angle(action[3:6] * MAX_ROTATION_RAD), robot.target_quat)
+        target = np.clip(
+            target, WORKSPACE_LOW + robot.base_position, WORKSPACE_HIGH + robot.base_position
+        )
+        quat = geo.quat_multiply(
+            geo.quat_from_axis_angle(action[3:6] * MAX_ROTATION_RAD), robot.target_quat
+        )
         robot.set_target(target, quat, duration_s=1.0 / CONTROL_HZ)
         robot.gripper = float(np.clip(action[6], -1.0, 1.0))
         for _ in range(self.substeps):
@@ -221,14 +239,18 @@ class ContactRichEnv(gym.Env):
         try:
             arr = np.asarray(action, dtype=np.float64)
         except (TypeError, ValueError) as err:
-            raise ValueError(f"action must be a numeric array of shape ({ACTION_DIM},): {err}") from err
+            raise ValueError(
+                f"action must be a numeric array of shape ({ACTION_DIM},): {err}"
+            ) from err
         if arr.shape != (ACTION_DIM,):
             raise ValueError(
                 f"action must have shape ({ACTION_DIM},) (dx, dy, dz, drx, dry, drz, gripper), got shape {arr.shape}"
             )
         if not np.all(np.isfinite(arr)):
             bad = [i for i in range(ACTION_DIM) if not np.isfinite(arr[i])]
-            raise ValueError(f"action contains non-finite values (NaN or inf) at indices {bad}: {arr.tolist()}")
+            raise ValueError(
+                f"action contains non-finite values (NaN or inf) at indices {bad}: {arr.tolist()}"
+            )
         return np.clip(arr, -1.0, 1.0)
 
     def _state_vector(self) -> np.ndarray:
@@ -236,7 +258,9 @@ class ContactRichEnv(gym.Env):
         q, qd = robot.joint_state()
         pos, quat = robot.tcp_pose()
         pos = pos - robot.base_position
-        return np.concatenate([q, qd, robot.last_torques, pos, quat, [robot.gripper]]).astype(np.float32)
+        return np.concatenate([q, qd, robot.last_torques, pos, quat, [robot.gripper]]).astype(
+            np.float32
+        )
 
     def _observation(self) -> dict[str, Any]:
         obs: dict[str, Any] = {}
@@ -272,12 +296,24 @@ class ContactRichEnv(gym.Env):
         eye, target, up = self._camera_pose(spec)
         look = self._look
         image = self.sim.render(
-            eye, target, up, spec.fov_deg, size, size, spec.near, spec.far, depth=depth,
-            light_direction=look.light_direction, light_color=look.light_color,
-            light_ambient=look.ambient, light_diffuse=look.diffuse,
+            eye,
+            target,
+            up,
+            spec.fov_deg,
+            size,
+            size,
+            spec.near,
+            spec.far,
+            depth=depth,
+            light_direction=look.light_direction,
+            light_color=look.light_color,
+            light_ambient=look.ambient,
+            light_diffuse=look.diffuse,
         )
         if look.brightness != 0.0 or look.contrast != 1.0:
-            image = type(image)(apply_photometric(image.rgb, look), image.depth, image.view, image.proj)
+            image = type(image)(
+                apply_photometric(image.rgb, look), image.depth, image.view, image.proj
+            )
         return image
 
     def _point_cloud(self, main_image) -> np.ndarray:
@@ -297,7 +333,9 @@ class ContactRichEnv(gym.Env):
         self.sim.set_color(self.floor, -1, look.floor_rgba)
         if look.table_texture is not None:
             if look.table_texture not in self._textures:
-                self._textures[look.table_texture] = self.sim.load_texture(asset_path(look.table_texture))
+                self._textures[look.table_texture] = self.sim.load_texture(
+                    asset_path(look.table_texture)
+                )
             self.sim.set_texture(self.table, -1, self._textures[look.table_texture])
         elif self._textures:
             self.sim.set_texture(self.table, -1, -1)

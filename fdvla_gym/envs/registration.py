@@ -34,4 +34,6 @@ def env_id_for(task: str) -> str:
     for name, env_id in zip(TASK_NAMES, ENV_IDS):
         if norm in (name.lower(), f"{name.lower()}v0"):
             return env_id
-    raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(TASK_NAMES)} (or ids {', '.join(ENV_IDS)})")
+    raise ValueError(
+        f"unknown task {task!r}; valid tasks: {', '.join(TASK_NAMES)} (or ids {', '.join(ENV_IDS)})"
+    )

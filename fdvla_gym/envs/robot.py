@@ -34,7 +34,12 @@ def dh_forward_kinematics(q: np.ndarray, flange_to_tcp: np.ndarray | None = None
     for theta, a, d, alpha in zip(q, UR5E_DH_A, UR5E_DH_D, UR5E_DH_ALPHA):
         ct, st, ca, sa = np.cos(theta), np.sin(theta), np.cos(alpha), np.sin(alpha)
         transform = transform @ np.array(
-            [[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st], [0, sa, ca, d], [0, 0, 0, 1]]
+            [
+                [ct, -st * ca, st * sa, a * ct],
+                [st, ct * ca, -ct * sa, a * st],
+                [0, sa, ca, d],
+                [0, 0, 0, 1],
+            ]
         )
     if flange_to_tcp is not None:
         transform = transform @ flange_to_tcp
@@ -63,7 +68,13 @@ class UR5e:
         base_position: where the robot base stands in the world.
     """
 
-    def __init__(self, sim: Sim, tool: str, base_position=(0.0, 0.0, 0.0), gains: ControllerGains | None = None):
+    def __init__(
+        self,
+        sim: Sim,
+        tool: str,
+        base_position=(0.0, 0.0, 0.0),
+        gains: ControllerGains | None = None,
+    ):
         self.sim = sim
         self.tool = tool
         self.body = sim.load_urdf(f"ur5e_{tool}.urdf", base_position=base_position, fixed_base=True)
@@ -81,7 +92,11 @@ class UR5e:
         sim.enable_ft_sensor(self.body, self.sensor_joint)
         sim.disable_motors(self.body, self.arm_joints)
         # mass beyond the sensor (tool + mount) for gravity compensation of the reading
-        self.tool_mass = sim.link_mass(self.body, self.tool_link) + sim.link_mass(self.body, self.tcp_link) + sim.link_mass(self.body, self.wrist_camera_link)
+        self.tool_mass = (
+            sim.link_mass(self.body, self.tool_link)
+            + sim.link_mass(self.body, self.tcp_link)
+            + sim.link_mass(self.body, self.wrist_camera_link)
+        )
         # centre of mass of what hangs beyond the sensor, in the sensor (tool mount) frame
         self.tool_com_in_sensor_frame = sim.link_local_com(self.body, self.tool_link)
         self.gains = gains or ControllerGains()
@@ -105,7 +120,9 @@ class UR5e:
         g = self.gains
         kt, kr = g.translational_stiffness, g.rotational_stiffness
         self._k_diag = np.array([kt, kt, kt, kr, kr, kr])
-        self._zeta = np.array([g.translational_damping_ratio] * 3 + [g.rotational_damping_ratio] * 3)
+        self._zeta = np.array(
+            [g.translational_damping_ratio] * 3 + [g.rotational_damping_ratio] * 3
+        )
         # until the first model refresh: damping for nominal effective masses
         nominal = np.array([g.translational_mass] * 3 + [g.rotational_inertia] * 3)
         self._damping = 2.0 * self._zeta * np.sqrt(self._k_diag * nominal)
@@ -114,7 +131,9 @@ class UR5e:
     def _flange_to_tcp(self) -> np.ndarray:
         flange_pos, flange_quat = self.sim.link_pose(self.body, self.flange_link)
         tcp_pos, tcp_quat = self.sim.link_pose(self.body, self.tcp_link)
-        return np.linalg.inv(geo.pose_matrix(flange_pos, flange_quat)) @ geo.pose_matrix(tcp_pos, tcp_quat)
+        return np.linalg.inv(geo.pose_matrix(flange_pos, flange_quat)) @ geo.pose_matrix(
+            tcp_pos, tcp_quat
+        )
 
     # ------------------------------------------------------------------ state
 
@@ -130,12 +149,16 @@ class UR5e:
         self.last_torques = np.zeros(self.n_dof)
         self._jac = None
 
-    def solve_ik(self, position: np.ndarray, quaternion: np.ndarray, tolerance_m: float = 1e-3) -> np.ndarray:
+    def solve_ik(
+        self, position: np.ndarray, quaternion: np.ndarray, tolerance_m: float = 1e-3
+    ) -> np.ndarray:
         """Joint angles that put the TCP at the pose (elbow up, near the home posture)."""
         self.sim.reset_joints(self.body, self.arm_joints, self.home_joints)
         q = self.home_joints
         for _ in range(4):
-            q = self.sim.inverse_kinematics(self.body, self.tcp_link, position, quaternion, self.home_joints, iterations=100)[: self.n_dof]
+            q = self.sim.inverse_kinematics(
+                self.body, self.tcp_link, position, quaternion, self.home_joints, iterations=100
+            )[: self.n_dof]
             self.sim.reset_joints(self.body, self.arm_joints, q)
             pos, _ = self.tcp_pose()
             if np.linalg.norm(pos - position) < tolerance_m:
@@ -159,7 +182,9 @@ class UR5e:
 
     # ------------------------------------------------------------------ control
 
-    def set_target(self, position: np.ndarray, quaternion: np.ndarray, duration_s: float | None = None) -> None:
+    def set_target(
+        self, position: np.ndarray, quaternion: np.ndarray, duration_s: float | None = None
+    ) -> None:
         """New impedance target. With ``duration_s`` the reference moves to it linearly over that
         time with matching velocity feed-forward (no tracking lag in free motion)."""
         position = np.asarray(position, dtype=float)
@@ -199,7 +224,9 @@ class UR5e:
             jac = sim.jacobian(self.body, self.tcp_link, q)
             pos, quat = self.tcp_pose()
             # orientation reference trails the target like the position reference
-            rot_err = geo.quat_error(self.target_quat, quat) - self._ff_ang * self._ff_steps_left * sim.dt
+            rot_err = (
+                geo.quat_error(self.target_quat, quat) - self._ff_ang * self._ff_steps_left * sim.dt
+            )
             self._err_ref = np.concatenate([self._ref_pos - pos, rot_err])
             self._ref_at_refresh = self._ref_pos.copy()
             self._ang_steps_at_refresh = self._ff_steps_left
@@ -209,7 +236,9 @@ class UR5e:
             mass = sim.mass_matrix(self.body, q)
             try:
                 lam = np.linalg.inv(jac @ np.linalg.solve(mass, jac.T))
-                self._damping = 2.0 * self._zeta * np.sqrt(self._k_diag * np.clip(np.diag(lam), 1e-4, None))
+                self._damping = (
+                    2.0 * self._zeta * np.sqrt(self._k_diag * np.clip(np.diag(lam), 1e-4, None))
+                )
             except np.linalg.LinAlgError:
                 pass
             self._jac = jac

@@ -107,7 +107,11 @@ class ForceTorqueSensor:
         true = self._compensate(raw[None], np.asarray(quat)[None])[0]
         self._last_true = true
         self._true[:] = true
-        self._measured[:] = self._corrupt(np.repeat(true[None], self.window, axis=0)) if self.noise is not None else true
+        self._measured[:] = (
+            self._corrupt(np.repeat(true[None], self.window, axis=0))
+            if self.noise is not None
+            else true
+        )
 
     def _bias_std(self) -> np.ndarray:
         n = self.noise
@@ -117,7 +121,9 @@ class ForceTorqueSensor:
         """(N, 6) external wrench on the tool from raw joint readings (N, 6) and tool quats (N, 4)."""
         x, y, z, w = quats.T
         # third row of each tool->world rotation = world z expressed in the tool frame
-        world_z_in_tool = np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1)
+        world_z_in_tool = np.stack(
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1
+        )
         gravity_force = -self.tool_mass * GRAVITY * world_z_in_tool
         # PyBullet reports the wrench the flange exerts on the tool, about the tool's centre of
         # mass. Statically it balances gravity (no moment about the COM) plus the external load:
@@ -138,7 +144,9 @@ class ForceTorqueSensor:
         n = self.noise
         rng = self._rng
         count = len(true)
-        white = rng.standard_normal((count, 6)) * np.array([n.white_force_std] * 3 + [n.white_torque_std] * 3)
+        white = rng.standard_normal((count, 6)) * np.array(
+            [n.white_force_std] * 3 + [n.white_torque_std] * 3
+        )
         kicks = rng.standard_normal((count, 6))
         alpha = self.dt / n.bias_time_constant_s
         bias_step = self._bias_std() * np.sqrt(2 * alpha)

@@ -69,7 +69,8 @@ class Sim:
 
             egl = pkgutil.get_loader("eglRenderer")
             self._egl_plugin = p.loadPlugin(
-                egl.get_filename() if egl else "eglRendererPlugin", "_eglRendererPlugin",
+                egl.get_filename() if egl else "eglRendererPlugin",
+                "_eglRendererPlugin",
                 physicsClientId=self.client,
             )
             self._renderer = p.ER_BULLET_HARDWARE_OPENGL
@@ -102,7 +103,11 @@ class Sim:
     # ------------------------------------------------------------------ bodies
 
     def load_urdf(
-        self, name: str, base_position=(0, 0, 0), base_orientation=(0, 0, 0, 1), fixed_base: bool = True
+        self,
+        name: str,
+        base_position=(0, 0, 0),
+        base_orientation=(0, 0, 0, 1),
+        fixed_base: bool = True,
     ) -> int:
         return p.loadURDF(
             asset_path(name),
@@ -124,7 +129,9 @@ class Sim:
     ) -> int:
         """A box body; ``mass=0`` makes it static."""
         col = (
-            p.createCollisionShape(p.GEOM_BOX, halfExtents=half_extents, physicsClientId=self.client)
+            p.createCollisionShape(
+                p.GEOM_BOX, halfExtents=half_extents, physicsClientId=self.client
+            )
             if collide
             else -1
         )
@@ -142,7 +149,9 @@ class Sim:
 
     def create_compound(
         self,
-        boxes: list[tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, ...]]],
+        boxes: list[
+            tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, ...]]
+        ],
         position,
         orientation=(0, 0, 0, 1),
         mass: float = 0.0,
@@ -151,16 +160,25 @@ class Sim:
         half = [b[0] for b in boxes]
         pos = [b[1] for b in boxes]
         col = p.createCollisionShapeArray(
-            [p.GEOM_BOX] * len(boxes), halfExtents=half, collisionFramePositions=pos,
+            [p.GEOM_BOX] * len(boxes),
+            halfExtents=half,
+            collisionFramePositions=pos,
             physicsClientId=self.client,
         )
         vis = p.createVisualShapeArray(
-            [p.GEOM_BOX] * len(boxes), halfExtents=half, visualFramePositions=pos,
-            rgbaColors=[b[2] for b in boxes], physicsClientId=self.client,
+            [p.GEOM_BOX] * len(boxes),
+            halfExtents=half,
+            visualFramePositions=pos,
+            rgbaColors=[b[2] for b in boxes],
+            physicsClientId=self.client,
         )
         return p.createMultiBody(
-            baseMass=mass, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
-            basePosition=position, baseOrientation=orientation, physicsClientId=self.client,
+            baseMass=mass,
+            baseCollisionShapeIndex=col,
+            baseVisualShapeIndex=vis,
+            basePosition=position,
+            baseOrientation=orientation,
+            physicsClientId=self.client,
         )
 
     def create_slider_body(
@@ -178,10 +196,28 @@ class Sim:
 
         The cap rests at joint position 0 and can be pushed down by ``travel`` metres.
         """
-        base_col = p.createCollisionShape(p.GEOM_BOX, halfExtents=base_half_extents, physicsClientId=self.client)
-        base_vis = p.createVisualShape(p.GEOM_BOX, halfExtents=base_half_extents, rgbaColor=base_rgba, physicsClientId=self.client)
-        cap_col = p.createCollisionShape(p.GEOM_CYLINDER, radius=cap_half_extents[0], height=2 * cap_half_extents[2], physicsClientId=self.client)
-        cap_vis = p.createVisualShape(p.GEOM_CYLINDER, radius=cap_half_extents[0], length=2 * cap_half_extents[2], rgbaColor=cap_rgba, physicsClientId=self.client)
+        base_col = p.createCollisionShape(
+            p.GEOM_BOX, halfExtents=base_half_extents, physicsClientId=self.client
+        )
+        base_vis = p.createVisualShape(
+            p.GEOM_BOX,
+            halfExtents=base_half_extents,
+            rgbaColor=base_rgba,
+            physicsClientId=self.client,
+        )
+        cap_col = p.createCollisionShape(
+            p.GEOM_CYLINDER,
+            radius=cap_half_extents[0],
+            height=2 * cap_half_extents[2],
+            physicsClientId=self.client,
+        )
+        cap_vis = p.createVisualShape(
+            p.GEOM_CYLINDER,
+            radius=cap_half_extents[0],
+            length=2 * cap_half_extents[2],
+            rgbaColor=cap_rgba,
+            physicsClientId=self.client,
+        )
         body = p.createMultiBody(
             baseMass=0.0,
             baseCollisionShapeIndex=base_col,
@@ -199,12 +235,16 @@ class Sim:
             linkJointAxis=[(0, 0, 1)],
             physicsClientId=self.client,
         )
-        p.changeDynamics(body, 0, jointLowerLimit=-travel, jointUpperLimit=0.0, physicsClientId=self.client)
+        p.changeDynamics(
+            body, 0, jointLowerLimit=-travel, jointUpperLimit=0.0, physicsClientId=self.client
+        )
         # the cap is moved only by the spring/latch forces the task applies (no default motor)
         p.setJointMotorControl2(body, 0, p.VELOCITY_CONTROL, force=0.0, physicsClientId=self.client)
         return body
 
-    def remove_collisions_between(self, body_a: int, body_b: int, link_a: int = -1, link_b: int = -1) -> None:
+    def remove_collisions_between(
+        self, body_a: int, body_b: int, link_a: int = -1, link_b: int = -1
+    ) -> None:
         p.setCollisionFilterPair(body_a, body_b, link_a, link_b, 0, physicsClientId=self.client)
 
     def set_dynamics(self, body: int, link: int = -1, **kwargs) -> None:
@@ -249,11 +289,25 @@ class Sim:
         """Centre of mass of a link in its URDF link frame."""
         return np.asarray(p.getDynamicsInfo(body, link, physicsClientId=self.client)[3])
 
-    def attach_fixed(self, parent_body: int, parent_link: int, child_body: int, parent_offset=(0, 0, 0), max_force: float = 1e4) -> int:
+    def attach_fixed(
+        self,
+        parent_body: int,
+        parent_link: int,
+        child_body: int,
+        parent_offset=(0, 0, 0),
+        max_force: float = 1e4,
+    ) -> int:
         """Rigidly attach ``child_body`` (its base) to a link, e.g. a load hung on the tool."""
         cid = p.createConstraint(
-            parent_body, parent_link, child_body, -1, p.JOINT_FIXED, (0, 0, 0),
-            list(parent_offset), (0, 0, 0), physicsClientId=self.client,
+            parent_body,
+            parent_link,
+            child_body,
+            -1,
+            p.JOINT_FIXED,
+            (0, 0, 0),
+            list(parent_offset),
+            (0, 0, 0),
+            physicsClientId=self.client,
         )
         p.changeConstraint(cid, maxForce=max_force, physicsClientId=self.client)
         return cid
@@ -271,7 +325,10 @@ class Sim:
     def disable_motors(self, body: int, joints) -> None:
         """Turn off PyBullet's default velocity motors so joints are torque driven."""
         p.setJointMotorControlArray(
-            body, list(joints), p.VELOCITY_CONTROL, forces=[0.0] * len(joints),
+            body,
+            list(joints),
+            p.VELOCITY_CONTROL,
+            forces=[0.0] * len(joints),
             physicsClientId=self.client,
         )
 
@@ -282,22 +339,35 @@ class Sim:
 
     def set_torques(self, body: int, joints, torques) -> None:
         p.setJointMotorControlArray(
-            body, joints, p.TORQUE_CONTROL, forces=list(map(float, torques)),
+            body,
+            joints,
+            p.TORQUE_CONTROL,
+            forces=list(map(float, torques)),
             physicsClientId=self.client,
         )
 
     def set_joint_force(self, body: int, joint: int, force: float) -> None:
-        p.setJointMotorControl2(body, joint, p.TORQUE_CONTROL, force=float(force), physicsClientId=self.client)
+        p.setJointMotorControl2(
+            body, joint, p.TORQUE_CONTROL, force=float(force), physicsClientId=self.client
+        )
 
     def hold_joint(self, body: int, joint: int, position: float, max_force: float) -> None:
         """Position-hold a joint with a force cap (e.g. a latch)."""
         p.setJointMotorControl2(
-            body, joint, p.POSITION_CONTROL, targetPosition=float(position), force=float(max_force),
-            positionGain=1.0, velocityGain=1.0, physicsClientId=self.client,
+            body,
+            joint,
+            p.POSITION_CONTROL,
+            targetPosition=float(position),
+            force=float(max_force),
+            positionGain=1.0,
+            velocityGain=1.0,
+            physicsClientId=self.client,
         )
 
     def release_joint(self, body: int, joint: int) -> None:
-        p.setJointMotorControl2(body, joint, p.VELOCITY_CONTROL, force=0.0, physicsClientId=self.client)
+        p.setJointMotorControl2(
+            body, joint, p.VELOCITY_CONTROL, force=0.0, physicsClientId=self.client
+        )
 
     def joint_position(self, body: int, joint: int) -> tuple[float, float]:
         s = p.getJointState(body, joint, physicsClientId=self.client)
@@ -312,7 +382,9 @@ class Sim:
 
     def inverse_dynamics(self, body: int, q, qd, qdd) -> np.ndarray:
         return np.asarray(
-            p.calculateInverseDynamics(body, list(q), list(qd), list(qdd), physicsClientId=self.client)
+            p.calculateInverseDynamics(
+                body, list(q), list(qd), list(qdd), physicsClientId=self.client
+            )
         )
 
     def mass_matrix(self, body: int, q) -> np.ndarray:
@@ -329,24 +401,37 @@ class Sim:
     def link_pose(self, body: int, link: int, velocity: bool = False):
         """World pose of a link's URDF frame: (pos (3,), quat xyzw (4,)[, lin vel, ang vel])."""
         s = p.getLinkState(
-            body, link, computeLinkVelocity=int(velocity), computeForwardKinematics=1,
+            body,
+            link,
+            computeLinkVelocity=int(velocity),
+            computeForwardKinematics=1,
             physicsClientId=self.client,
         )
         if velocity:
             return np.asarray(s[4]), np.asarray(s[5]), np.asarray(s[6]), np.asarray(s[7])
         return np.asarray(s[4]), np.asarray(s[5])
 
-    def inverse_kinematics(self, body: int, link: int, position, orientation, rest_poses, iterations: int = 50):
+    def inverse_kinematics(
+        self, body: int, link: int, position, orientation, rest_poses, iterations: int = 50
+    ):
         return np.asarray(
             p.calculateInverseKinematics(
-                body, link, list(position), list(orientation), restPoses=list(rest_poses),
-                maxNumIterations=iterations, residualThreshold=1e-5, physicsClientId=self.client,
+                body,
+                link,
+                list(position),
+                list(orientation),
+                restPoses=list(rest_poses),
+                maxNumIterations=iterations,
+                residualThreshold=1e-5,
+                physicsClientId=self.client,
             )
         )
 
     # ------------------------------------------------------------------ contacts
 
-    def contacts(self, body_a: int, body_b: int, link_a: int | None = None, link_b: int | None = None) -> list[tuple]:
+    def contacts(
+        self, body_a: int, body_b: int, link_a: int | None = None, link_b: int | None = None
+    ) -> list[tuple]:
         kwargs = {}
         if link_a is not None:
             kwargs["linkIndexA"] = link_a
@@ -392,7 +477,9 @@ class Sim:
     ) -> CameraImage:
         """Render one camera with shadows off (rendering dominates step time)."""
         view = p.computeViewMatrix(eye, target, up, physicsClientId=self.client)
-        proj = p.computeProjectionMatrixFOV(fov_deg, width / height, near, far, physicsClientId=self.client)
+        proj = p.computeProjectionMatrixFOV(
+            fov_deg, width / height, near, far, physicsClientId=self.client
+        )
         flags = p.ER_NO_SEGMENTATION_MASK
         _, _, rgba, depth_buf, _ = p.getCameraImage(
             width,

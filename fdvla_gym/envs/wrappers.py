@@ -19,7 +19,9 @@ class StateForceObservation(gym.ObservationWrapper):
         super().__init__(env)
         inner = env.observation_space
         if not isinstance(inner, spaces.Dict) or "state" not in inner.spaces:
-            raise ValueError("StateForceObservation needs an fdvla_gym env with a 'state' observation")
+            raise ValueError(
+                "StateForceObservation needs an fdvla_gym env with a 'state' observation"
+            )
         view: dict[str, spaces.Box] = {"state": inner["state"]}
         if "force" in inner.spaces:
             window, axes = inner["force"].shape

@@ -1,10 +1,8 @@
 """The wrist F/T sensor: weights read as weights, and the ur5e profile's noise is as documented."""
 
-import gymnasium as gym
 import numpy as np
 import pytest
 
-from fdvla_gym import ENV_IDS
 from fdvla_gym.envs.robot import UR5e
 from fdvla_gym.envs.sensors import GRAVITY, ForceTorqueSensor, FTNoiseProfile
 from fdvla_gym.envs.sim import Sim
@@ -150,8 +148,16 @@ def test_contact_excites_ringing():
     profile = FTNoiseProfile.ur5e()
     sensor = ForceTorqueSensor(_FakeSim(), _ConstantRobot(np.zeros(6)), "ur5e", 240)
     sensor.reset(np.random.default_rng(0))
-    sensor.noise = FTNoiseProfile(**{**profile.as_dict(), "white_force_std": 0.0, "white_torque_std": 0.0,
-                                     "bias_force_std": 0.0, "bias_torque_std": 0.0, "force_resolution": 1e-6})
+    sensor.noise = FTNoiseProfile(
+        **{
+            **profile.as_dict(),
+            "white_force_std": 0.0,
+            "white_torque_std": 0.0,
+            "bias_force_std": 0.0,
+            "bias_torque_std": 0.0,
+            "force_resolution": 1e-6,
+        }
+    )
     sensor._bias[:] = 0
     sensor.robot.raw = np.array([0, 0, -10.0, 0, 0, 0])  # a 10 N contact appears
     for _ in range(240):

@@ -19,11 +19,11 @@ DOWN_QUAT = np.array([np.sqrt(0.5), -np.sqrt(0.5), 0.0, 0.0])
 class Task(ABC):
     """One contact-rich task. The env calls the hooks in this order::
 
-        build(sim, robot, sensor)            once, before the base state is saved
-        reset(rng) -> (tcp_position, quat)   every episode, after the base state is restored
-        on_physics_step()                    every physics step (springs, latches)
-        on_control_step()                    every control step (erasing, bookkeeping)
-        reward(), is_success(), metrics()    after each control step
+    build(sim, robot, sensor)            once, before the base state is saved
+    reset(rng) -> (tcp_position, quat)   every episode, after the base state is restored
+    on_physics_step()                    every physics step (springs, latches)
+    on_control_step()                    every control step (erasing, bookkeeping)
+    reward(), is_success(), metrics()    after each control step
     """
 
     name: str = ""
@@ -90,7 +90,9 @@ class Expert(ABC):
 
     # helpers shared by the experts -------------------------------------------------------
 
-    def move_toward(self, target_pos: np.ndarray, max_step_m: float, gain: float = 1.0) -> np.ndarray:
+    def move_toward(
+        self, target_pos: np.ndarray, max_step_m: float, gain: float = 1.0
+    ) -> np.ndarray:
         """Action translating the controller target toward ``target_pos`` (capped per step)."""
         robot = self.task.robot
         delta = (np.asarray(target_pos) - robot.target_pos) * gain
@@ -101,7 +103,9 @@ class Expert(ABC):
         action[:3] = delta / robot.max_translation_m
         return np.clip(action, -1.0, 1.0)
 
-    def orientation_hold(self, action: np.ndarray, target_quat: np.ndarray = DOWN_QUAT) -> np.ndarray:
+    def orientation_hold(
+        self, action: np.ndarray, target_quat: np.ndarray = DOWN_QUAT
+    ) -> np.ndarray:
         """Add a rotation command that keeps the target orientation at ``target_quat``."""
         from fdvla_gym.envs import geometry as geo
 

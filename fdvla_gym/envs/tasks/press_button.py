@@ -67,13 +67,17 @@ class PressButtonTask(Task):
         self.travel = self.latch_depth + TRAVEL_BEYOND_LATCH_M
         # the housing sits on the table; a taller housing is modelled by raising the body
         base_z = housing_half_height
-        self.sim.reset_body_pose(self.button, (x, y, base_z + (housing_half_height - HOUSING_HALF[2])))
+        self.sim.reset_body_pose(
+            self.button, (x, y, base_z + (housing_half_height - HOUSING_HALF[2]))
+        )
         self.sim.set_dynamics(self.button, 0, jointLowerLimit=-self.travel, jointUpperLimit=0.0)
         self.sim.reset_joints(self.button, [0], [0.0])
         self.sim.release_joint(self.button, 0)
         self.latched = False
         self.max_depth = 0.0
-        start = np.array([x + rng.uniform(-0.1, 0.1), y + rng.uniform(-0.1, 0.1), rng.uniform(0.2, 0.28)])
+        start = np.array(
+            [x + rng.uniform(-0.1, 0.1), y + rng.uniform(-0.1, 0.1), rng.uniform(0.2, 0.28)]
+        )
         return start, DOWN_QUAT.copy()
 
     # ------------------------------------------------------------------ physics
@@ -94,7 +98,9 @@ class PressButtonTask(Task):
         if not self.latched and depth >= latch:
             self.latched = True
             # the latch: the cap can no longer come back above the latch depth
-            self.sim.set_dynamics(self.button, 0, jointLowerLimit=-self.travel, jointUpperLimit=-latch + 2e-4)
+            self.sim.set_dynamics(
+                self.button, 0, jointLowerLimit=-self.travel, jointUpperLimit=-latch + 2e-4
+            )
         if self.latched:
             up_force = LATCHED_SPRING_N_PER_M * max(depth - latch, 0.0)
         else:
@@ -110,7 +116,11 @@ class PressButtonTask(Task):
         return float(tcp[2] - (self.cap_top_z() - self.depth()))
 
     def is_success(self) -> bool:
-        return bool(self.latched and self.depth() >= self.latch_depth - 1e-3 and self.tool_clearance() > 0.005)
+        return bool(
+            self.latched
+            and self.depth() >= self.latch_depth - 1e-3
+            and self.tool_clearance() > 0.005
+        )
 
     def reward(self) -> float:
         tcp, _ = self.robot.tcp_pose()
@@ -118,7 +128,9 @@ class PressButtonTask(Task):
         lateral = np.linalg.norm(tcp[:2] - pos[:2])
         reach = -lateral - 0.5 * max(self.tool_clearance(), 0.0)
         press = 2.0 * min(self.max_depth / self.latch_depth, 1.0)
-        return float(reach + press + (3.0 if self.latched else 0.0) + (5.0 if self.is_success() else 0.0))
+        return float(
+            reach + press + (3.0 if self.latched else 0.0) + (5.0 if self.is_success() else 0.0)
+        )
 
     def metrics(self) -> dict[str, Any]:
         return {

@@ -1,0 +1,190 @@
+"""stable-baselines3 agents (SAC, PPO) on the state + force view of the envs.
+
+Training: :func:`train_rl` (``fdvla-gym train --agent sac --task PressButton --timesteps N``).
+Checkpoints use the package layout: ``config.json`` + ``model.safetensors`` holding the SB3
+policy's state dict (no pickle); :func:`load` rebuilds the SB3 model and loads the weights.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fdvla_gym.agents.base import (
+    WEIGHTS_FILE,
+    check_required_keys,
+    load_safetensors_checked,
+    register_agent,
+    write_checkpoint_config,
+)
+
+ALGORITHMS = ("sac", "ppo")
+
+
+@dataclass
+class RLConfig:
+    """SB3 agent settings. ``task`` fixes the observation/action spaces of the policy."""
+
+    algorithm: str = "sac"
+    task: str = "PressButton"
+    force_sensor: str = "ur5e"
+    force_window: int = 24
+    seed: int = 0
+    learning_rate: float = 3e-4
+    net_arch: list[int] = field(default_factory=lambda: [256, 256])
+    # SAC
+    buffer_size: int = 200_000
+    learning_starts: int = 1000
+    batch_size: int = 256
+    # PPO
+    n_steps: int = 1024
+
+    def __post_init__(self) -> None:
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
+        if self.force_sensor not in ("ur5e", "ideal", "none"):
+            raise ValueError(
+                f"force_sensor must be 'ur5e', 'ideal' or 'none', got {self.force_sensor!r}"
+            )
+        for name in ("learning_rate", "buffer_size", "batch_size", "n_steps", "force_window"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.learning_starts < 0:
+            raise ValueError(f"learning_starts must be >= 0, got {self.learning_starts}")
+        from fdvla_gym.envs.registration import env_id_for
+
+        env_id_for(self.task)  # raises a clear error for an unknown task
+
+
+class SB3Agent:
+    """An SB3 policy acting through ``act(obs)`` on the normal env observation."""
+
+    def __init__(self, config: RLConfig, model: Any = None) -> None:
+        from fdvla_gym.envs.wrappers import make_sb3_env
+
+        self.config = config
+        self.name = config.algorithm
+        self.requires = frozenset(
+            {"state", "force"} if config.force_sensor != "none" else {"state"}
+        )
+        self.env = make_sb3_env(
+            config.task, force_sensor=config.force_sensor, force_window=config.force_window
+        )
+        self.model = model if model is not None else self._build_model()
+
+    def _build_model(self) -> Any:
+        import stable_baselines3 as sb3
+
+        cfg = self.config
+        policy_kwargs = {"net_arch": list(cfg.net_arch)}
+        if cfg.algorithm == "sac":
+            return sb3.SAC(
+                "MultiInputPolicy",
+                self.env,
+                learning_rate=cfg.learning_rate,
+                buffer_size=cfg.buffer_size,
+                learning_starts=cfg.learning_starts,
+                batch_size=cfg.batch_size,
+                seed=cfg.seed,
+                policy_kwargs=policy_kwargs,
+                device="cpu",
+                verbose=0,
+            )
+        return sb3.PPO(
+            "MultiInputPolicy",
+            self.env,
+            learning_rate=cfg.learning_rate,
+            n_steps=cfg.n_steps,
+            batch_size=min(cfg.batch_size, cfg.n_steps),
+            seed=cfg.seed,
+            policy_kwargs=policy_kwargs,
+            device="cpu",
+            verbose=0,
+        )
+
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self.model.set_random_seed(seed)
+
+    def _view(self, obs: Mapping[str, Any]) -> dict[str, np.ndarray]:
+        check_required_keys(self.name, self.requires, obs)
+        view = {"state": np.asarray(obs["state"], dtype=np.float32)}
+        if "force" in self.requires:
+            view["force"] = np.asarray(obs["force"], dtype=np.float32).reshape(-1)
+        return view
+
+    def act(self, obs: Mapping[str, Any]) -> np.ndarray:
+        action, _ = self.model.predict(self._view(obs), deterministic=True)
+        return np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+
+    def learn(self, timesteps: int, progress_bar: bool = False) -> None:
+        self.model.learn(total_timesteps=int(timesteps), progress_bar=progress_bar)
+
+    def save(self, directory: str | Path) -> Path:
+        from safetensors.torch import save_file
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        state = {
+            k: v.detach().cpu().contiguous() for k, v in self.model.policy.state_dict().items()
+        }
+        tmp = directory / (WEIGHTS_FILE + ".tmp")
+        save_file(state, str(tmp))
+        tmp.replace(directory / WEIGHTS_FILE)
+        write_checkpoint_config(directory, self.name, asdict(self.config))
+        return directory
+
+
+def _factory(algorithm: str):
+    def make(**overrides: Any) -> SB3Agent:
+        overrides.pop("preset", None)  # presets do not apply to RL agents
+        return SB3Agent(RLConfig(algorithm=algorithm, **overrides))
+
+    return make
+
+
+def load(directory: Path, payload: dict) -> SB3Agent:
+    from fdvla_gym.agents.base import CheckpointError
+
+    try:
+        config = RLConfig(**payload["config"])
+    except TypeError as err:
+        raise CheckpointError(f"{directory}/config.json has an invalid RL config: {err}") from err
+    agent = SB3Agent(config)
+    state = load_safetensors_checked(directory / WEIGHTS_FILE)
+    try:
+        agent.model.policy.load_state_dict(state)
+    except RuntimeError as err:
+        raise CheckpointError(
+            f"weights in {directory} do not fit the {config.algorithm} policy: {err}"
+        ) from err
+    return agent
+
+
+def train_rl(
+    algorithm: str,
+    task: str,
+    timesteps: int,
+    out_dir: str | Path,
+    seed: int = 0,
+    progress: bool = True,
+    **overrides: Any,
+) -> SB3Agent:
+    """Train an SB3 agent on ``task`` for ``timesteps`` env steps and save it to ``out_dir``."""
+    agent = SB3Agent(RLConfig(algorithm=algorithm, task=task, seed=seed, **overrides))
+    agent.learn(timesteps, progress_bar=progress)
+    agent.save(out_dir)
+    return agent
+
+
+for _algorithm in ALGORITHMS:
+    register_agent(
+        _algorithm,
+        _factory(_algorithm),
+        load,
+        description=f"stable-baselines3 {_algorithm.upper()} on state + force",
+    )

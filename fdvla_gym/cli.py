@@ -1,0 +1,210 @@
+"""The ``fdvla-gym`` command line: collect, train, eval, benchmark, and listings."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+from fdvla_gym.spec import APPEARANCE_MODES, FORCE_SENSOR_PROFILES
+
+
+def _cmd_envs(args: argparse.Namespace) -> int:
+    from fdvla_gym import ENV_IDS
+
+    for env_id in ENV_IDS:
+        print(env_id)
+    return 0
+
+
+def _cmd_agents(args: argparse.Namespace) -> int:
+    from fdvla_gym import agents
+
+    for name, description in agents.describe().items():
+        print(f"{name:20s} {description}")
+    return 0
+
+
+def _cmd_collect(args: argparse.Namespace) -> int:
+    from fdvla_gym.data import collect
+
+    report = collect(
+        task=args.task,
+        episodes=args.episodes,
+        out=args.out,
+        seed_start=args.seed_start,
+        appearance=args.appearance,
+        image_size=args.image_size,
+        obs_mode=args.obs_mode,
+        progress=not args.quiet,
+    )
+    print(json.dumps(report, indent=2, default=str))
+    return 0
+
+
+RL_AGENTS = ("sac", "ppo")
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    if args.agent in RL_AGENTS:
+        if not args.task:
+            raise SystemExit(
+                "error: --task is required to train an RL agent (e.g. --task PressButton)"
+            )
+        from fdvla_gym.agents.rl import train_rl
+
+        out = args.out or f"outputs/train/{args.agent}_{args.task}"
+        train_rl(
+            args.agent, args.task, args.timesteps, out, seed=args.seed, progress=not args.quiet
+        )
+        print(f"saved {args.agent} checkpoint to {out}")
+        return 0
+    if not args.data:
+        raise SystemExit(
+            f"error: --data is required to train {args.agent!r} (a dataset from 'fdvla-gym collect')"
+        )
+    from fdvla_gym.train import train_agent
+
+    out = args.out or f"outputs/train/{args.agent}"
+    result = train_agent(
+        args.agent,
+        args.data,
+        preset=args.preset,
+        steps=args.steps,
+        out_dir=out,
+        resume=args.resume,
+        seed=args.seed,
+        progress=not args.quiet,
+    )
+    print(json.dumps(result, indent=2, default=str))
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from fdvla_gym.evaluate import EVAL_SEED_START, evaluate
+
+    report = evaluate(
+        args.agent,
+        args.task,
+        episodes=args.episodes,
+        seed_start=args.seed_start if args.seed_start is not None else EVAL_SEED_START,
+        workers=args.workers,
+        appearance=args.appearance,
+        force_sensor=args.force_sensor,
+        image_size=args.image_size,
+        videos=args.videos,
+        out=args.out,
+    )
+    low, high = report["wilson_95"]
+    print(
+        f"{report['agent']} on {report['task']} ({args.appearance}, force_sensor={args.force_sensor}): "
+        f"{report['successes']}/{report['episodes']} = {report['success_rate']:.1%} "
+        f"(95% CI {low:.1%}-{high:.1%})"
+    )
+    if args.out:
+        print(f"wrote {args.out}/eval.json")
+    return 0
+
+
+def _cmd_benchmark(args: argparse.Namespace) -> int:
+    from fdvla_gym.benchmark import run_benchmark
+
+    run_benchmark(
+        preset=args.preset,
+        out=args.out,
+        tasks=args.tasks,
+        agents=args.agents,
+        progress=not args.quiet,
+    )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fdvla-gym",
+        description="Force-aware VLA environments and agents (FD-VLA) in PyBullet.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("envs", help="list the registered environment ids")
+    p.set_defaults(func=_cmd_envs)
+    p = sub.add_parser("agents", help="list the registered agents")
+    p.set_defaults(func=_cmd_agents)
+
+    p = sub.add_parser("collect", help="record scripted-expert demos as a LeRobot v3 dataset")
+    p.add_argument("--task", required=True, help="InsertPlug, CleanWhiteboard or PressButton")
+    p.add_argument("--episodes", type=int, default=50, help="successful episodes to keep")
+    p.add_argument("--out", required=True, help="dataset directory (resumed if it exists)")
+    p.add_argument("--seed-start", type=int, default=0)
+    p.add_argument("--appearance", default="default", choices=APPEARANCE_MODES)
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument(
+        "--obs-mode",
+        default="rgb",
+        choices=("rgb", "pointcloud"),
+        help="pointcloud also stores DP3's point clouds",
+    )
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_collect)
+
+    p = sub.add_parser(
+        "train", help="train an agent on demos (VLA family, dp3) or by RL (sac, ppo)"
+    )
+    p.add_argument("--agent", required=True)
+    p.add_argument("--data", help="dataset directory (for imitation agents)")
+    p.add_argument("--task", help="task for RL agents")
+    p.add_argument("--preset", default="cpu", choices=("smoke", "cpu", "paper"))
+    p.add_argument(
+        "--steps", type=int, default=None, help="optimizer steps (default: the preset's)"
+    )
+    p.add_argument("--timesteps", type=int, default=20_000, help="env steps for RL agents")
+    p.add_argument("--out", help="checkpoint directory")
+    p.add_argument(
+        "--resume", action="store_true", help="continue from the last checkpoint in --out"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser(
+        "eval", help="success rate with a 95%% Wilson interval on fixed evaluation seeds"
+    )
+    p.add_argument("--agent", required=True, help="checkpoint directory or agent name")
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=int, default=30)
+    p.add_argument("--seed-start", type=int, default=None)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--appearance", default="default", choices=APPEARANCE_MODES)
+    p.add_argument("--force-sensor", default="ur5e", choices=FORCE_SENSOR_PROFILES)
+    p.add_argument("--image-size", type=int, default=None)
+    p.add_argument("--videos", type=int, default=0, help="record the first N episodes as MP4")
+    p.add_argument("--out", default=None, help="directory for eval.json (and videos/)")
+    p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser(
+        "benchmark", help="the paper's comparison: demos, training, evaluation, tables"
+    )
+    p.add_argument("--preset", default="smoke", choices=("smoke", "cpu", "paper"))
+    p.add_argument("--out", default="results")
+    p.add_argument("--tasks", nargs="*", default=None)
+    p.add_argument("--agents", nargs="*", default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_benchmark)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted; everything saved so far is kept", file=sys.stderr)
+        return 130
+    except (ValueError, FileNotFoundError, PermissionError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
