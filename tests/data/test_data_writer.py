@@ -387,3 +387,39 @@ def test_reader_errors(tmp_path, dataset):
     with pytest.raises(DatasetError, match="not valid JSON"):
         LeRobotV3Dataset(root)
     assert issubclass(DatasetError, ValueError)
+
+
+def test_loads_with_lerobot_hf_features(dataset):
+    """HF datasets (what LeRobot loads the data with) reads our parquet with the features LeRobot
+    derives from info.json: Image, fixed-length Sequence, Array2D, Value."""
+    datasets = pytest.importorskip("datasets")
+    root, episodes = dataset
+    info = json.loads((root / "meta/info.json").read_text())
+    hf = {}
+    for key, ft in info["features"].items():
+        shape = tuple(ft["shape"])
+        if ft["dtype"] == "image":
+            hf[key] = datasets.Image()
+        elif shape == (1,):
+            hf[key] = datasets.Value(ft["dtype"])
+        elif len(shape) == 1:
+            hf[key] = datasets.Sequence(length=shape[0], feature=datasets.Value(ft["dtype"]))
+        else:
+            hf[key] = datasets.Array2D(shape=shape, dtype=ft["dtype"])
+    files = sorted(str(p) for p in (root / "data").rglob("*.parquet"))
+    ds = datasets.load_dataset(
+        "parquet", data_files=files, split="train", features=datasets.Features(hf)
+    )
+    flat = [f for ep in episodes for f in ep]
+    assert len(ds) == len(flat)
+    row = ds[7]
+    np.testing.assert_array_equal(
+        np.asarray(row["observation.images.main"]), flat[7]["observation.images.main"]
+    )
+    np.testing.assert_array_equal(
+        np.asarray(row["observation.force"], np.float32), flat[7]["observation.force"]
+    )
+    np.testing.assert_array_equal(
+        np.asarray(row["observation.state"], np.float32), flat[7]["observation.state"]
+    )
+    assert row["index"] == 7
