@@ -119,3 +119,27 @@ def test_render_rgb_array():
     frame = env.render()
     assert frame.shape == (256, 256, 3) and frame.dtype == np.uint8
     env.close()
+
+
+def _expert_states(env, seed, steps=40):
+    obs, _ = env.reset(seed=seed)
+    expert = env.unwrapped.make_expert(seed=seed)
+    states = [obs["state"]]
+    for _ in range(steps):
+        obs, _, terminated, truncated, _ = env.step(expert.act(obs))
+        states.append(obs["state"])
+        if terminated or truncated:
+            break
+    return np.array(states)
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_reset_does_not_depend_on_earlier_episodes(env_id):
+    """A seed replays bitwise in a fresh env and in one that already ran contact-rich episodes."""
+    fresh = gym.make(env_id, obs_mode="state")
+    used = gym.make(env_id, obs_mode="state")
+    for seed in (1, 2):
+        _expert_states(used, seed, steps=60)
+    assert np.array_equal(_expert_states(fresh, 7), _expert_states(used, 7))
+    fresh.close()
+    used.close()
