@@ -76,7 +76,9 @@ def farthest_point_sample_indices(
         raise ValueError("cannot sample from an empty point cloud")
     if not 0 <= start_index < num:
         raise ValueError(f"start_index {start_index} out of range for {num} points")
-    xyz = points[..., :3].float()
+    # coordinate planes (B, N): elementwise ops on them are far faster than on (B, N, 3)
+    xt = points[..., :3].float().transpose(1, 2).contiguous()  # (B, 3, N)
+    px, py, pz = xt[:, 0], xt[:, 1], xt[:, 2]
     device = points.device
     if mask is None:
         valid = torch.ones(b, num, dtype=torch.bool, device=device)
@@ -88,7 +90,7 @@ def farthest_point_sample_indices(
 
     # first valid point at or after start_index (wrapping around)
     order = (torch.arange(num, device=device) - start_index) % num  # rank of each index
-    rank = torch.where(valid, order, torch.full_like(order, num).expand(b, num))
+    rank = torch.where(valid, order, torch.full_like(order, num))
     current = rank.argmin(dim=1)  # (B,)
 
     idx = torch.empty(b, n, dtype=torch.long, device=device)
@@ -97,8 +99,8 @@ def farthest_point_sample_indices(
     rows = torch.arange(b, device=device)
     for i in range(n):
         idx[:, i] = current
-        chosen = xyz[rows, current]  # (B, 3)
-        dist = ((xyz - chosen[:, None, :]) ** 2).sum(dim=-1)  # (B, N)
+        c = xt[rows, :, current]  # (B, 3)
+        dist = (px - c[:, 0:1]).square_() + (py - c[:, 1:2]).square_() + (pz - c[:, 2:3]).square_()
         min_dist = torch.where(valid, torch.minimum(min_dist, dist), neg)
         current = min_dist.argmax(dim=1)
 

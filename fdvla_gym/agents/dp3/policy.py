@@ -268,7 +268,10 @@ class DP3Agent:
             for key, value in stats[feature].items():
                 if isinstance(value, torch.Tensor):
                     value = value.detach().cpu().numpy()
-                entry[key] = np.asarray(value, dtype=np.float64)
+                try:
+                    entry[key] = np.asarray(value, dtype=np.float64)
+                except (TypeError, ValueError):
+                    continue  # a non-numeric entry is not needed (only min/max are used)
             kept[feature] = entry
         self.state_normalizer, self.action_normalizer = state_norm, action_norm
         self.point_normalizer = point_norm
@@ -296,9 +299,14 @@ class DP3Agent:
     def _global_cond(
         self, model: DP3Model, points: torch.Tensor, state: torch.Tensor
     ) -> torch.Tensor:
-        """Raw points (B, T, N, C), raw state (B, T, D) -> global condition (B, T * 128)."""
+        """Raw points (B, T or 1, N, C), raw state (B, T, D) -> global condition (B, T * 128).
+
+        A single cloud (T = 1) is sampled once and shared by all T observation steps.
+        """
         b, t, n, c = points.shape
         pts = self.prepare_points(points.reshape(b * t, n, c)).reshape(b, t, -1, 3)
+        if t == 1 and state.shape[1] > 1:
+            pts = pts.expand(-1, state.shape[1], -1, -1)
         return model.encode_obs(pts, self.state_normalizer.normalize(state.float()))
 
     def _obs_tensors(
@@ -321,13 +329,13 @@ class DP3Agent:
                     stacklevel=3,
                 )
                 self._warned_single_cloud = True
-            points = points[:, None].expand(-1, n, -1, -1)
+            points = points[:, None]  # (B, 1, N, 3), shared by the steps in _global_cond
         if points.ndim != 4 or state.ndim != 3:
             raise ValueError(
                 f"expected {POINT_CLOUD_FEATURE} (B, T_obs, N, 3) and {STATE_FEATURE} (B, T_obs, D), "
                 f"got {tuple(points.shape)} and {tuple(state.shape)}"
             )
-        if points.shape[1] < n or state.shape[1] < n:
+        if (points.shape[1] < n and points.shape[1] != 1) or state.shape[1] < n:
             raise ValueError(
                 f"need n_obs_steps={n} observation steps, got point_cloud T={points.shape[1]}, "
                 f"state T={state.shape[1]}"
