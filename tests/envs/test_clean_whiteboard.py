@@ -132,7 +132,10 @@ def test_board_height_is_randomised(env):
 
 
 @pytest.mark.slow
-def test_success_rates_statistics(env):
+def test_success_rates_statistics(env, request):
+    # not run by default (minutes): ``pytest -m slow tests/envs/test_clean_whiteboard.py``
+    if "slow" not in (request.config.getoption("markexpr") or ""):
+        pytest.skip("statistical check; run with -m slow")
     force = sum(_run_expert(env, s)[0]["is_success"] for s in range(100))
     open_loop = sum(_run_expert(env, s, use_force=False)[0]["is_success"] for s in range(100))
     rng = np.random.default_rng(0)
