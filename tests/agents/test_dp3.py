@@ -21,8 +21,6 @@ from fdvla_gym.agents.dp3 import (
 )
 from fdvla_gym.spec import ACTION_DIM, STATE_DIM
 
-torch.set_num_threads(1)  # robust to a busy 2-core machine (OpenMP spin-waits)
-
 N_POINTS = 64  # small clouds keep the tests fast; the tiny preset's 256 is tested by shape
 
 

@@ -3,6 +3,23 @@
 Public API: :class:`DP3Agent`, :class:`DP3Config` (presets ``tiny``, ``cpu``, ``paper``),
 :func:`crop_points`, :func:`farthest_point_sample`, :func:`farthest_point_sample_batch`.
 Importing this module registers the agent ``"dp3"`` with :mod:`fdvla_gym.agents`.
+
+Training contract (what a trainer does with it)::
+
+    agent = fdvla_gym.agents.make("dp3", preset="cpu")
+    agent.set_stats(dataset.stats)                  # min/max of observation.state and action
+    opt = torch.optim.AdamW(agent.trainable_parameters(), lr=agent.config.lr,
+                            betas=agent.config.betas, weight_decay=agent.config.weight_decay)
+    for batch in loader:                            # DemoDataset(chunk_size=agent.config.chunk_size,
+        loss = agent.compute_loss(batch)["loss"]    #   n_obs_steps=agent.config.n_obs_steps,
+        opt.zero_grad(); loss.backward()            #   include_point_cloud=True)
+        torch.nn.utils.clip_grad_norm_(agent.trainable_parameters(), agent.config.grad_clip)
+        opt.step()
+        agent.after_optimizer_step()                # updates the EMA used by act() and save()
+    agent.save("checkpoints/dp3")                   # fdvla_gym.agents.load(...) restores it
+
+The action target is the chunk of ``horizon`` (16) actions starting at the current frame;
+``act`` executes the first ``n_action_steps`` (8) of each sampled chunk.
 """
 
 from fdvla_gym.agents.base import register_agent
