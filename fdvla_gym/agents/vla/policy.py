@@ -246,11 +246,17 @@ class VLAModel(nn.Module):
         force: torch.Tensor | None = None,
         noise: torch.Tensor | None = None,
         time: torch.Tensor | None = None,
+        percept_cache: PerceptCache | None = None,
     ) -> dict[str, torch.Tensor]:
         """Training losses. images (B, N_cam, 3, H, W) in [-1, 1]; state (B, S); actions (B, T, A)
-        normalised; action_is_pad (B, T) bool; force (B, W_f, 6) normalised."""
+        normalised; action_is_pad (B, T) bool; force (B, W_f, 6) normalised. ``percept_cache``
+        (from :meth:`percept` on the same images/instruction) skips the frozen percept pass."""
         cfg = self.cfg
-        cache = self.percept(images, lang_ids, lang_mask)
+        cache = (
+            percept_cache
+            if percept_cache is not None
+            else self.percept(images, lang_ids, lang_mask)
+        )
         control, aux = self.control_tokens(cache["f_v"], state, force)
         kv, valid = self.prefix(cache, control)
         if noise is None:
