@@ -157,6 +157,20 @@ def test_fps_shapes_padding_and_mask():
         farthest_point_sample(np.zeros((0, 3), np.float32), 4)
 
 
+def test_agent_crops_then_downsamples_the_cloud():
+    bounds = ((-0.2, -0.2, 0.0), (0.2, 0.2, 0.3))
+    agent = tiny_agent(crop_bounds=bounds)
+    rng = np.random.default_rng(2)
+    cloud = rng.uniform(-1, 1, (2, 1000, 3)).astype(np.float32)  # mostly outside the box
+    inside = np.all((cloud >= bounds[0]) & (cloud <= bounds[1]), axis=-1)
+    assert 0 < inside.sum(1).min() < N_POINTS  # fewer in-box points than samples: padding
+    out = agent.prepare_points(torch.from_numpy(cloud))
+    assert out.shape == (2, N_POINTS, 3)
+    for b in range(2):
+        kept = {tuple(p) for p in out[b].tolist()}
+        assert kept == {tuple(p) for p in cloud[b][inside[b]].tolist()}
+
+
 # ----------------------------------------------------------------------------- scheduler
 
 
