@@ -86,6 +86,7 @@ def run_episodes(
     video_seeds: Sequence[int] = (),
     video_dir: str | None = None,
     agent_overrides: dict | None = None,
+    max_episode_steps: int | None = None,
 ) -> list[dict[str, Any]]:
     """Run one episode per seed in this process; returns one record per episode."""
     import gymnasium as gym
@@ -182,12 +183,14 @@ def evaluate(
     videos: int = 0,
     out: str | Path | None = None,
     agent_overrides: dict | None = None,
+    max_episode_steps: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate ``agent`` (checkpoint dir or name) on ``episodes`` fixed seeds of ``task``.
 
     Returns (and writes to ``out/eval.json`` when ``out`` is given) the success rate, its 95%
     Wilson interval and one record per episode. ``videos`` = how many of the first episodes
     to record as MP4 (both cameras and the F/T trace) under ``out/videos``.
+    ``max_episode_steps`` shortens episodes (default: the registered limit).
     """
     from fdvla_gym.envs.registration import env_id_for
 

@@ -351,6 +351,7 @@ class DemoDataset(torch.utils.data.Dataset):
         "observation.force"         (window, 6)                   ((T, window, 6)); if recorded
         "observation.force_true"    (window, 6)   only with include_force_true=True
         "observation.point_cloud"   (N_points, 3) only with include_point_cloud=True
+                                    ((T, N_points, 3) if n_obs_steps > 1, like the state)
         "observation_is_pad"        (T,) bool     only if n_obs_steps > 1: True where the history
                                                   repeats frame 0 before the episode start
         "action"                    (chunk_size, ACTION_DIM): actions f .. f+chunk_size-1, the
@@ -508,9 +509,6 @@ class DemoDataset(torch.utils.data.Dataset):
             np.divide(x, 255.0, out=x)
             out[key] = torch.from_numpy(x if t > 1 else x[0])
         for key, arr in self._arrays.items():
-            if key == spec.POINT_CLOUD_FEATURE:
-                out[key] = torch.from_numpy(arr[i].copy())
-                continue
             v = torch.from_numpy(arr[hist])
             out[key] = v if t > 1 else v[0]
         if t > 1:
