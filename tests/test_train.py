@@ -1,0 +1,206 @@
+"""Generic training loop: runs, logs, checkpoints atomically, resumes exactly, is seeded."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import Dataset
+
+from fdvla_gym import agents
+from fdvla_gym.train import PRESETS, CosineWithWarmup, latest_checkpoint, scaled_schedule, train
+
+
+class SyntheticDemos(Dataset):
+    """Random samples in the DemoDataset format (images (3, H, W) in [0, 1], chunked actions)."""
+
+    def __init__(self, n=12, chunk=6, size=32, seed=0):
+        g = torch.Generator().manual_seed(seed)
+        self.main = torch.rand(n, 3, size, size, generator=g)
+        self.wrist = torch.rand(n, 3, size, size, generator=g)
+        self.state = torch.randn(n, 26, generator=g)
+        self.force = torch.randn(n, 24, 6, generator=g)
+        self.action = torch.randn(n, chunk, 7, generator=g) * 0.3
+        self.pad = torch.zeros(n, chunk, dtype=torch.bool)
+        self.pad[::3, -2:] = True
+        self.tasks = ["insert the plug into the socket", "press the emergency button"]
+
+    def __len__(self):
+        return len(self.state)
+
+    def __getitem__(self, i):
+        return {
+            "observation.images.main": self.main[i],
+            "observation.images.wrist": self.wrist[i],
+            "observation.state": self.state[i],
+            "observation.force": self.force[i],
+            "action": self.action[i],
+            "action_is_pad": self.pad[i],
+            "task": self.tasks[i % 2],
+        }
+
+    @property
+    def stats(self):
+        return {
+            "observation.state": {
+                "mean": self.state.mean(0).tolist(),
+                "std": self.state.std(0).tolist(),
+            },
+            "action": {
+                "mean": self.action.mean((0, 1)).tolist(),
+                "std": self.action.std((0, 1)).tolist(),
+            },
+            "observation.force": {
+                "mean": self.force.mean((0, 1)).tolist(),
+                "std": self.force.std((0, 1)).tolist(),
+            },
+        }
+
+
+def make_agent(seed=0):
+    torch.manual_seed(seed)
+    agent = agents.make("fdvla", preset="tiny", chunk_size=6)
+    agent.set_stats(SyntheticDemos().stats)
+    return agent
+
+
+def weights(agent):
+    return {k: v.clone() for k, v in agent.core.state_dict().items()}
+
+
+KW = dict(batch_size=4, lr=1e-3, warmup_steps=1, decay_steps=4, progress=False)
+
+
+def test_train_logs_checkpoints_and_updates_weights(tmp_path):
+    agent = make_agent()
+    before = weights(agent)
+    res = train(agent, SyntheticDemos(), steps=4, out_dir=tmp_path, seed=0, save_every=2, **KW)
+    after = weights(agent)
+    assert any(not torch.equal(before[k], after[k]) for k in before if "expert" in k)
+    assert all(
+        torch.equal(before[k], after[k]) for k in before if k.startswith("backbone.")
+    )  # frozen
+    rows = list(csv.DictReader((tmp_path / "train_log.csv").open()))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4]
+    assert {"loss", "loss_flow", "loss_dist", "target_var", "lr", "samples_per_s"} <= set(rows[0])
+    ck = tmp_path / "checkpoints"
+    assert sorted(p.name for p in ck.iterdir()) == ["000002", "000004", "last"]
+    assert latest_checkpoint(tmp_path).name == "000004"
+    assert res["checkpoint"] == latest_checkpoint(tmp_path) / "agent"
+    state = ck / "000004" / "training_state"
+    assert {
+        "optimizer.safetensors",
+        "optimizer.json",
+        "scheduler.json",
+        "rng.safetensors",
+        "rng.json",
+        "train.json",
+    } <= {p.name for p in state.iterdir()}
+    assert not any(p.suffix in {".pt", ".pkl", ".bin"} for p in ck.rglob("*"))
+    assert json.loads((state / "train.json").read_text())["step"] == 4
+    loaded = agents.load(res["checkpoint"])
+    obs = {
+        "images": {c: np.zeros((32, 32, 3), np.uint8) for c in ("main", "wrist")},
+        "state": np.zeros(26, np.float32),
+        "instruction": "press the emergency button",
+    }
+    agent.reset(seed=0)
+    loaded.reset(seed=0)
+    np.testing.assert_array_equal(agent.act(obs), loaded.act(obs))
+
+
+def test_resume_is_exact(tmp_path):
+    straight = make_agent()
+    r1 = train(
+        straight, SyntheticDemos(), steps=4, out_dir=tmp_path / "a", seed=3, save_every=4, **KW
+    )
+    split = make_agent()
+    train(split, SyntheticDemos(), steps=2, out_dir=tmp_path / "b", seed=3, save_every=2, **KW)
+    # a fresh process would rebuild the agent from scratch: do the same here
+    resumed = make_agent(seed=123)
+    r2 = train(
+        resumed,
+        SyntheticDemos(),
+        steps=4,
+        out_dir=tmp_path / "b",
+        seed=3,
+        resume=True,
+        save_every=2,
+        **KW,
+    )
+    w1, w2 = weights(straight), weights(resumed)
+    assert all(torch.equal(w1[k], w2[k]) for k in w1)
+    assert r1["last_losses"] == r2["last_losses"]
+    rows_a = list(csv.DictReader((tmp_path / "a" / "train_log.csv").open()))
+    rows_b = list(csv.DictReader((tmp_path / "b" / "train_log.csv").open()))
+    assert [r["loss"] for r in rows_a] == [r["loss"] for r in rows_b]
+    assert [r["loss_dist"] for r in rows_a] == [r["loss_dist"] for r in rows_b]
+
+
+def test_fixed_seed_identical_and_other_seed_differs(tmp_path):
+    runs = []
+    for i, seed in enumerate([5, 5, 6]):
+        agent = make_agent()
+        train(agent, SyntheticDemos(), steps=3, out_dir=tmp_path / str(i), seed=seed, **KW)
+        rows = list(csv.DictReader((tmp_path / str(i) / "train_log.csv").open()))
+        runs.append([r["loss"] for r in rows])
+    assert runs[0] == runs[1]
+    assert runs[0] != runs[2]
+
+
+def test_resume_without_checkpoint_is_refused(tmp_path):
+    from fdvla_gym.agents.base import CheckpointError
+
+    with pytest.raises(CheckpointError, match="resume"):
+        train(make_agent(), SyntheticDemos(), steps=2, out_dir=tmp_path, resume=True, **KW)
+
+
+def test_schedule_and_presets():
+    s = CosineWithWarmup(warmup_steps=10, decay_steps=110, peak_lr=1e-4, decay_lr=2.5e-6)
+    assert s(0) == pytest.approx(1 / 11)
+    assert s(9) == pytest.approx(10 / 11)
+    assert s(10) == pytest.approx(1.0)
+    assert s(110) == pytest.approx(0.025)
+    assert s(500) == pytest.approx(0.025)
+    assert scaled_schedule(3000, 1000, 30000) == (100, 3000)
+    assert scaled_schedule(40000, 1000, 30000) == (1000, 30000)
+    assert set(PRESETS) == {"smoke", "cpu", "paper"}
+    for p in PRESETS.values():
+        assert {"agent_preset", "image_size", "chunk_size", "batch_size", "steps"} <= set(p)
+    assert PRESETS["paper"]["agent_preset"] == "paper" and PRESETS["paper"]["chunk_size"] == 50
+
+
+def test_train_agent_builds_dataset_and_agent_from_preset(tmp_path, monkeypatch):
+    import fdvla_gym.data
+
+    seen = {}
+
+    class FakeDemoDataset(SyntheticDemos):
+        def __init__(self, data_dir, chunk_size, n_obs_steps):
+            seen.update(data_dir=data_dir, chunk_size=chunk_size, n_obs_steps=n_obs_steps)
+            super().__init__(n=8, chunk=chunk_size)
+
+    monkeypatch.setattr(fdvla_gym.data, "DemoDataset", FakeDemoDataset)
+    from fdvla_gym.train import train_agent
+
+    res = train_agent("smolvla_force", tmp_path / "demos", preset="smoke", steps=2, out_dir=tmp_path / "run",
+                      seed=0, progress=False)  # fmt: skip
+    assert seen == {
+        "data_dir": tmp_path / "demos",
+        "chunk_size": PRESETS["smoke"]["chunk_size"],
+        "n_obs_steps": 1,
+    }
+    agent = res["agent"]
+    assert (
+        agent.config.image_size == PRESETS["smoke"]["image_size"] and agent.config.preset == "tiny"
+    )
+    # stats came from the dataset
+    mean = torch.tensor(FakeDemoDataset(None, 10, 1).stats["observation.state"]["mean"])
+    torch.testing.assert_close(
+        agent.normalizer.unnormalize("observation.state", torch.zeros(26)), mean
+    )
+    assert (
+        res["step"] == 2
+        and (tmp_path / "run" / "checkpoints" / "last" / "agent" / "model.safetensors").exists()
+    )
