@@ -111,7 +111,8 @@ class UR5e:
         self.gripper = 0.0
         self.last_torques = np.zeros(self.n_dof)
         self.flange_to_tcp = self._flange_to_tcp()
-        self.model_refresh_steps = 3
+        # refresh per control step (12 physics steps at 240/20 Hz) or on a new target
+        self.model_refresh_steps = 12
         self._zeros = [0.0] * self.n_dof
         self._jac: np.ndarray | None = None
         self._steps_since_refresh = 0
@@ -206,55 +207,60 @@ class UR5e:
     def apply_control(self) -> np.ndarray:
         """Compute and apply the impedance torques for one physics step; returns them.
 
-        The Jacobian, task-space inertia, pose error and gravity/Coriolis torques are refreshed
-        every ``model_refresh_steps`` physics steps and linearised in between
-        (e ~ e_ref - J dq): exact to first order at a third of the cost.
+        The Jacobian ``J``, task-space inertia, pose error and gravity/Coriolis torques are
+        refreshed every ``model_refresh_steps`` physics steps (and after every new target) and
+        linearised in between (e ~ e_ref + shift - J dq). Expanding the law around the refresh
+        point leaves two 6x6 mat-vecs per physics step::
+
+            tau = c0 + slope * k - A q - B qd,   A = J^T K J,  B = J^T D J
         """
         sim = self.sim
-        if self._ff_steps_left > 0:
-            self._ref_pos = self._ref_pos + self._ff_lin * sim.dt
+        moving = self._ff_steps_left > 0
+        if moving:
             self._ff_steps_left -= 1
-            ff = np.concatenate([self._ff_lin, self._ff_ang])
-            if self._ff_steps_left == 0:
-                self._ref_pos = self.target_pos.copy()
-        else:
-            ff = self._no_ff
+            self._ref_pos = self._ref_pos + self._ff_lin * sim.dt if self._ff_steps_left else self.target_pos.copy()
         q, qd = self.joint_state()
         if self._steps_since_refresh >= self.model_refresh_steps or self._jac is None:
-            jac = sim.jacobian(self.body, self.tcp_link, q)
-            pos, quat = self.tcp_pose()
-            # orientation reference trails the target like the position reference
-            rot_err = (
-                geo.quat_error(self.target_quat, quat) - self._ff_ang * self._ff_steps_left * sim.dt
-            )
-            self._err_ref = np.concatenate([self._ref_pos - pos, rot_err])
-            self._ref_at_refresh = self._ref_pos.copy()
-            self._ang_steps_at_refresh = self._ff_steps_left
-            self._bias = sim.inverse_dynamics(self.body, q, qd, self._zeros)
-            # damping from the task-space inertia Lambda = (J M^-1 J^T)^-1: a critically damped
-            # response in every direction whatever the arm's configuration
-            mass = sim.mass_matrix(self.body, q)
-            try:
-                lam = np.linalg.inv(jac @ np.linalg.solve(mass, jac.T))
-                self._damping = (
-                    2.0 * self._zeta * np.sqrt(self._k_diag * np.clip(np.diag(lam), 1e-4, None))
-                )
-            except np.linalg.LinAlgError:
-                pass
-            self._jac = jac
-            self._q_ref = q
-            self._steps_since_refresh = 0
-        jac = self._jac
-        err = self._err_ref - jac @ (q - self._q_ref)
-        err[:3] += self._ref_pos - self._ref_at_refresh
-        err[3:] += self._ff_ang * (self._ang_steps_at_refresh - self._ff_steps_left) * sim.dt
-        wrench = self._k_diag * err + self._damping * (ff - jac @ qd)
-        # 6 joints, 6-D task: no redundancy, so no nullspace term
-        torques = np.minimum(np.maximum(jac.T @ wrench + self._bias, -EFFORT_LIMITS), EFFORT_LIMITS)
+            self._refresh_model(q, qd, moving)
+        else:
+            self._shift_steps += moving
+        torques = self._c0 + self._slope * self._shift_steps - self._a @ q - self._b @ qd
+        if moving:
+            torques += self._d_ff
+        torques = np.minimum(np.maximum(torques, -EFFORT_LIMITS), EFFORT_LIMITS)
         sim.set_torques(self.body, self.arm_joints, torques)
         self.last_torques = torques
         self._steps_since_refresh += 1
         return torques
+
+    def _refresh_model(self, q: np.ndarray, qd: np.ndarray, moving: bool) -> None:
+        sim = self.sim
+        jac = sim.jacobian(self.body, self.tcp_link, q)
+        pos, quat = self.tcp_pose()
+        # the orientation reference trails the target like the position reference
+        rot_err = geo.quat_error(self.target_quat, quat) - self._ff_ang * self._ff_steps_left * sim.dt
+        err_ref = np.concatenate([self._ref_pos - pos, rot_err])
+        bias = sim.inverse_dynamics(self.body, q, qd, self._zeros)
+        # damping from the task-space inertia Lambda = (J M^-1 J^T)^-1: a critically damped
+        # response in every direction whatever the arm's configuration
+        mass = sim.mass_matrix(self.body, q)
+        try:
+            lam = np.linalg.inv(jac @ np.linalg.solve(mass, jac.T))
+            self._damping = 2.0 * self._zeta * np.sqrt(self._k_diag * np.clip(np.diag(lam), 1e-4, None))
+        except np.linalg.LinAlgError:
+            pass
+        jt_k = jac.T * self._k_diag
+        jt_d = jac.T * self._damping
+        self._a = jt_k @ jac
+        self._b = jt_d @ jac
+        self._c0 = jt_k @ err_ref + bias + self._a @ q
+        # while the reference moves, the error grows by ff * dt per physics step
+        ff = np.concatenate([self._ff_lin, self._ff_ang])
+        self._slope = jt_k @ (ff * sim.dt)
+        self._d_ff = jt_d @ ff
+        self._shift_steps = 0
+        self._jac = jac
+        self._steps_since_refresh = 0
 
     def invalidate_model(self) -> None:
         """Force a Jacobian/bias refresh at the next physics step (after a target or state change)."""

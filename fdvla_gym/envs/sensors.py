@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from scipy.signal import lfilter
 
 from fdvla_gym.envs.sim import CameraImage, Sim
 
@@ -89,15 +90,15 @@ class ForceTorqueSensor:
         self._measured = np.zeros((window, 6))
         self._rng = np.random.default_rng(0)
         self._bias = np.zeros(6)
-        self._vib = np.zeros((2, 6))
         self._last_true = np.zeros(6)
+        self._vib_state = np.zeros((2, 6))  # lfilter state of the resonator
         self._pending_raw: list[np.ndarray] = []
         self._pending_quat: list[np.ndarray] = []
 
     def reset(self, rng: np.random.Generator) -> None:
         """Clear the window and draw a new bias (seeded from the env's RNG)."""
         self._rng = rng
-        self._vib[:] = 0.0
+        self._vib_state = np.zeros((2, 6))
         self._pending_raw.clear()
         self._pending_quat.clear()
         if self.noise is not None:
@@ -144,27 +145,19 @@ class ForceTorqueSensor:
         n = self.noise
         rng = self._rng
         count = len(true)
-        white = rng.standard_normal((count, 6)) * np.array(
-            [n.white_force_std] * 3 + [n.white_torque_std] * 3
-        )
-        kicks = rng.standard_normal((count, 6))
+        white = rng.standard_normal((count, 6)) * np.array([n.white_force_std] * 3 + [n.white_torque_std] * 3)
         alpha = self.dt / n.bias_time_constant_s
-        bias_step = self._bias_std() * np.sqrt(2 * alpha)
-        omega = 2 * np.pi * n.vibration_hz * self.dt
+        kicks = rng.standard_normal((count, 6)) * (self._bias_std() * np.sqrt(2 * alpha))
+        # low-frequency drift: Ornstein-Uhlenbeck bias b[k] = (1 - alpha) b[k-1] + kick[k]
+        decay = 1.0 - alpha
+        bias, _ = lfilter([1.0], [1.0, -decay], kicks, axis=0, zi=(decay * self._bias)[None])
+        self._bias = bias[-1]
+        # contact-excited ringing: a damped resonator driven by changes of the true wrench
+        drive = n.vibration_gain * np.diff(np.concatenate([self._last_true[None], true]), axis=0)
         r = np.exp(-self.dt / n.vibration_decay_s)
-        c1, c2 = 2 * r * np.cos(omega), r * r
-        out = np.empty_like(true)
-        previous = self._last_true
-        for i in range(count):
-            # low-frequency drift: Ornstein-Uhlenbeck bias
-            self._bias = (1 - alpha) * self._bias + bias_step * kicks[i]
-            # contact-excited ringing: a damped resonator driven by changes of the true wrench
-            vib = c1 * self._vib[0] - c2 * self._vib[1] + n.vibration_gain * (true[i] - previous)
-            self._vib[1] = self._vib[0]
-            self._vib[0] = vib
-            previous = true[i]
-            out[i] = true[i] + self._bias + vib
-        out += white
+        resonator = [1.0, -2 * r * np.cos(2 * np.pi * n.vibration_hz * self.dt), r * r]
+        vib, self._vib_state = lfilter([1.0], resonator, drive, axis=0, zi=self._vib_state)
+        out = true + bias + vib + white
         np.clip(out[:, :3], -n.force_range, n.force_range, out=out[:, :3])
         np.clip(out[:, 3:], -n.torque_range, n.torque_range, out=out[:, 3:])
         out[:, :3] = np.round(out[:, :3] / n.force_resolution) * n.force_resolution

@@ -342,7 +342,7 @@ class Sim:
             body,
             joints,
             p.TORQUE_CONTROL,
-            forces=list(map(float, torques)),
+            forces=torques.tolist(),
             physicsClientId=self.client,
         )
 
