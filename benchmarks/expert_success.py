@@ -24,7 +24,11 @@ from fdvla_gym.evaluate import wilson_interval  # noqa: E402
 
 def rollout(env, seed: int, policy: str) -> bool:
     obs, _ = env.reset(seed=seed)
-    expert = env.unwrapped.make_expert(seed=seed, use_force=(policy == "force")) if policy != "random" else None
+    expert = (
+        env.unwrapped.make_expert(seed=seed, use_force=(policy == "force"))
+        if policy != "random"
+        else None
+    )
     env.action_space.seed(seed)
     while True:
         action = env.action_space.sample() if expert is None else expert.act(obs)
@@ -43,7 +47,11 @@ def main() -> None:
     for env_id in ENV_IDS:
         env = gym.make(env_id, obs_mode="state")
         row = {}
-        for policy, count in (("force", args.seeds), ("open_loop", args.seeds), ("random", args.random_seeds)):
+        for policy, count in (
+            ("force", args.seeds),
+            ("open_loop", args.seeds),
+            ("random", args.random_seeds),
+        ):
             start = time.perf_counter()
             wins = sum(rollout(env, seed, policy) for seed in range(count))
             low, high = wilson_interval(wins, count)
@@ -56,7 +64,9 @@ def main() -> None:
     (out / "expert_success.json").write_text(json.dumps(results, indent=2))
     print(f"{'env':30s} {'force expert':>14s} {'open loop':>12s} {'random':>8s}")
     for env_id, row in results.items():
-        cells = [f"{row[p]['successes']}/{row[p]['episodes']}" for p in ("force", "open_loop", "random")]
+        cells = [
+            f"{row[p]['successes']}/{row[p]['episodes']}" for p in ("force", "open_loop", "random")
+        ]
         print(f"{env_id:30s} {cells[0]:>14s} {cells[1]:>12s} {cells[2]:>8s}")
     print(f"wrote {out / 'expert_success.json'}")
 

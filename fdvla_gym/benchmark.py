@@ -67,7 +67,9 @@ def _agents_needed(preset: BenchmarkPreset, agents: list[str] | None) -> list[st
     if agents:
         unknown = sorted(set(agents) - set(names))
         if unknown:
-            raise ValueError(f"benchmark agents {unknown} are not part of the comparison; choose from {names}")
+            raise ValueError(
+                f"benchmark agents {unknown} are not part of the comparison; choose from {names}"
+            )
         names = [a for a in names if a in agents]
     return names
 
@@ -112,7 +114,12 @@ def run_benchmark(
     for task in task_names:
         data_dir = out / "data" / task
         report = collect(
-            task, cfg.demos, data_dir, seed_start=0, image_size=cfg.image_size, obs_mode="pointcloud",
+            task,
+            cfg.demos,
+            data_dir,
+            seed_start=0,
+            image_size=cfg.image_size,
+            obs_mode="pointcloud",
             progress=progress,
         )
         if report.get("episodes_recorded", report.get("saved_this_call", 0)):
@@ -124,8 +131,14 @@ def run_benchmark(
                 t0 = time.perf_counter()
                 run_dir = out / "checkpoints" / agent / task
                 result = train_agent(
-                    agent, data_dir, preset=cfg.train_preset, steps=cfg.train_steps, out_dir=run_dir,
-                    resume=latest_checkpoint(run_dir) is not None, seed=0, progress=progress,
+                    agent,
+                    data_dir,
+                    preset=cfg.train_preset,
+                    steps=cfg.train_steps,
+                    out_dir=run_dir,
+                    resume=latest_checkpoint(run_dir) is not None,
+                    seed=0,
+                    progress=progress,
                 )
                 trained = {"agent": agent, "task": task, "checkpoint": str(result["checkpoint"]),
                            "train_wall_time_s": time.perf_counter() - t0, "summary": result}  # fmt: skip
@@ -133,7 +146,9 @@ def run_benchmark(
                 activity["trained"].append(f"{agent}/{task}")
             else:
                 activity["skipped"].append(f"train {agent}/{task}")
-            modes = ["default"] + (list(GENERALISATION_MODES) if agent in cfg.generalisation_agents else [])
+            modes = ["default"] + (
+                list(GENERALISATION_MODES) if agent in cfg.generalisation_agents else []
+            )
             for mode in modes:
                 eval_cell = cells_dir / f"eval__{agent}__{task}__{mode}.json"
                 if _read_json(eval_cell) is not None:
@@ -141,11 +156,18 @@ def run_benchmark(
                     continue
                 sensor = "none" if agent in SENSOR_FREE_AGENTS else "ur5e"
                 result = evaluate(
-                    trained["checkpoint"], task, episodes=cfg.episodes, workers=cfg.workers,
-                    appearance=mode, force_sensor=sensor, image_size=cfg.image_size,
+                    trained["checkpoint"],
+                    task,
+                    episodes=cfg.episodes,
+                    workers=cfg.workers,
+                    appearance=mode,
+                    force_sensor=sensor,
+                    image_size=cfg.image_size,
                     max_episode_steps=cfg.max_episode_steps,
                 )
-                result.update(agent=agent, mode=mode, train_wall_time_s=trained["train_wall_time_s"])
+                result.update(
+                    agent=agent, mode=mode, train_wall_time_s=trained["train_wall_time_s"]
+                )
                 _write_json(eval_cell, result)
                 activity["evaluated"].append(f"{agent}/{task}/{mode}")
 
@@ -181,7 +203,9 @@ def _fmt(cell: dict | None) -> str:
     if cell is None:
         return "–"
     low, high = cell["wilson_95"]
-    return f"{cell['successes']}/{cell['episodes']} ({cell['success_rate']:.0%}, {low:.0%}–{high:.0%})"
+    return (
+        f"{cell['successes']}/{cell['episodes']} ({cell['success_rate']:.0%}, {low:.0%}–{high:.0%})"
+    )
 
 
 def _mean(cells: list[dict | None]) -> str:
@@ -210,7 +234,7 @@ def render_markdown(summary: dict) -> str:
         "",
         f"{cfg['demos']} demos per task, {cfg['episodes']} evaluation episodes per cell (fixed evaluation "
         f"seeds), training preset `{cfg['train_preset']}`. Cells: successes/episodes (rate, 95% Wilson "
-        "interval). FD-VLA, SmolVLA and pi0 run sensor-free (`force_sensor=\"none\"`); the force "
+        'interval). FD-VLA, SmolVLA and pi0 run sensor-free (`force_sensor="none"`); the force '
         "baselines read the simulated UR5e sensor.",
         "",
         "## Main results",
@@ -224,8 +248,12 @@ def render_markdown(summary: dict) -> str:
         "## Generalisation",
         "",
         *_table(
-            [(f"{a} ({m})", a, m) for a in cfg["generalisation_agents"] if a in agents
-             for m in ("default", *GENERALISATION_MODES)],
+            [
+                (f"{a} ({m})", a, m)
+                for a in cfg["generalisation_agents"]
+                if a in agents
+                for m in ("default", *GENERALISATION_MODES)
+            ],
             summary,
         ),  # fmt: skip
         "",
@@ -263,7 +291,14 @@ def plot_results(summary: dict, path: str | Path) -> Path:
             rates.append(rate * 100)
             lows.append((rate - low) * 100)
             highs.append((high - rate) * 100)
-        ax.bar(x + (i - (len(agents) - 1) / 2) * width, rates, width, yerr=[lows, highs], capsize=2, label=agent)
+        ax.bar(
+            x + (i - (len(agents) - 1) / 2) * width,
+            rates,
+            width,
+            yerr=[lows, highs],
+            capsize=2,
+            label=agent,
+        )
     ax.set_xticks(x, tasks)
     ax.set_ylabel("success rate [%]")
     ax.set_ylim(0, 105)
