@@ -480,6 +480,8 @@ def train(
             acc.backward(loss)
             grad_norm = acc.clip_grad_norm_(params, float(cfg["grad_clip_norm"]))
             optimizer.step()
+            if hasattr(agent, "after_optimizer_step"):  # e.g. DP3's EMA of the weights
+                agent.after_optimizer_step()
             scheduler.step()
             step += 1
             n_last += batch_size * acc.num_processes
@@ -547,7 +549,10 @@ def train_agent(
     cfg = getattr(agent, "config", None)
     chunk = int(getattr(cfg, "chunk_size", p["chunk_size"]))
     n_obs = int(getattr(cfg, "n_obs_steps", 1) or 1)
-    dataset = DemoDataset(data_dir, chunk_size=chunk, n_obs_steps=n_obs)
+    wants_points = "point_cloud" in getattr(agent, "requires", ())
+    dataset = DemoDataset(
+        data_dir, chunk_size=chunk, n_obs_steps=n_obs, include_point_cloud=wants_points
+    )
     if hasattr(agent, "set_stats"):
         agent.set_stats(dataset.stats)
     out_dir = (

@@ -476,6 +476,11 @@ class DP3Agent:
         write_checkpoint_config(directory, self.name, self.config.to_dict())
         return directory
 
+    def load_weights(self, directory: str | Path) -> None:
+        """Model and EMA weights from a checkpoint directory (the trainer's resume hook)."""
+        path = Path(directory) / WEIGHTS_FILE
+        self.load_state_tensors(load_safetensors_checked(path), source=str(path))
+
     def load_state_tensors(
         self, tensors: Mapping[str, torch.Tensor], source: str = "weights"
     ) -> None:
