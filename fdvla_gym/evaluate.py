@@ -94,7 +94,11 @@ def run_episodes(
     import fdvla_gym  # noqa: F401  (registers the envs in spawned workers)
     from fdvla_gym.envs.registration import env_id_for
 
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    # one intra-op thread per worker: policies here are small, and an OpenMP pool that waits on
+    # a busy second core makes each tiny op ~100x slower (measured: conv1d 0.17 ms vs 32 ms)
+    torch.set_num_threads(1)
     env_id = env_id_for(task)
     # a probe env lets privileged agents bind to the env they act in
     env = None
@@ -111,12 +115,14 @@ def run_episodes(
             size = image_size or (_agent_image_size(probe, 128) if probe is not None else 128)
             if video_seeds and mode == "state":
                 mode = "rgb"  # videos need the cameras
+            limit = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
             env = gym.make(
                 env_id,
                 obs_mode=mode,
                 image_size=size,
                 appearance=appearance,
                 force_sensor=force_sensor,
+                **limit,
             )
             agent = (
                 probe
@@ -209,6 +215,7 @@ def evaluate(
         video_seeds=video_seeds,
         video_dir=video_dir,
         agent_overrides=agent_overrides,
+        max_episode_steps=max_episode_steps,
     )
     started = time.perf_counter()
     if workers == 1:

@@ -63,3 +63,8 @@ def test_unknown_task_and_agent_errors():
         evaluate("random", "FoldLaundry", episodes=1)
     with pytest.raises(ValueError, match="neither a checkpoint directory nor a registered agent"):
         evaluate("nonexistent_agent", "PressButton", episodes=1)
+
+
+def test_max_episode_steps_shortens_episodes():
+    report = evaluate("random", "PressButton", episodes=1, max_episode_steps=7)
+    assert report["per_episode"][0]["steps"] == 7
