@@ -340,6 +340,11 @@ def train(
         )
     out_dir = Path(out_dir)
     acc = accelerator or Accelerator(cpu=not torch.cuda.is_available())
+    if acc.device.type == "cpu" and "OMP_NUM_THREADS" not in os.environ:
+        # small models on a 2-core machine: an OpenMP pool that waits on a core busy with the
+        # data loader or the simulator makes tiny ops up to ~100x slower; set OMP_NUM_THREADS
+        # to use more threads on an idle many-core machine
+        torch.set_num_threads(1)
     cfg = _settings(agent)
     for name, value in dict(lr=lr, weight_decay=weight_decay, betas=betas, grad_clip_norm=grad_clip_norm,
                             warmup_steps=warmup_steps, decay_steps=decay_steps, decay_lr=decay_lr).items():  # fmt: skip
