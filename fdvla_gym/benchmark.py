@@ -35,6 +35,7 @@ ABLATION: tuple[tuple[str, str], ...] = (
 )
 GENERALISATION_MODES: tuple[str, ...] = ("novel_background", "visual_perturbation")
 SENSOR_FREE_AGENTS = frozenset({"fdvla", "smolvla", "pi0"})
+DISTILLING_AGENTS = frozenset({"fdvla", "fdvla_force_token"})
 
 
 @dataclass(frozen=True)
@@ -122,7 +123,7 @@ def run_benchmark(
             obs_mode="pointcloud",
             progress=progress,
         )
-        if report.get("episodes_recorded", report.get("saved_this_call", 0)):
+        if report["episodes_saved"]:
             activity["collected"].append(task)
         for agent in agent_names:
             train_cell = cells_dir / f"train__{agent}__{task}.json"
@@ -164,6 +165,9 @@ def run_benchmark(
                     force_sensor=sensor,
                     image_size=cfg.image_size,
                     max_episode_steps=cfg.max_episode_steps,
+                    force_tracking_episodes=1
+                    if (mode == "default" and agent in DISTILLING_AGENTS)
+                    else 0,
                 )
                 result.update(
                     agent=agent, mode=mode, train_wall_time_s=trained["train_wall_time_s"]
@@ -256,6 +260,18 @@ def render_markdown(summary: dict) -> str:
             ],
             summary,
         ),  # fmt: skip
+        "",
+        "## Force-token tracking (FDM agents, one rollout per task)",
+        "",
+        "| agent | task | cos(f_pF, f_aF) | linear read-out R^2 (fx, fy, fz mean) |",
+        "|---|---|---|---|",
+        *[
+            f"| {c['agent']} | {c['task']} | {c['force_tracking']['cosine_mean']:.3f} | "
+            f"{c['force_tracking']['readout_r2_force_mean']:.3f} |"
+            for c in summary["cells"]
+            if c.get("force_tracking")
+            and c["force_tracking"].get("readout_r2_force_mean") is not None
+        ],
         "",
         "## Wall time per cell",
         "",

@@ -95,6 +95,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         image_size=args.image_size,
         videos=args.videos,
         out=args.out,
+        force_tracking_episodes=args.force_tracking,
     )
     low, high = report["wilson_95"]
     print(
@@ -102,6 +103,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         f"{report['successes']}/{report['episodes']} = {report['success_rate']:.1%} "
         f"(95% CI {low:.1%}-{high:.1%})"
     )
+    if "force_tracking" in report:
+        ft = report["force_tracking"]
+        print(f"force token tracking: cos(f_pF, f_aF) mean {ft['cosine_mean']:.3f}, "
+              f"linear read-out R^2 of the force {ft['readout_r2_force_mean']}")  # fmt: skip
     if args.out:
         print(f"wrote {args.out}/eval.json")
     return 0
@@ -180,6 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=int, default=None)
     p.add_argument("--videos", type=int, default=0, help="record the first N episodes as MP4")
     p.add_argument("--out", default=None, help="directory for eval.json (and videos/)")
+    p.add_argument("--force-tracking", type=int, default=0, metavar="N",
+                   help="force-distilling agents: N extra rollouts comparing predicted and real force tokens")  # fmt: skip
     p.set_defaults(func=_cmd_eval)
 
     p = sub.add_parser(

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -90,11 +89,10 @@ def run_episodes(
 ) -> list[dict[str, Any]]:
     """Run one episode per seed in this process; returns one record per episode."""
     import gymnasium as gym
+    import torch
 
     import fdvla_gym  # noqa: F401  (registers the envs in spawned workers)
     from fdvla_gym.envs.registration import env_id_for
-
-    import torch
 
     # one intra-op thread per worker: policies here are small, and an OpenMP pool that waits on
     # a busy second core makes each tiny op ~100x slower (measured: conv1d 0.17 ms vs 32 ms)
@@ -190,6 +188,7 @@ def evaluate(
     out: str | Path | None = None,
     agent_overrides: dict | None = None,
     max_episode_steps: int | None = None,
+    force_tracking_episodes: int = 0,
 ) -> dict[str, Any]:
     """Evaluate ``agent`` (checkpoint dir or name) on ``episodes`` fixed seeds of ``task``.
 
@@ -197,6 +196,9 @@ def evaluate(
     Wilson interval and one record per episode. ``videos`` = how many of the first episodes
     to record as MP4 (both cameras and the F/T trace) under ``out/videos``.
     ``max_episode_steps`` shortens episodes (default: the registered limit).
+    ``force_tracking_episodes``: for force-distilling agents, that many extra rollouts measure
+    how well the predicted force token tracks the real one (see :mod:`fdvla_gym.force_tracking`);
+    the summary goes into the report and the plot to ``out/force_tracking.png``.
     """
     from fdvla_gym.envs.registration import env_id_for
 
@@ -242,6 +244,25 @@ def evaluate(
         "wall_time_s": time.perf_counter() - started,
         "per_episode": records,
     }
+    if force_tracking_episodes > 0:
+        from fdvla_gym.force_tracking import force_token_tracking, plot_force_tracking
+
+        try:
+            tracking = force_token_tracking(
+                agent,
+                task,
+                episodes=force_tracking_episodes,
+                seed_start=seed_start,
+                image_size=image_size,
+                max_episode_steps=max_episode_steps,
+            )
+        except ValueError:
+            tracking = None  # not a force-distilling agent
+        if tracking is not None:
+            if out is not None:
+                Path(out).mkdir(parents=True, exist_ok=True)
+                plot_force_tracking(tracking, Path(out) / "force_tracking.png")
+            report["force_tracking"] = {k: v for k, v in tracking.items() if k != "trace"}
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,135 @@
+"""How well a force-distilling agent's predicted force token tracks the real one.
+
+On evaluation rollouts (the agent acts sensor-free; the simulated UR5e sensor still records),
+each step compares the FDM's prediction ``f_pF`` (from vision and state) with ``f_aF``, the
+token the agent's force encoder makes from the measured wrench window:
+
+- cosine similarity of ``f_pF`` and ``f_aF`` per step;
+- R^2 of a linear (ridge) read-out of the noise-free wrench from ``f_pF``, fitted on half of
+  the steps and scored on the other half: how much force information the token carries.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from fdvla_gym.spec import FORCE_FEATURE, WRENCH_NAMES
+
+DISTILLING_MODES = ("distilled", "force_query")
+
+
+def _tokens(agent: Any, obs: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(D,) predicted and (D,) actual force tokens for one observation."""
+    import torch
+
+    core = agent.core
+    with torch.no_grad():
+        inputs = agent._obs_inputs(obs)
+        force = torch.as_tensor(np.asarray(obs["force"], dtype=np.float32))[None].to(agent.device)
+        force = agent.normalizer.normalize(FORCE_FEATURE, force)
+        cache = core.percept(inputs["images"], inputs["lang_ids"], inputs["lang_mask"])
+        _, aux = core.control_tokens(cache["f_v"], inputs["state"], force)
+    return aux["f_pF"].reshape(-1).float().cpu().numpy(), aux["f_aF"].reshape(
+        -1
+    ).float().cpu().numpy()
+
+
+def _ridge_r2(x: np.ndarray, y: np.ndarray, alpha: float = 1e-2) -> tuple[np.ndarray, np.ndarray]:
+    """Fit y ~ x W on even rows, return (R^2 per output on odd rows, predictions for all rows)."""
+    x1 = np.concatenate([x, np.ones((len(x), 1))], axis=1)
+    train, test = x1[0::2], x1[1::2]
+    w = np.linalg.solve(train.T @ train + alpha * np.eye(x1.shape[1]), train.T @ y[0::2])
+    pred = test @ w
+    resid = ((y[1::2] - pred) ** 2).sum(axis=0)
+    total = ((y[1::2] - y[1::2].mean(axis=0)) ** 2).sum(axis=0)
+    r2 = np.where(total > 1e-12, 1.0 - resid / np.maximum(total, 1e-12), np.nan)
+    return r2, x1 @ w
+
+
+def force_token_tracking(
+    agent_spec: str,
+    task: str,
+    episodes: int = 3,
+    seed_start: int | None = None,
+    image_size: int | None = None,
+    max_episode_steps: int | None = None,
+) -> dict[str, Any]:
+    """Roll out a force-distilling agent and report token cosine similarity and read-out R^2."""
+    import gymnasium as gym
+
+    import fdvla_gym  # noqa: F401
+    from fdvla_gym.envs.registration import env_id_for
+    from fdvla_gym.evaluate import EVAL_SEED_START, _agent_image_size, build_agent
+
+    agent = build_agent(agent_spec, None)
+    mode = getattr(getattr(agent, "config", None), "force_mode", None)
+    if mode not in DISTILLING_MODES:
+        raise ValueError(
+            f"agent {getattr(agent, 'name', agent_spec)!r} has no force distillation module "
+            f"(force_mode {mode!r}); force-token tracking applies to fdvla and fdvla_force_token"
+        )
+    size = image_size or _agent_image_size(agent, 128)
+    limit = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
+    env = gym.make(env_id_for(task), obs_mode="rgb", image_size=size, force_sensor="ur5e", **limit)
+    start = EVAL_SEED_START if seed_start is None else seed_start
+    predicted, actual, wrench, measured_fz = [], [], [], []
+    for seed in range(start, start + episodes):
+        obs, info = env.reset(seed=seed)
+        agent.reset(seed=seed)
+        while True:
+            f_pf, f_af = _tokens(agent, obs)
+            predicted.append(f_pf)
+            actual.append(f_af)
+            wrench.append(np.asarray(info["force_true"], dtype=float).mean(axis=0))
+            measured_fz.append(float(np.asarray(obs["force"])[:, 2].mean()))
+            obs, _, terminated, truncated, info = env.step(agent.act(obs))
+            if terminated or truncated:
+                break
+    env.close()
+    predicted, actual, wrench = np.array(predicted), np.array(actual), np.array(wrench)
+    cosine = (predicted * actual).sum(1) / (
+        np.linalg.norm(predicted, axis=1) * np.linalg.norm(actual, axis=1) + 1e-12
+    )
+    r2, readout = _ridge_r2(predicted, wrench)
+    return {
+        "agent": str(agent_spec),
+        "task": task,
+        "episodes": episodes,
+        "steps": len(predicted),
+        "cosine_mean": float(cosine.mean()),
+        "cosine_median": float(np.median(cosine)),
+        "readout_r2": {
+            name: (None if np.isnan(v) else float(v)) for name, v in zip(WRENCH_NAMES, r2)
+        },
+        "readout_r2_force_mean": float(np.nanmean(r2[:3])) if np.isfinite(r2[:3]).any() else None,
+        "trace": {
+            "cosine": cosine.tolist(),
+            "measured_fz": measured_fz,
+            "true_fz": wrench[:, 2].tolist(),
+            "readout_fz": readout[:, 2].tolist(),
+        },
+    }
+
+
+def plot_force_tracking(report: dict[str, Any], path) -> None:
+    """Predicted (linear read-out of f_pF) vs measured force over the rollout, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    trace = report["trace"]
+    fig, axes = plt.subplots(2, 1, figsize=(7, 4.5), sharex=True, dpi=110)
+    axes[0].plot(trace["measured_fz"], lw=0.8, label="measured fz (ur5e sensor)")
+    axes[0].plot(trace["true_fz"], lw=1.2, label="true fz")
+    axes[0].plot(trace["readout_fz"], lw=1.2, label="linear read-out of f_pF")
+    axes[0].set_ylabel("force [N]")
+    axes[0].legend(fontsize=7)
+    axes[1].plot(trace["cosine"], lw=1.0)
+    axes[1].set_ylabel("cos(f_pF, f_aF)")
+    axes[1].set_xlabel("control step")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
