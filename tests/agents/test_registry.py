@@ -39,7 +39,11 @@ def test_agent_acts_on_env_observation(name, env_id):
     probe_env = gym.make(env_id, obs_mode="state")
     agent = _make(name, probe_env)
     mode = "state" if PRIVILEGED_ENV in agent.requires else obs_mode_for(agent)
-    env = probe_env if mode == "state" else gym.make(env_id, obs_mode=mode, image_size=64, point_cloud_size=256)
+    env = (
+        probe_env
+        if mode == "state"
+        else gym.make(env_id, obs_mode=mode, image_size=64, point_cloud_size=256)
+    )
     if name == "scripted":
         agent = _make(name, env)
     obs, _ = env.reset(seed=0)

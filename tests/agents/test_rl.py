@@ -11,10 +11,15 @@ from fdvla_gym.agents.rl import train_rl
 
 @pytest.mark.parametrize(
     "algorithm, overrides",
-    [("sac", {"learning_starts": 50, "batch_size": 32, "buffer_size": 1000}), ("ppo", {"n_steps": 64, "batch_size": 32})],
+    [
+        ("sac", {"learning_starts": 50, "batch_size": 32, "buffer_size": 1000}),
+        ("ppo", {"n_steps": 64, "batch_size": 32}),
+    ],
 )
 def test_train_save_load_act(tmp_path, algorithm, overrides):
-    agent = train_rl(algorithm, "PressButton", 200, tmp_path / algorithm, seed=0, progress=False, **overrides)
+    agent = train_rl(
+        algorithm, "PressButton", 200, tmp_path / algorithm, seed=0, progress=False, **overrides
+    )
     assert (tmp_path / algorithm / "model.safetensors").exists()
     assert not list((tmp_path / algorithm).glob("*.pkl"))
     loaded = agents.load(tmp_path / algorithm)
@@ -24,7 +29,10 @@ def test_train_save_load_act(tmp_path, algorithm, overrides):
     # the policy learned something: its weights differ from a fresh init
     fresh = agents.make(algorithm, task="PressButton", **overrides)
     trained = dict(loaded.model.policy.state_dict())
-    assert any(not np.array_equal(v.numpy(), trained[k].numpy()) for k, v in fresh.model.policy.state_dict().items())
+    assert any(
+        not np.array_equal(v.numpy(), trained[k].numpy())
+        for k, v in fresh.model.policy.state_dict().items()
+    )
     env.close()
 
 
