@@ -177,8 +177,9 @@ def test_train_agent_builds_dataset_and_agent_from_preset(tmp_path, monkeypatch)
     seen = {}
 
     class FakeDemoDataset(SyntheticDemos):
-        def __init__(self, data_dir, chunk_size, n_obs_steps):
+        def __init__(self, data_dir, chunk_size, n_obs_steps, **kwargs):
             seen.update(data_dir=data_dir, chunk_size=chunk_size, n_obs_steps=n_obs_steps)
+            assert not kwargs.get("include_point_cloud", False)  # VLA agents use no point cloud
             super().__init__(n=8, chunk=chunk_size)
 
     monkeypatch.setattr(fdvla_gym.data, "DemoDataset", FakeDemoDataset)

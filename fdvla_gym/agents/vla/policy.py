@@ -463,13 +463,11 @@ class VLAAgent:
         for cam in cfg.cameras:
             if cam not in images:
                 raise KeyError(f"obs['images'] lacks camera {cam!r}; it has {sorted(images)}")
-            img = torch.as_tensor(np.asarray(images[cam])).to(dev)
-            if img.dim() != 3 or img.shape[-1] != 3:
-                raise ValueError(
-                    f"obs['images'][{cam!r}] must be (H, W, 3), got {tuple(img.shape)}"
-                )
-            img = img.permute(2, 0, 1)[None].float()
-            cams.append(img / 255.0 if img.max() > 1.0 or images[cam].dtype == np.uint8 else img)
+            arr = np.asarray(images[cam])
+            if arr.ndim != 3 or arr.shape[-1] != 3:
+                raise ValueError(f"obs['images'][{cam!r}] must be (H, W, 3), got {arr.shape}")
+            img = torch.from_numpy(np.ascontiguousarray(arr)).to(dev).permute(2, 0, 1)[None].float()
+            cams.append(img / 255.0 if arr.dtype == np.uint8 else img)  # uint8 -> [0, 1]
         ids, mask = self.instructions([str(obs["instruction"])])
         state = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32)).to(dev)[None]
         out = {
