@@ -98,7 +98,7 @@ def run_benchmark(
 ) -> dict[str, Any]:
     """Run (or resume) the benchmark; returns the summary that ``benchmark.json`` holds."""
     from fdvla_gym.data import collect
-    from fdvla_gym.envs.registration import env_id_for
+    from fdvla_gym.envs.registration import task_name_for
     from fdvla_gym.evaluate import evaluate
     from fdvla_gym.train import latest_checkpoint, train_agent
 
@@ -106,7 +106,7 @@ def run_benchmark(
         raise ValueError(f"unknown benchmark preset {preset!r}; choose one of {sorted(PRESETS)}")
     cfg = PRESETS[preset]
     out = Path(out)
-    task_names = [env_id_for(t).split("/")[1][:-3] for t in (tasks or TASK_NAMES)]
+    task_names = [task_name_for(t) for t in (tasks or TASK_NAMES)]
     agent_names = _agents_needed(cfg, agents)
     cells_dir = out / "cells"
     activity = {"collected": [], "trained": [], "evaluated": [], "skipped": []}

@@ -7,7 +7,6 @@ Used by ``fdvla-gym collect --task InsertPlug --episodes 50 --out data/insert_pl
 from __future__ import annotations
 
 import contextlib
-import re
 import tempfile
 import time
 from collections.abc import Callable, Mapping
@@ -26,28 +25,14 @@ ROBOT_TYPE = "ur5e"
 FALLBACK_MAX_STEPS = 2000
 
 
-def _norm(name: str) -> str:
-    return re.sub(r"[^a-z0-9]", "", name.lower())
-
-
 def resolve_task(task: str) -> tuple[str, str]:
     """``"InsertPlug" | "insert_plug" | "fdvla_gym/InsertPlug-v0"`` -> ``("InsertPlug", env id)``.
 
     Raises ``ValueError`` listing the valid names for an unknown task.
     """
-    if not isinstance(task, str):
-        raise ValueError(f"task must be a string, got {task!r}")
-    key = task.strip()
-    key = key.removeprefix("fdvla_gym/")
-    key = re.sub(r"-v\d+$", "", key)
-    for name in spec.TASK_NAMES:
-        if _norm(name) == _norm(key):
-            return name, f"fdvla_gym/{name}-v0"
-    snake = [re.sub(r"(?<!^)(?=[A-Z])", "_", n).lower() for n in spec.TASK_NAMES]
-    raise ValueError(
-        f"unknown task {task!r}; valid tasks: {', '.join(spec.TASK_NAMES)} "
-        f"(also {', '.join(snake)} or ids fdvla_gym/<Name>-v0)"
-    )
+    from fdvla_gym.envs.registration import env_id_for, task_name_for
+
+    return task_name_for(task), env_id_for(task)
 
 
 def default_features(

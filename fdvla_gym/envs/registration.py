@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import gymnasium as gym
 
 from fdvla_gym.spec import CONTROL_HZ, TASK_NAMES
@@ -25,15 +27,28 @@ def register_envs() -> None:
     assert CONTROL_HZ > 0
 
 
+def _norm(name: str) -> str:
+    return re.sub(r"[^a-z0-9]", "", name.lower())
+
+
+def task_name_for(task: str) -> str:
+    """``"InsertPlug" | "insert_plug" | "fdvla_gym/InsertPlug-v0"`` -> ``"InsertPlug"``.
+
+    Raises ``ValueError`` listing the valid names for an unknown task.
+    """
+    if not isinstance(task, str):
+        raise ValueError(f"task must be a string, got {task!r}")
+    key = re.sub(r"-v\d+$", "", task.strip().removeprefix("fdvla_gym/"))
+    for name in TASK_NAMES:
+        if _norm(name) == _norm(key):
+            return name
+    snake = [re.sub(r"(?<!^)(?=[A-Z])", "_", n).lower() for n in TASK_NAMES]
+    raise ValueError(
+        f"unknown task {task!r}; valid tasks: {', '.join(TASK_NAMES)} "
+        f"(also {', '.join(snake)} or ids fdvla_gym/<Name>-v0)"
+    )
+
+
 def env_id_for(task: str) -> str:
     """Map ``InsertPlug`` / ``insert_plug`` / ``fdvla_gym/InsertPlug-v0`` to the registered id."""
-    key = task.strip()
-    if key in ENV_IDS:
-        return key
-    norm = key.replace("_", "").replace("-", "").lower()
-    for name, env_id in zip(TASK_NAMES, ENV_IDS):
-        if norm in (name.lower(), f"{name.lower()}v0"):
-            return env_id
-    raise ValueError(
-        f"unknown task {task!r}; valid tasks: {', '.join(TASK_NAMES)} (or ids {', '.join(ENV_IDS)})"
-    )
+    return f"fdvla_gym/{task_name_for(task)}-v0"

@@ -7,7 +7,7 @@ from gymnasium.utils.env_checker import check_env
 
 import fdvla_gym
 from fdvla_gym import ENV_IDS
-from fdvla_gym.envs.registration import MAX_EPISODE_STEPS, env_id_for
+from fdvla_gym.envs.registration import MAX_EPISODE_STEPS, env_id_for, task_name_for
 from fdvla_gym.envs.wrappers import make_sb3_env
 from fdvla_gym.spec import TASK_NAMES
 
@@ -17,7 +17,7 @@ def test_env_ids_exported():
     assert set(ENV_IDS) == {f"fdvla_gym/{t}-v0" for t in TASK_NAMES}
     for env_id in ENV_IDS:
         assert env_id in gym.registry
-        assert gym.spec(env_id).max_episode_steps == MAX_EPISODE_STEPS[env_id.split("/")[1][:-3]]
+        assert gym.spec(env_id).max_episode_steps == MAX_EPISODE_STEPS[task_name_for(env_id)]
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
