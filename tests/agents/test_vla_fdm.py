@@ -103,7 +103,7 @@ def test_distillation_trains_and_target_keeps_variance():
     assert float(last["target_var"]) > 1e-3
     assert float(last["target_var"]) > 0.5 * var0
     # ... it still encodes the force (reconstruction improves) and the FDM learns to predict it
-    assert float(last["loss_recon"]) < 0.5 * float(first["loss_recon"])
+    assert float(last["loss_recon"]) < 0.5 * float(first["loss_recon"].detach())
     assert float(last["loss_dist"]) < 0.5 * hist[0]["loss_dist"]
     # relative error of the prediction is small compared with the target's spread
     assert float(last["loss_dist"]) < float(last["target_var"])
