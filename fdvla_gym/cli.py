@@ -77,6 +77,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         seed=args.seed,
         progress=not args.quiet,
     )
+    result.pop("agent", None)  # the live object; the checkpoint path says where it is
     print(json.dumps(result, indent=2, default=str))
     return 0
 
