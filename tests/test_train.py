@@ -58,9 +58,9 @@ class SyntheticDemos(Dataset):
         }
 
 
-def make_agent(seed=0):
+def make_agent(seed=0, freeze_vlm=True):
     torch.manual_seed(seed)
-    agent = agents.make("fdvla", preset="tiny", chunk_size=6)
+    agent = agents.make("fdvla", preset="tiny", chunk_size=6, freeze_vlm=freeze_vlm)
     agent.set_stats(SyntheticDemos().stats)
     return agent
 
@@ -83,6 +83,23 @@ def test_train_logs_checkpoints_and_updates_weights(tmp_path):
     )  # frozen
     rows = list(csv.DictReader((tmp_path / "train_log.csv").open()))
     assert [int(r["step"]) for r in rows] == [1, 2, 3, 4]
+    # a randomly initialised VLM that is not frozen is trained too
+    learner = make_agent(freeze_vlm=False)
+    start = weights(learner)
+    train(
+        learner,
+        SyntheticDemos(),
+        steps=2,
+        out_dir=tmp_path / "unfrozen",
+        seed=0,
+        save_every=2,
+        **KW,
+    )
+    assert any(
+        not torch.equal(start[k], v)
+        for k, v in weights(learner).items()
+        if k.startswith("backbone.")
+    )
     assert {"loss", "loss_flow", "loss_dist", "target_var", "lr", "samples_per_s"} <= set(rows[0])
     ck = tmp_path / "checkpoints"
     assert sorted(p.name for p in ck.iterdir()) == ["000002", "000004", "last"]

@@ -50,7 +50,7 @@ def test_fdm_is_single_query_attention_with_residual_query():
 
 def test_gradients_reach_query_and_target_is_stop_gradient():
     torch.manual_seed(0)
-    agent = agents.make("fdvla", preset="tiny")
+    agent = agents.make("fdvla", preset="tiny", freeze_vlm=True)
     core = agent.core
     losses = agent.compute_loss(make_batch())
     assert {"loss", "loss_flow", "loss_dist", "loss_recon", "target_var"} <= set(losses)
@@ -103,7 +103,7 @@ def test_distillation_trains_and_target_keeps_variance():
     assert float(last["target_var"]) > 1e-3
     assert float(last["target_var"]) > 0.5 * var0
     # ... it still encodes the force (reconstruction improves) and the FDM learns to predict it
-    assert float(last["loss_recon"]) < 0.5 * float(first["loss_recon"].detach())
+    assert float(last["loss_recon"].detach()) < 0.5 * float(first["loss_recon"].detach())
     assert float(last["loss_dist"]) < 0.5 * hist[0]["loss_dist"]
     # relative error of the prediction is small compared with the target's spread
     assert float(last["loss_dist"]) < float(last["target_var"])
@@ -122,3 +122,17 @@ def test_force_query_mode_uses_encoded_force_as_query():
         core.fdm.query.add_(1.0)  # the learnable query is unused in this mode
     _, aux3 = core.control_tokens(cache["f_v"], inp["state"], inp["force"])
     torch.testing.assert_close(aux1["f_pF"], aux3["f_pF"])
+
+
+def test_vlm_freezing_defaults():
+    """The paper freezes a pretrained VLM; a randomly initialised tiny VLM is trained instead."""
+    from fdvla_gym.agents.vla.config import make_config
+
+    assert make_config("fdvla", preset="paper").freeze_vlm is True
+    assert make_config("fdvla", preset="tiny").freeze_vlm is False
+    agent = agents.make("fdvla", preset="tiny")
+    assert all(p.requires_grad for p in agent.core.backbone.parameters())
+    agent.compute_loss(make_batch())["loss"].backward()
+    assert any(
+        p.grad is not None and p.grad.abs().sum() > 0 for p in agent.core.backbone.parameters()
+    )

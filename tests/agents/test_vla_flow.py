@@ -41,7 +41,8 @@ def test_euler_integrates_exact_velocity_field():
 def test_overfits_one_batch_and_samples_reproduce_it():
     torch.set_num_threads(max(1, torch.get_num_threads()))
     torch.manual_seed(0)
-    agent = agents.make("smolvla", preset="tiny", chunk_size=8)
+    # frozen VLM: the percept K/V are computed once and reused across the optimisation steps
+    agent = agents.make("smolvla", preset="tiny", chunk_size=8, freeze_vlm=True)
     b, rep, t = 2, 8, 8
     g = torch.Generator().manual_seed(1)
     base = {

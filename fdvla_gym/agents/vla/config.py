@@ -195,7 +195,9 @@ class VLAConfig:
     chunk_size: int | None = None
     n_action_steps: int | None = None
     num_steps: int = 10
-    freeze_vlm: bool = True
+    # None: freeze a pretrained (or paper-scale) VLM as the paper does; a randomly initialised
+    # tiny VLM has nothing to preserve and must learn, so it trains
+    freeze_vlm: bool | None = None
     state_norm: str = "mean_std"
     action_norm: str = "mean_std"
     force_norm: str = "mean_std"
@@ -226,6 +228,8 @@ class VLAConfig:
                 "(the FD-VLA model); the pi0 family supports 'none' and 'raw'"
             )
         self.cameras = tuple(self.cameras)
+        if self.freeze_vlm is None:
+            self.freeze_vlm = bool(self.pretrained_path) or self.preset == "paper"
         if self.pretrained_path and self.vlm_hidden is None:
             from fdvla_gym.agents.vla.backbone import arch_from_pretrained
 
