@@ -64,8 +64,11 @@ LOG_FILE = "train_log.csv"
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(agent_preset="tiny", image_size=32, chunk_size=10, batch_size=4, steps=10,
                   save_every=5, log_every=1),
-    "cpu": dict(agent_preset="tiny", image_size=64, chunk_size=16, batch_size=16, steps=3000,
-                save_every=500, log_every=10),
+    # measured on PressButton, 50 demos (fdvla, 30 eval episodes): frozen random VLM, lr 1e-4,
+    # 3000 steps 3.3%; trained VLM 23.3%; + lr 3e-4, 6000 steps 36.7%; + 64 image tokens per
+    # camera (scale_factor 1) 63.3%
+    "cpu": dict(agent_preset="tiny", image_size=64, chunk_size=16, batch_size=16, steps=6000,
+                save_every=1000, log_every=10, vla_lr=3e-4, vla_overrides={"scale_factor": 1}),
     "paper": dict(agent_preset="paper", image_size=None, chunk_size=50, batch_size=64, steps=30000,
                   save_every=5000, log_every=100),
 }  # fmt: skip
@@ -549,6 +552,9 @@ def train_agent(
         agent_kw["chunk_size"] = p["chunk_size"]
         if p["image_size"] is not None:
             agent_kw["image_size"] = p["image_size"]
+        agent_kw.update(p.get("vla_overrides", {}))
+        if "vla_lr" in p:
+            train_kw.setdefault("lr", p["vla_lr"])
     agent_kw.update(overrides)
     agent = agents.make(agent_name, **agent_kw)
     cfg = getattr(agent, "config", None)
