@@ -6,7 +6,8 @@ token the agent's force encoder makes from the measured wrench window:
 
 - cosine similarity of ``f_pF`` and ``f_aF`` per step;
 - R^2 of a linear (ridge) read-out of the noise-free wrench from ``f_pF``, fitted on half of
-  the steps and scored on the other half: how much force information the token carries.
+  the steps and scored on the other half: how much force information the token carries
+  (axes that barely vary on the rollouts get no R^2).
 """
 
 from __future__ import annotations
@@ -36,16 +37,24 @@ def _tokens(agent: Any, obs: dict) -> tuple[np.ndarray, np.ndarray]:
     ).float().cpu().numpy()
 
 
-def _ridge_r2(x: np.ndarray, y: np.ndarray, alpha: float = 1e-2) -> tuple[np.ndarray, np.ndarray]:
-    """Fit y ~ x W on even rows, return (R^2 per output on odd rows, predictions for all rows)."""
-    x1 = np.concatenate([x, np.ones((len(x), 1))], axis=1)
-    train, test = x1[0::2], x1[1::2]
-    w = np.linalg.solve(train.T @ train + alpha * np.eye(x1.shape[1]), train.T @ y[0::2])
+def _ridge_r2(
+    x: np.ndarray, y: np.ndarray, alpha: float = 10.0, min_std: float = 0.5
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fit y ~ x W (standardised x, ridge ``alpha``) on even rows; R^2 per output on odd rows.
+
+    Outputs whose held-out spread is below ``min_std`` (e.g. lateral forces in a pure push)
+    have no variance to explain: their R^2 is NaN. Returns (R^2, predictions for all rows).
+    """
+    mean, std = x.mean(axis=0), x.std(axis=0) + 1e-6
+    z = np.concatenate([(x - mean) / std, np.ones((len(x), 1))], axis=1)
+    train, test = z[0::2], z[1::2]
+    w = np.linalg.solve(train.T @ train + alpha * np.eye(z.shape[1]), train.T @ y[0::2])
     pred = test @ w
     resid = ((y[1::2] - pred) ** 2).sum(axis=0)
     total = ((y[1::2] - y[1::2].mean(axis=0)) ** 2).sum(axis=0)
-    r2 = np.where(total > 1e-12, 1.0 - resid / np.maximum(total, 1e-12), np.nan)
-    return r2, x1 @ w
+    informative = y[1::2].std(axis=0) >= min_std
+    r2 = np.where(informative, 1.0 - resid / np.maximum(total, 1e-12), np.nan)
+    return r2, z @ w
 
 
 def force_token_tracking(
@@ -103,6 +112,7 @@ def force_token_tracking(
         "readout_r2": {
             name: (None if np.isnan(v) else float(v)) for name, v in zip(WRENCH_NAMES, r2)
         },
+        # mean over the force axes that vary on these rollouts (>= 0.5 N spread)
         "readout_r2_force_mean": float(np.nanmean(r2[:3])) if np.isfinite(r2[:3]).any() else None,
         "trace": {
             "cosine": cosine.tolist(),

@@ -68,3 +68,16 @@ def test_unknown_task_and_agent_errors():
 def test_max_episode_steps_shortens_episodes():
     report = evaluate("random", "PressButton", episodes=1, max_episode_steps=7)
     assert report["per_episode"][0]["steps"] == 7
+
+
+def test_ridge_readout_r2():
+    from fdvla_gym.force_tracking import _ridge_r2
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(200, 8))
+    y = np.stack([x @ rng.normal(size=8) * 3.0, rng.normal(size=200) * 5.0, np.full(200, 2.0)], axis=1)
+    r2, pred = _ridge_r2(x, y)
+    assert r2[0] > 0.95  # linear in the token: explained
+    assert r2[1] < 0.1  # independent noise: not explained
+    assert np.isnan(r2[2])  # constant: nothing to explain
+    assert pred.shape == y.shape
