@@ -175,6 +175,12 @@ def train_rl(
     **overrides: Any,
 ) -> SB3Agent:
     """Train an SB3 agent on ``task`` for ``timesteps`` env steps and save it to ``out_dir``."""
+    import os
+
+    import torch
+
+    if "OMP_NUM_THREADS" not in os.environ:
+        torch.set_num_threads(1)  # small MLPs: one thread is faster on 2 cores (see train.py)
     agent = SB3Agent(RLConfig(algorithm=algorithm, task=task, seed=seed, **overrides))
     agent.learn(timesteps, progress_bar=progress)
     agent.save(out_dir)
