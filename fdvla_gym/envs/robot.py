@@ -173,10 +173,6 @@ class UR5e:
         """TCP position (3,) in the world and orientation quaternion (xyzw)."""
         return self.sim.link_pose(self.body, self.tcp_link)
 
-    def tcp_velocity(self) -> tuple[np.ndarray, np.ndarray]:
-        _, _, lin, ang = self.sim.link_pose(self.body, self.tcp_link, velocity=True)
-        return lin, ang
-
     def tool_frame_rotation(self) -> np.ndarray:
         _, quat = self.sim.link_pose(self.body, self.tool_link)
         return self.sim.quat_to_matrix(quat)
@@ -218,10 +214,14 @@ class UR5e:
         moving = self._ff_steps_left > 0
         if moving:
             self._ff_steps_left -= 1
-            self._ref_pos = self._ref_pos + self._ff_lin * sim.dt if self._ff_steps_left else self.target_pos.copy()
+            self._ref_pos = (
+                self._ref_pos + self._ff_lin * sim.dt
+                if self._ff_steps_left
+                else self.target_pos.copy()
+            )
         q, qd = self.joint_state()
         if self._steps_since_refresh >= self.model_refresh_steps or self._jac is None:
-            self._refresh_model(q, qd, moving)
+            self._refresh_model(q, qd)
         else:
             self._shift_steps += moving
         torques = self._c0 + self._slope * self._shift_steps - self._a @ q - self._b @ qd
@@ -233,12 +233,14 @@ class UR5e:
         self._steps_since_refresh += 1
         return torques
 
-    def _refresh_model(self, q: np.ndarray, qd: np.ndarray, moving: bool) -> None:
+    def _refresh_model(self, q: np.ndarray, qd: np.ndarray) -> None:
         sim = self.sim
         jac = sim.jacobian(self.body, self.tcp_link, q)
         pos, quat = self.tcp_pose()
         # the orientation reference trails the target like the position reference
-        rot_err = geo.quat_error(self.target_quat, quat) - self._ff_ang * self._ff_steps_left * sim.dt
+        rot_err = (
+            geo.quat_error(self.target_quat, quat) - self._ff_ang * self._ff_steps_left * sim.dt
+        )
         err_ref = np.concatenate([self._ref_pos - pos, rot_err])
         bias = sim.inverse_dynamics(self.body, q, qd, self._zeros)
         # damping from the task-space inertia Lambda = (J M^-1 J^T)^-1: a critically damped
@@ -246,7 +248,9 @@ class UR5e:
         mass = sim.mass_matrix(self.body, q)
         try:
             lam = np.linalg.inv(jac @ np.linalg.solve(mass, jac.T))
-            self._damping = 2.0 * self._zeta * np.sqrt(self._k_diag * np.clip(np.diag(lam), 1e-4, None))
+            self._damping = (
+                2.0 * self._zeta * np.sqrt(self._k_diag * np.clip(np.diag(lam), 1e-4, None))
+            )
         except np.linalg.LinAlgError:
             pass
         jt_k = jac.T * self._k_diag
@@ -261,10 +265,6 @@ class UR5e:
         self._shift_steps = 0
         self._jac = jac
         self._steps_since_refresh = 0
-
-    def invalidate_model(self) -> None:
-        """Force a Jacobian/bias refresh at the next physics step (after a target or state change)."""
-        self._jac = None
 
     def raw_sensor_wrench(self) -> np.ndarray:
         """(6,) reaction wrench at the sensor joint, in the joint (= tool) frame."""

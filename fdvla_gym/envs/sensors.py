@@ -145,7 +145,9 @@ class ForceTorqueSensor:
         n = self.noise
         rng = self._rng
         count = len(true)
-        white = rng.standard_normal((count, 6)) * np.array([n.white_force_std] * 3 + [n.white_torque_std] * 3)
+        white = rng.standard_normal((count, 6)) * np.array(
+            [n.white_force_std] * 3 + [n.white_torque_std] * 3
+        )
         alpha = self.dt / n.bias_time_constant_s
         kicks = rng.standard_normal((count, 6)) * (self._bias_std() * np.sqrt(2 * alpha))
         # low-frequency drift: Ornstein-Uhlenbeck bias b[k] = (1 - alpha) b[k-1] + kick[k]

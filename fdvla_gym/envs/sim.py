@@ -242,11 +242,6 @@ class Sim:
         p.setJointMotorControl2(body, 0, p.VELOCITY_CONTROL, force=0.0, physicsClientId=self.client)
         return body
 
-    def remove_collisions_between(
-        self, body_a: int, body_b: int, link_a: int = -1, link_b: int = -1
-    ) -> None:
-        p.setCollisionFilterPair(body_a, body_b, link_a, link_b, 0, physicsClientId=self.client)
-
     def set_dynamics(self, body: int, link: int = -1, **kwargs) -> None:
         """Forward to ``changeDynamics`` (lateralFriction, restitution, contactStiffness, ...)."""
         p.changeDynamics(body, link, physicsClientId=self.client, **kwargs)
@@ -351,19 +346,6 @@ class Sim:
             body, joint, p.TORQUE_CONTROL, force=float(force), physicsClientId=self.client
         )
 
-    def hold_joint(self, body: int, joint: int, position: float, max_force: float) -> None:
-        """Position-hold a joint with a force cap (e.g. a latch)."""
-        p.setJointMotorControl2(
-            body,
-            joint,
-            p.POSITION_CONTROL,
-            targetPosition=float(position),
-            force=float(max_force),
-            positionGain=1.0,
-            velocityGain=1.0,
-            physicsClientId=self.client,
-        )
-
     def release_joint(self, body: int, joint: int) -> None:
         p.setJointMotorControl2(
             body, joint, p.VELOCITY_CONTROL, force=0.0, physicsClientId=self.client
@@ -438,10 +420,6 @@ class Sim:
         if link_b is not None:
             kwargs["linkIndexB"] = link_b
         return p.getContactPoints(bodyA=body_a, bodyB=body_b, physicsClientId=self.client, **kwargs)
-
-    @staticmethod
-    def contact_position_on_b(contact: tuple) -> np.ndarray:
-        return np.asarray(contact[6])
 
     @staticmethod
     def contact_normal_force(contact: tuple) -> float:

@@ -113,7 +113,3 @@ class Expert(ABC):
         err = geo.quat_error(target_quat, robot.target_quat)
         action[3:6] = np.clip(err / robot.max_rotation_rad, -1.0, 1.0)
         return action
-
-    def contact_force(self, obs: dict) -> np.ndarray:
-        """(6,) mean of the measured wrench window (what a force-aware controller filters)."""
-        return np.asarray(obs["force"], dtype=float).mean(axis=0)
