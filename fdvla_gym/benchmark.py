@@ -95,8 +95,13 @@ def run_benchmark(
     tasks: list[str] | None = None,
     agents: list[str] | None = None,
     progress: bool = True,
+    report_only: bool = False,
 ) -> dict[str, Any]:
-    """Run (or resume) the benchmark; returns the summary that ``benchmark.json`` holds."""
+    """Run (or resume) the benchmark; returns the summary that ``benchmark.json`` holds.
+
+    ``report_only`` writes the tables, JSON and chart from the cells finished so far and runs
+    nothing (e.g. after interrupting a long preset).
+    """
     from fdvla_gym.data import collect
     from fdvla_gym.envs.registration import task_name_for
     from fdvla_gym.evaluate import evaluate
@@ -112,7 +117,7 @@ def run_benchmark(
     activity = {"collected": [], "trained": [], "evaluated": [], "skipped": []}
     started = time.perf_counter()
 
-    for task in task_names:
+    for task in [] if report_only else task_names:
         data_dir = out / "data" / task
         report = collect(
             task,

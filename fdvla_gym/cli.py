@@ -197,6 +197,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results")
     p.add_argument("--tasks", nargs="*", default=None)
     p.add_argument("--agents", nargs="*", default=None)
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="write the tables from finished cells; run nothing",
+    )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_benchmark)
     return parser

@@ -57,6 +57,18 @@ def test_rerun_skips_finished_cells(smoke_benchmark, monkeypatch):
     assert again["activity"]["collected"] == []
 
 
+def test_report_only_runs_nothing(smoke_benchmark, tmp_path):
+    out, _ = smoke_benchmark
+    import shutil
+
+    copy = tmp_path / "results"
+    shutil.copytree(out / "cells", copy / "cells")
+    summary = run_benchmark("smoke", copy, progress=False, report_only=True)
+    assert not (copy / "data").exists() and not (copy / "checkpoints").exists()
+    assert len(summary["cells"]) == len(list((out / "cells").glob("eval__*.json")))
+    assert "## Main results" in (copy / "benchmark.md").read_text()
+
+
 def test_unknown_preset_and_agents():
     with pytest.raises(ValueError, match="unknown benchmark preset"):
         run_benchmark("huge")
