@@ -49,12 +49,15 @@ def raw_pybullet_seconds_per_step(
     """The PyBullet calls one env step cannot avoid: stepSimulation x substeps and the renders.
 
     Uses the env's own sim (same scene) but bypasses the env: no controller maths, no sensor
-    model, no observation assembly.
+    model, no observation assembly. The arm holds its settled gravity-compensation torques so
+    the scene (and so the rendering cost) matches the env's instead of the arm collapsing.
     """
     env = gym.make(env_id, obs_mode=obs_mode, image_size=image_size, max_episode_steps=None)
     env.reset(seed=0)
     inner = env.unwrapped
     sim = inner.sim
+    robot = inner.robot
+    sim.set_torques(robot.body, robot.arm_joints, robot.last_torques)
     start = time.perf_counter()
     for _ in range(steps):
         for _ in range(inner.substeps):
