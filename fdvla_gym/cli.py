@@ -122,6 +122,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
         tasks=args.tasks,
         agents=args.agents,
         progress=not args.quiet,
+        report_only=args.report_only,
     )
     return 0
 
