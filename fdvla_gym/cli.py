@@ -56,7 +56,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
         out = args.out or f"outputs/train/{args.agent}_{args.task}"
         train_rl(
-            args.agent, args.task, args.timesteps, out, seed=args.seed, progress=not args.quiet
+            args.agent,
+            args.task,
+            args.timesteps,
+            out,
+            seed=args.seed,
+            progress=not args.quiet,
+            save_every=args.save_every,
         )
         print(f"saved {args.agent} checkpoint to {out}")
         return 0
@@ -166,6 +172,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--steps", type=int, default=None, help="optimizer steps (default: the preset's)"
     )
     p.add_argument("--timesteps", type=int, default=20_000, help="env steps for RL agents")
+    p.add_argument(
+        "--save-every",
+        type=int,
+        default=5000,
+        help="RL agents: rewrite the checkpoint every N timesteps (it is also saved on Ctrl-C)",
+    )
     p.add_argument("--out", help="checkpoint directory")
     p.add_argument(
         "--resume", action="store_true", help="continue from the last checkpoint in --out"

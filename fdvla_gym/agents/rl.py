@@ -3,6 +3,8 @@
 Training: :func:`train_rl` (``fdvla-gym train --agent sac --task PressButton --timesteps N``).
 Checkpoints use the package layout: ``config.json`` + ``model.safetensors`` holding the SB3
 policy's state dict (no pickle); :func:`load` rebuilds the SB3 model and loads the weights.
+During training the checkpoint is rewritten every ``save_every`` timesteps and on Ctrl-C, and
+SB3's ``Monitor`` logs every episode (return, length, ``is_success``) to ``monitor.csv``.
 """
 
 from __future__ import annotations
@@ -121,8 +123,49 @@ class SB3Agent:
         action, _ = self.model.predict(self._view(obs), deterministic=True)
         return np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
 
-    def learn(self, timesteps: int, progress_bar: bool = False) -> None:
-        self.model.learn(total_timesteps=int(timesteps), progress_bar=progress_bar)
+    def learn(
+        self,
+        timesteps: int,
+        progress_bar: bool = False,
+        out_dir: str | Path | None = None,
+        save_every: int | None = None,
+    ) -> None:
+        """Train for ``timesteps`` env steps.
+
+        With ``out_dir``: episodes are logged to ``out_dir/monitor.csv``, the checkpoint is saved
+        every ``save_every`` timesteps, and an interrupted run (Ctrl-C) saves the policy as it is
+        before re-raising, so no finished training is lost.
+        """
+        if timesteps <= 0:
+            raise ValueError(f"timesteps must be > 0, got {timesteps}")
+        if save_every is not None and save_every <= 0:
+            raise ValueError(f"save_every must be > 0, got {save_every}")
+        callback = None
+        if out_dir is not None:
+            from stable_baselines3.common.monitor import Monitor
+
+            Path(out_dir).mkdir(parents=True, exist_ok=True)
+            self.env = Monitor(
+                self.env, str(Path(out_dir) / "monitor.csv"), info_keywords=("is_success",)
+            )
+            self.model.set_env(self.env)
+            self.model.set_random_seed(self.config.seed)  # set_env drops the env's seed
+            if save_every:
+                from stable_baselines3.common.callbacks import ConvertCallback, EveryNTimesteps
+
+                def save_checkpoint(_locals: dict, _globals: dict) -> bool:
+                    self.save(out_dir)
+                    return True  # keep training
+
+                callback = EveryNTimesteps(save_every, ConvertCallback(save_checkpoint))
+        try:
+            self.model.learn(
+                total_timesteps=int(timesteps), progress_bar=progress_bar, callback=callback
+            )
+        except KeyboardInterrupt:
+            if out_dir is not None:
+                self.save(out_dir)
+            raise
 
     def save(self, directory: str | Path) -> Path:
         from safetensors.torch import save_file
@@ -172,9 +215,14 @@ def train_rl(
     out_dir: str | Path,
     seed: int = 0,
     progress: bool = True,
+    save_every: int | None = 5000,
     **overrides: Any,
 ) -> SB3Agent:
-    """Train an SB3 agent on ``task`` for ``timesteps`` env steps and save it to ``out_dir``."""
+    """Train an SB3 agent on ``task`` for ``timesteps`` env steps and save it to ``out_dir``.
+
+    ``out_dir`` also gets ``monitor.csv`` (one row per episode) and is rewritten every
+    ``save_every`` timesteps and on Ctrl-C.
+    """
     import os
 
     import torch
@@ -182,7 +230,7 @@ def train_rl(
     if "OMP_NUM_THREADS" not in os.environ:
         torch.set_num_threads(1)  # small MLPs: one thread is faster on 2 cores (see train.py)
     agent = SB3Agent(RLConfig(algorithm=algorithm, task=task, seed=seed, **overrides))
-    agent.learn(timesteps, progress_bar=progress)
+    agent.learn(timesteps, progress_bar=progress, out_dir=out_dir, save_every=save_every)
     agent.save(out_dir)
     return agent
 
