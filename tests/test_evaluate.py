@@ -75,7 +75,9 @@ def test_ridge_readout_r2():
 
     rng = np.random.default_rng(0)
     x = rng.normal(size=(200, 8))
-    y = np.stack([x @ rng.normal(size=8) * 3.0, rng.normal(size=200) * 5.0, np.full(200, 2.0)], axis=1)
+    y = np.stack(
+        [x @ rng.normal(size=8) * 3.0, rng.normal(size=200) * 5.0, np.full(200, 2.0)], axis=1
+    )
     r2, pred = _ridge_r2(x, y)
     assert r2[0] > 0.95  # linear in the token: explained
     assert r2[1] < 0.1  # independent noise: not explained

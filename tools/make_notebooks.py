@@ -12,10 +12,10 @@ NOTEBOOKS = {
             "and plot the wrist F/T reading during contact."
         ),
         new_code_cell(
-            "import os\n"
+            "import os\n\n"
             "import gymnasium as gym\n"
             "import matplotlib.pyplot as plt\n"
-            "import numpy as np\n"
+            "import numpy as np\n\n"
             "import fdvla_gym\n\n"
             "IMAGE_SIZE = int(os.environ.get('FDVLA_NOTEBOOK_IMAGE_SIZE', 128))\n"
             "print(fdvla_gym.ENV_IDS)"
@@ -62,12 +62,12 @@ NOTEBOOKS = {
             "its FDM predicts from vision and state with the token encoded from the real sensor."
         ),
         new_code_cell(
-            "import os, tempfile\n"
-            "import matplotlib.pyplot as plt\n"
-            "import numpy as np\n"
+            "import os\n"
+            "import tempfile\n\n"
+            "import matplotlib.pyplot as plt\n\n"
             "from fdvla_gym.data import collect\n"
-            "from fdvla_gym.train import train_agent\n"
-            "from fdvla_gym.force_tracking import force_token_tracking\n\n"
+            "from fdvla_gym.force_tracking import force_token_tracking\n"
+            "from fdvla_gym.train import train_agent\n\n"
             "EPISODES = int(os.environ.get('FDVLA_NOTEBOOK_EPISODES', 2))\n"
             "STEPS = int(os.environ.get('FDVLA_NOTEBOOK_STEPS', 30))\n"
             "work = tempfile.mkdtemp()\n"
@@ -93,11 +93,12 @@ NOTEBOOKS = {
             "the main, ablation and generalisation tables."
         ),
         new_code_cell(
-            "import json, os\n"
-            "from pathlib import Path\n"
+            "import json\n"
+            "import os\n"
+            "from pathlib import Path\n\n"
             "import matplotlib.pyplot as plt\n"
-            "import pandas as pd\n"
-            "from fdvla_gym.benchmark import ABLATION, GENERALISATION_MODES, MAIN_AGENTS\n\n"
+            "import pandas as pd\n\n"
+            "from fdvla_gym.benchmark import ABLATION, MAIN_AGENTS\n\n"
             "path = Path(os.environ.get('FDVLA_BENCHMARK_JSON', 'results/benchmark.json'))\n"
             "summary = json.loads(path.read_text())\n"
             "cells = pd.DataFrame(summary['cells'])\n"

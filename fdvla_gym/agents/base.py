@@ -119,7 +119,9 @@ def _ensure_builtin_agents() -> None:
 # ----------------------------------------------------------------------------- checkpoints
 
 
-def write_checkpoint_config(directory: str | Path, agent_name: str, config: Mapping[str, Any]) -> Path:
+def write_checkpoint_config(
+    directory: str | Path, agent_name: str, config: Mapping[str, Any]
+) -> Path:
     """Write ``config.json`` (format marker, version, agent name, config) into ``directory``."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -146,15 +148,23 @@ def read_checkpoint_config(directory: str | Path) -> dict[str, Any]:
             f"{str(directory)!r} is a file, not a checkpoint directory (expected a directory with "
             f"{CONFIG_FILE} and {WEIGHTS_FILE}); pickle files are never loaded"
         )
-    pickles = [p.name for p in directory.iterdir() if p.suffix in {".pkl", ".pickle", ".pt", ".pth", ".bin"}]
+    pickles = [
+        p.name
+        for p in directory.iterdir()
+        if p.suffix in {".pkl", ".pickle", ".pt", ".pth", ".bin"}
+    ]
     path = directory / CONFIG_FILE
     if not path.exists():
         extra = f"; it holds {pickles}, which is pickle-based and refused" if pickles else ""
-        raise CheckpointError(f"{str(directory)!r} is not an fdvla-gym checkpoint: no {CONFIG_FILE}{extra}")
+        raise CheckpointError(
+            f"{str(directory)!r} is not an fdvla-gym checkpoint: no {CONFIG_FILE}{extra}"
+        )
     try:
         payload = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise CheckpointError(f"{path} is not valid JSON ({err}); the checkpoint is corrupt") from err
+        raise CheckpointError(
+            f"{path} is not valid JSON ({err}); the checkpoint is corrupt"
+        ) from err
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not an fdvla-gym checkpoint config (no format marker)")
     version = payload.get("format_version")
