@@ -178,6 +178,21 @@ def read_checkpoint_config(directory: str | Path) -> dict[str, Any]:
     return payload
 
 
+def config_from_checkpoint(
+    directory: str | Path,
+    payload: Mapping[str, Any],
+    build: Callable[[dict[str, Any]], Any],
+    kind: str,
+) -> Any:
+    """``build(payload["config"])``; an invalid config raises :class:`CheckpointError` naming it."""
+    try:
+        return build(dict(payload["config"]))
+    except (TypeError, ValueError, KeyError) as err:
+        raise CheckpointError(
+            f"{Path(directory) / CONFIG_FILE} holds an invalid {kind} config: {err}"
+        ) from err
+
+
 def load_safetensors_checked(path: str | Path) -> dict[str, Any]:
     """Load a safetensors file as torch tensors, turning truncation or corruption into CheckpointError."""
     from safetensors import SafetensorError

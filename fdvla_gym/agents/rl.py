@@ -19,6 +19,7 @@ import numpy as np
 from fdvla_gym.agents.base import (
     WEIGHTS_FILE,
     check_required_keys,
+    config_from_checkpoint,
     load_safetensors_checked,
     register_agent,
     write_checkpoint_config,
@@ -193,10 +194,7 @@ def _factory(algorithm: str):
 def load(directory: Path, payload: dict) -> SB3Agent:
     from fdvla_gym.agents.base import CheckpointError
 
-    try:
-        config = RLConfig(**payload["config"])
-    except TypeError as err:
-        raise CheckpointError(f"{directory}/config.json has an invalid RL config: {err}") from err
+    config = config_from_checkpoint(directory, payload, lambda c: RLConfig(**c), "RL")
     agent = SB3Agent(config)
     state = load_safetensors_checked(directory / WEIGHTS_FILE)
     try:

@@ -85,3 +85,18 @@ def test_random_agent_is_seeded():
     b.reset(seed=3)
     obs = {"state": np.zeros(26, np.float32)}
     assert np.array_equal(a.act(obs), b.act(obs))
+
+
+@pytest.mark.parametrize("name", ["fdvla", "dp3", "sac"])
+def test_invalid_config_in_checkpoint_names_the_file(tmp_path, name):
+    import json
+
+    env = gym.make("fdvla_gym/PressButton-v0", obs_mode="state")
+    agent = _make(name, env)
+    env.close()
+    agent.save(tmp_path)
+    payload = json.loads((tmp_path / "config.json").read_text())
+    payload["config"]["not_a_field"] = 1
+    (tmp_path / "config.json").write_text(json.dumps(payload))
+    with pytest.raises(CheckpointError, match=r"config\.json holds an invalid .* config"):
+        agents.load(tmp_path)

@@ -38,6 +38,7 @@ from fdvla_gym.agents.base import (
     WEIGHTS_FILE,
     CheckpointError,
     check_required_keys,
+    config_from_checkpoint,
     load_safetensors_checked,
     write_checkpoint_config,
 )
@@ -503,13 +504,7 @@ class DP3Agent:
 def load_dp3(directory: Path, payload: dict) -> DP3Agent:
     """Registry loader: rebuild the agent from ``config.json`` and fill in weights and stats."""
     directory = Path(directory)
-    try:
-        config = DP3Config.from_dict(dict(payload["config"]))
-    except (TypeError, ValueError) as err:
-        raise CheckpointError(
-            f"{directory / 'config.json'} holds an invalid DP3 config: {err}"
-        ) from err
-    agent = DP3Agent(config)
+    agent = DP3Agent(config_from_checkpoint(directory, payload, DP3Config.from_dict, "DP3"))
     tensors = load_safetensors_checked(directory / WEIGHTS_FILE)
     agent.load_state_tensors(tensors, source=str(directory / WEIGHTS_FILE))
     stats_path = directory / STATS_FILE

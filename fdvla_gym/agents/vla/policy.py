@@ -34,6 +34,7 @@ from fdvla_gym.agents.base import (
     WEIGHTS_FILE,
     CheckpointError,
     check_required_keys,
+    config_from_checkpoint,
     load_safetensors_checked,
     write_checkpoint_config,
 )
@@ -528,12 +529,7 @@ class VLAAgent:
     def from_checkpoint(cls, directory: str | Path, payload: Mapping[str, Any]) -> VLAAgent:
         """Rebuild from a directory written by :meth:`save` (``payload``: its config.json)."""
         directory = Path(directory)
-        try:
-            config = VLAConfig.from_dict(dict(payload["config"]))
-        except (TypeError, ValueError) as err:
-            raise CheckpointError(
-                f"{directory / 'config.json'} holds an invalid VLA config: {err}"
-            ) from err
+        config = config_from_checkpoint(directory, payload, VLAConfig.from_dict, "VLA")
         state = load_safetensors_checked(directory / WEIGHTS_FILE)
         stats_path = directory / STATS_FILE
         normalizer = None
