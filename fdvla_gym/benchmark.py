@@ -146,8 +146,11 @@ def run_benchmark(
                     seed=0,
                     progress=progress,
                 )
+                # a resumed run counts the training time of the runs before it
+                wall_s = time.perf_counter() - t0 + result.get("resumed_elapsed_s", 0.0)
+                summary = {k: v for k, v in result.items() if k != "agent"}
                 trained = {"agent": agent, "task": task, "checkpoint": str(result["checkpoint"]),
-                           "train_wall_time_s": time.perf_counter() - t0, "summary": result}  # fmt: skip
+                           "train_wall_time_s": wall_s, "summary": summary}  # fmt: skip
                 _write_json(train_cell, trained)
                 activity["trained"].append(f"{agent}/{task}")
             else:

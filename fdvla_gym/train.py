@@ -27,7 +27,7 @@ periodic atomic checkpoints::
     out_dir/checkpoints/<step:06d>/agent/            the agent checkpoint (agent.save)
     out_dir/checkpoints/<step:06d>/training_state/   optimizer.safetensors + optimizer.json,
                                                      scheduler.json, rng.safetensors + rng.json,
-                                                     train.json (step, seed, batch size, ...)
+                                                     train.json (step, seed, batch size, seconds trained, ...)
     out_dir/checkpoints/last -> <step:06d>
 
 No pickle: optimizer tensors go to safetensors, everything else to JSON. ``resume=True``
@@ -379,6 +379,7 @@ def train(
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
 
     start = 0
+    elapsed_before_s = 0.0  # training time of the runs this one resumes
     if resume:
         ckpt = latest_checkpoint(out_dir)
         if ckpt is None:
@@ -396,6 +397,7 @@ def train(
         rng_t = load_safetensors_checked(st / "rng.safetensors")
         _set_rng_state(rng_t, _read_json(st / "rng.json"))
         start = int(info["step"])
+        elapsed_before_s = float(info.get("elapsed_s", 0.0))
         if (
             int(info.get("batch_size", batch_size)) != batch_size
             or int(info.get("seed", seed)) != seed
@@ -456,7 +458,8 @@ def train(
             _save_tensors(rng_t, tmp / STATE_DIR / "rng.safetensors")
             _write_json(rng_meta, tmp / STATE_DIR / "rng.json")
             _write_json(dict(step=step, seed=seed, batch_size=batch_size, steps=steps, settings=cfg,
-                             warmup_steps=warm, decay_steps=decay), tmp / STATE_DIR / "train.json")  # fmt: skip
+                             warmup_steps=warm, decay_steps=decay, elapsed_s=elapsed()),
+                        tmp / STATE_DIR / "train.json")  # fmt: skip
             if final.exists():
                 shutil.rmtree(final)
             os.replace(tmp, final)
@@ -478,6 +481,10 @@ def train(
     step = start
     t_last, n_last = time.perf_counter(), 0
     t0 = time.perf_counter()
+
+    def elapsed() -> float:
+        return elapsed_before_s + time.perf_counter() - t0
+
     try:
         data = iter(loader)
         while step < steps:
@@ -499,7 +506,7 @@ def train(
                 sps = n_last / max(now - t_last, 1e-9)
                 t_last, n_last = now, 0
                 row = {"step": step, "lr": scheduler.get_last_lr()[0], **last,
-                       "grad_norm": float(grad_norm), "samples_per_s": sps, "elapsed_s": now - t0}  # fmt: skip
+                       "grad_norm": float(grad_norm), "samples_per_s": sps, "elapsed_s": elapsed()}  # fmt: skip
                 log_rows.append(row)
                 bar.set_postfix(loss=f"{last['loss']:.4f}", sps=f"{sps:.1f}")
             bar.update(1)
@@ -511,7 +518,7 @@ def train(
         module.eval()
     write_log()
     return {"step": step, "last_losses": last, "checkpoint": None if last_ckpt is None else last_ckpt / AGENT_DIR,
-            "log": log_path}  # fmt: skip
+            "log": log_path, "elapsed_s": elapsed(), "resumed_elapsed_s": elapsed_before_s}  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- CLI entry

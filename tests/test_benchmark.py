@@ -42,6 +42,11 @@ def test_smoke_benchmark_writes_all_tables_json_and_chart(smoke_benchmark):
     assert "force_tracking" in fd and -1.0 <= fd["force_tracking"]["cosine_mean"] <= 1.0
     image = Image.open(out / "benchmark.png")
     assert image.size[0] > 300 and image.size[1] > 200
+    # train cells hold plain JSON (no object reprs) and the training time
+    for path in (out / "cells").glob("train__*.json"):
+        cell = json.loads(path.read_text())
+        assert "object at 0x" not in path.read_text()
+        assert cell["train_wall_time_s"] >= cell["summary"]["elapsed_s"] > 0
 
 
 def test_rerun_skips_finished_cells(smoke_benchmark, monkeypatch):

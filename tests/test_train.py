@@ -133,7 +133,9 @@ def test_resume_is_exact(tmp_path):
         straight, SyntheticDemos(), steps=4, out_dir=tmp_path / "a", seed=3, save_every=4, **KW
     )
     split = make_agent()
-    train(split, SyntheticDemos(), steps=2, out_dir=tmp_path / "b", seed=3, save_every=2, **KW)
+    first = train(
+        split, SyntheticDemos(), steps=2, out_dir=tmp_path / "b", seed=3, save_every=2, **KW
+    )
     # a fresh process would rebuild the agent from scratch: do the same here
     resumed = make_agent(seed=123)
     r2 = train(
@@ -153,6 +155,10 @@ def test_resume_is_exact(tmp_path):
     rows_b = list(csv.DictReader((tmp_path / "b" / "train_log.csv").open()))
     assert [r["loss"] for r in rows_a] == [r["loss"] for r in rows_b]
     assert [r["loss_dist"] for r in rows_a] == [r["loss_dist"] for r in rows_b]
+    # training time carries over: the resumed run counts the first run's seconds
+    assert r2["resumed_elapsed_s"] == pytest.approx(first["elapsed_s"], abs=0.05)
+    assert r2["elapsed_s"] > r2["resumed_elapsed_s"] > 0
+    assert float(rows_b[-1]["elapsed_s"]) >= float(rows_b[0]["elapsed_s"])
 
 
 def test_fixed_seed_identical_and_other_seed_differs(tmp_path):
