@@ -60,15 +60,18 @@ AGENT_DIR = "agent"
 STATE_DIR = "training_state"
 LOG_FILE = "train_log.csv"
 
-# Training presets: model size (agent preset), image size, chunk length, batch size, steps.
+# Training presets: model size (agent preset; ``<agent>_preset`` where one agent's sizes differ),
+# image size, chunk length, batch size, steps.
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(agent_preset="tiny", image_size=32, chunk_size=10, batch_size=4, steps=10,
                   save_every=5, log_every=1),
     # measured on PressButton, 50 demos (fdvla, 30 eval episodes): frozen random VLM, lr 1e-4,
     # 3000 steps 3.3%; trained VLM 23.3%; + lr 3e-4, 6000 steps 36.7%; + 64 image tokens per
     # camera (scale_factor 1) 63.3%
-    "cpu": dict(agent_preset="tiny", image_size=64, chunk_size=16, batch_size=16, steps=6000,
-                save_every=1000, log_every=10, vla_lr=3e-4, vla_overrides={"scale_factor": 1}),
+    # DP3 at its "cpu" size: DESIGN's small U-Net (128/256/384) and 512 points
+    "cpu": dict(agent_preset="tiny", dp3_preset="cpu", image_size=64, chunk_size=16,
+                batch_size=16, steps=6000, save_every=1000, log_every=10, vla_lr=3e-4,
+                vla_overrides={"scale_factor": 1}),
     "paper": dict(agent_preset="paper", image_size=None, chunk_size=50, batch_size=64, steps=30000,
                   save_every=5000, log_every=100),
 }  # fmt: skip
@@ -548,7 +551,8 @@ def train_agent(
         raise ValueError(f"unknown training preset {preset!r}; choose one of {sorted(PRESETS)}")
     p = dict(PRESETS[preset])
     train_kw = {k: overrides.pop(k) for k in list(overrides) if k in _TRAIN_KEYS}
-    agent_kw: dict[str, Any] = {"preset": overrides.pop("agent_preset", p["agent_preset"])}
+    default_size = p.get(f"{agent_name}_preset", p["agent_preset"])
+    agent_kw: dict[str, Any] = {"preset": overrides.pop("agent_preset", default_size)}
     try:
         from fdvla_gym.agents.vla.config import AGENT_VARIANTS
 

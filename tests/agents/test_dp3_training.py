@@ -55,3 +55,12 @@ def test_train_updates_ema_and_resumes_exactly(pointcloud_dataset, tmp_path):
     assert all(torch.equal(straight[k], resumed[k]) for k in straight)
     agent = agents.load(root / "000004" / "agent")
     assert agent.name == "dp3"
+
+
+def test_cpu_training_preset_uses_the_small_dp3_network(pointcloud_dataset, tmp_path):
+    # DESIGN: the cpu-scale DP3 is the "small" U-Net (128/256/384), not the unit-test size
+    result = train_agent("dp3", pointcloud_dataset, preset="cpu", steps=1, out_dir=tmp_path,
+                         progress=False, batch_size=2)  # fmt: skip
+    config = result["agent"].config
+    assert config.preset == "cpu" and tuple(config.down_dims) == (128, 256, 384)
+    assert config.num_points == 512
