@@ -68,7 +68,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     # measured on PressButton, 50 demos (fdvla, 30 eval episodes): frozen random VLM, lr 1e-4,
     # 3000 steps 3.3%; trained VLM 23.3%; + lr 3e-4, 6000 steps 36.7%; + 64 image tokens per
     # camera (scale_factor 1) 63.3%
-    # DP3 at its "cpu" size: DESIGN's small U-Net (128/256/384) and 512 points
+    # DP3 at its "cpu" size: DESIGN's small U-Net (128/256/384) and 512 points; measured (50
+    # demos, 30 eval episodes, ~40 min per task on a core): PressButton 30%, InsertPlug 3%,
+    # CleanWhiteboard 40%
     "cpu": dict(agent_preset="tiny", dp3_preset="cpu", image_size=64, chunk_size=16,
                 batch_size=16, steps=6000, save_every=1000, log_every=10, vla_lr=3e-4,
                 vla_overrides={"scale_factor": 1}),
