@@ -146,8 +146,10 @@ class SB3Agent:
             from stable_baselines3.common.monitor import Monitor
 
             Path(out_dir).mkdir(parents=True, exist_ok=True)
+            # wrap the bare env, so that a second learn() does not stack monitors
+            bare = self.env.env if isinstance(self.env, Monitor) else self.env
             self.env = Monitor(
-                self.env, str(Path(out_dir) / "monitor.csv"), info_keywords=("is_success",)
+                bare, str(Path(out_dir) / "monitor.csv"), info_keywords=("is_success",)
             )
             self.model.set_env(self.env)
             self.model.set_random_seed(self.config.seed)  # set_env drops the env's seed
