@@ -9,20 +9,28 @@ Every policy (scripted, random, RL, DP3, the VLA family) implements :class:`Agen
 A checkpoint is a directory::
 
     config.json         {"format": "fdvla-gym-checkpoint", "format_version": 1,
-                         "agent": <registered name>, "config": {...}}
+                         "agent": <registered name>, "config": {...},
+                         "files": {<name>: {"bytes": size, "sha256": digest}, ...}}
     model.safetensors   network weights (safetensors, never pickle)
-    stats.json          normalisation statistics (optional for agents without any)
-    (extra files an agent declares, e.g. SB3's own zip for the RL agents)
+    stats.json          normalisation statistics (the VLA family and DP3 always write it)
+
+``files`` lists the files the checkpoint requires; ``config.json`` is written last, so a save
+interrupted earlier is not a checkpoint, and :func:`read_checkpoint_config` refuses a checkpoint
+whose required file is missing or differs from the recorded size and digest
+(:class:`CheckpointError`, never a silent fallback). Checkpoints written before ``files`` existed
+are read as before.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+
+from fdvla_gym._fs import file_record
 
 CHECKPOINT_FORMAT = "fdvla-gym-checkpoint"
 CHECKPOINT_FORMAT_VERSION = 1
@@ -120,9 +128,16 @@ def _ensure_builtin_agents() -> None:
 
 
 def write_checkpoint_config(
-    directory: str | Path, agent_name: str, config: Mapping[str, Any]
+    directory: str | Path,
+    agent_name: str,
+    config: Mapping[str, Any],
+    files: Sequence[str] = (),
 ) -> Path:
-    """Write ``config.json`` (format marker, version, agent name, config) into ``directory``."""
+    """Write ``config.json`` (format marker, version, agent name, config) into ``directory``.
+
+    ``files``: the names (inside ``directory``) of the files the checkpoint requires; their size
+    and sha256 are recorded so that loading refuses a missing or altered one. Call this last.
+    """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     payload = {
@@ -130,11 +145,44 @@ def write_checkpoint_config(
         "format_version": CHECKPOINT_FORMAT_VERSION,
         "agent": agent_name,
         "config": dict(config),
+        "files": {name: file_record(directory / name) for name in files},
     }
     path = directory / CONFIG_FILE
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(payload, indent=2, sort_keys=True))
     tmp.replace(path)  # atomic: an interrupted save never leaves half a config
+    return path
+
+
+def verify_checkpoint_files(directory: str | Path, payload: Mapping[str, Any]) -> None:
+    """Check every file ``config.json`` lists as required: present, same size, same sha256."""
+    directory = Path(directory)
+    files = payload.get("files", {})
+    if not isinstance(files, Mapping):
+        raise CheckpointError(f"{directory / CONFIG_FILE} has an invalid 'files' entry")
+    for name, record in sorted(files.items()):
+        path = directory / name
+        if not path.is_file():
+            raise CheckpointError(
+                f"checkpoint {str(directory)!r} is incomplete: required file {name} is missing"
+            )
+        if not isinstance(record, Mapping) or file_record(path) != {
+            "bytes": record.get("bytes"),
+            "sha256": record.get("sha256"),
+        }:
+            raise CheckpointError(
+                f"checkpoint file {str(path)!r} is corrupt or truncated: its size or sha256 "
+                f"differs from what {CONFIG_FILE} records (it was changed after saving)"
+            )
+
+
+def require_file(directory: str | Path, name: str) -> Path:
+    """``directory / name``, or :class:`CheckpointError` saying the checkpoint lacks it."""
+    path = Path(directory) / name
+    if not path.is_file():
+        raise CheckpointError(
+            f"checkpoint {str(directory)!r} is incomplete: required file {name} is missing"
+        )
     return path
 
 
@@ -175,6 +223,7 @@ def read_checkpoint_config(directory: str | Path) -> dict[str, Any]:
         )
     if "agent" not in payload or "config" not in payload:
         raise CheckpointError(f"{path} lacks the 'agent' or 'config' entry")
+    verify_checkpoint_files(directory, payload)
     return payload
 
 

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from fdvla_gym._fs import honour_umask
 from fdvla_gym.agents.base import (
     WEIGHTS_FILE,
     check_required_keys,
@@ -180,8 +181,9 @@ class SB3Agent:
         }
         tmp = directory / (WEIGHTS_FILE + ".tmp")
         save_file(state, str(tmp))
+        honour_umask(tmp)
         tmp.replace(directory / WEIGHTS_FILE)
-        write_checkpoint_config(directory, self.name, asdict(self.config))
+        write_checkpoint_config(directory, self.name, asdict(self.config), files=(WEIGHTS_FILE,))
         return directory
 
 

@@ -33,6 +33,7 @@ from diffusers import DDIMScheduler
 from torch import nn
 from torch.optim.swa_utils import AveragedModel
 
+from fdvla_gym._fs import honour_umask
 from fdvla_gym.agents.base import (
     STATS_FILE,
     WEIGHTS_FILE,
@@ -40,6 +41,7 @@ from fdvla_gym.agents.base import (
     check_required_keys,
     config_from_checkpoint,
     load_safetensors_checked,
+    require_file,
     write_checkpoint_config,
 )
 from fdvla_gym.agents.dp3.config import DP3Config
@@ -468,13 +470,16 @@ class DP3Agent:
         weights = directory / WEIGHTS_FILE
         tmp = weights.with_suffix(".safetensors.tmp")
         save_file(self.state_tensors(), str(tmp), metadata={"agent": self.name})
+        honour_umask(tmp)
         tmp.replace(weights)
         stats_path = directory / STATS_FILE
         stats_tmp = stats_path.with_suffix(".json.tmp")
         stats_tmp.write_text(json.dumps({"stats": self._stats}, indent=2))
         stats_tmp.replace(stats_path)
         # config last: a save interrupted before this point is not a loadable checkpoint
-        write_checkpoint_config(directory, self.name, self.config.to_dict())
+        write_checkpoint_config(
+            directory, self.name, self.config.to_dict(), files=(WEIGHTS_FILE, STATS_FILE)
+        )
         return directory
 
     def load_weights(self, directory: str | Path) -> None:
@@ -507,17 +512,16 @@ def load_dp3(directory: Path, payload: dict) -> DP3Agent:
     agent = DP3Agent(config_from_checkpoint(directory, payload, DP3Config.from_dict, "DP3"))
     tensors = load_safetensors_checked(directory / WEIGHTS_FILE)
     agent.load_state_tensors(tensors, source=str(directory / WEIGHTS_FILE))
-    stats_path = directory / STATS_FILE
-    if stats_path.exists():
+    stats_path = require_file(directory, STATS_FILE)  # null stats are stored, never omitted
+    try:
+        stats = json.loads(stats_path.read_text()).get("stats")
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as err:
+        raise CheckpointError(f"{stats_path} is not valid stats JSON: {err}") from err
+    if stats is not None:
         try:
-            stats = json.loads(stats_path.read_text()).get("stats")
-        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as err:
-            raise CheckpointError(f"{stats_path} is not valid stats JSON: {err}") from err
-        if stats is not None:
-            try:
-                agent.set_stats(stats)
-            except ValueError as err:
-                raise CheckpointError(f"{stats_path} holds invalid stats: {err}") from err
+            agent.set_stats(stats)
+        except ValueError as err:
+            raise CheckpointError(f"{stats_path} holds invalid stats: {err}") from err
     return agent
 
 

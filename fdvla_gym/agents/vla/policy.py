@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from fdvla_gym._fs import honour_umask
 from fdvla_gym.agents.base import (
     STATS_FILE,
     WEIGHTS_FILE,
@@ -36,6 +37,7 @@ from fdvla_gym.agents.base import (
     check_required_keys,
     config_from_checkpoint,
     load_safetensors_checked,
+    require_file,
     write_checkpoint_config,
 )
 from fdvla_gym.agents.normalize import Normalizer, stats_to_plain
@@ -509,7 +511,6 @@ class VLAAgent:
 
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        write_checkpoint_config(directory, self.name, self.config.to_dict())
         seen: set[int] = set()
         tensors = {}
         for key, value in self.core.state_dict().items():
@@ -521,8 +522,13 @@ class VLAAgent:
             tensors[key] = t
         tmp = directory / (WEIGHTS_FILE + ".tmp")
         save_file(tensors, str(tmp), metadata={"format": "pt", "agent": self.name})
+        honour_umask(tmp)
         tmp.replace(directory / WEIGHTS_FILE)
         self.normalizer.save(directory / STATS_FILE)
+        # config last, with the files it requires: a partial save is not a checkpoint
+        write_checkpoint_config(
+            directory, self.name, self.config.to_dict(), files=(WEIGHTS_FILE, STATS_FILE)
+        )
         return directory
 
     @classmethod
@@ -531,15 +537,11 @@ class VLAAgent:
         directory = Path(directory)
         config = config_from_checkpoint(directory, payload, VLAConfig.from_dict, "VLA")
         state = load_safetensors_checked(directory / WEIGHTS_FILE)
-        stats_path = directory / STATS_FILE
-        normalizer = None
-        if stats_path.exists():
-            try:
-                normalizer = Normalizer.load(stats_path)
-            except (ValueError, json.JSONDecodeError, UnicodeDecodeError) as err:
-                raise CheckpointError(
-                    f"{stats_path} is not valid normalisation stats: {err}"
-                ) from err
+        stats_path = require_file(directory, STATS_FILE)  # no silent un-normalised actions
+        try:
+            normalizer = Normalizer.load(stats_path)
+        except (ValueError, json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise CheckpointError(f"{stats_path} is not valid normalisation stats: {err}") from err
         agent = cls(config, stats=normalizer, load_pretrained=False)
         try:
             agent.core.load_state_dict(state, strict=True)
