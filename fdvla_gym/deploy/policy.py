@@ -1,0 +1,119 @@
+"""What the deploy side needs from an agent: one chunk rule, metadata and a factory.
+
+The chunk rule (:func:`agent_chunk`) is shared by the policy server and the local executor, so an
+agent gives the same actions locally and remotely:
+
+1. the agent has ``act_chunk(obs)``: that chunk;
+2. the agent has ``predict_chunk(obs)`` (the VLA family): its first ``config.n_action_steps``
+   actions, clipped to [-1, 1] (exactly the actions ``act`` would pop from its own queue);
+3. otherwise ``act(obs)`` as a chunk of one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fdvla_gym import spec
+
+SCHEMA_VERSION = 1
+PRIVILEGED_ENV = "privileged:env"
+
+
+def agent_chunk(agent: Any, obs: Mapping[str, Any]) -> np.ndarray:
+    """The agent's next actions for ``obs`` as a ``(T, ACTION_DIM)`` float32 array, T >= 1."""
+    if hasattr(agent, "act_chunk"):
+        chunk = np.asarray(agent.act_chunk(obs), dtype=np.float32)
+    elif hasattr(agent, "predict_chunk"):
+        chunk = np.asarray(agent.predict_chunk(obs), dtype=np.float32)
+        n = chunk_length(agent)
+        chunk = np.clip(chunk[:n], -1.0, 1.0)
+    else:
+        chunk = np.asarray(agent.act(obs), dtype=np.float32)[None]
+    if chunk.ndim != 2 or chunk.shape[0] < 1 or chunk.shape[1] != spec.ACTION_DIM:
+        raise ValueError(
+            f"agent {getattr(agent, 'name', agent)!r} returned actions of shape {chunk.shape}; "
+            f"expected (T, {spec.ACTION_DIM})"
+        )
+    return chunk
+
+
+def chunk_length(agent: Any) -> int:
+    """How many actions :func:`agent_chunk` returns per call (1 for one-step agents)."""
+    if not (hasattr(agent, "act_chunk") or hasattr(agent, "predict_chunk")):
+        return 1
+    config = getattr(agent, "config", None)
+    n = getattr(config, "n_action_steps", None) or getattr(config, "chunk_size", None)
+    return int(n) if n else 1
+
+
+def observation_spec(agent: Any) -> dict[str, Any]:
+    """The observation an agent needs: obs_mode, image size, cameras, and the spec's names."""
+    requires = set(getattr(agent, "requires", frozenset()))
+    if "point_cloud" in requires:
+        mode = "pointcloud"
+    elif "images" in requires:
+        mode = "rgb"
+    else:
+        mode = "state"
+    config = getattr(agent, "config", None)
+    size = spec.DEFAULT_IMAGE_SIZE
+    for name in ("env_image_size", "image_size"):  # the same rule as fdvla_gym.evaluate
+        value = getattr(config, name, None)
+        if isinstance(value, int) and value >= 16:
+            size = value
+            break
+    cameras = list(getattr(config, "cameras", spec.CAMERA_NAMES) or spec.CAMERA_NAMES)
+    return {
+        "obs_mode": mode,
+        "image_size": int(size),
+        "cameras": cameras,
+        "state_names": list(spec.STATE_NAMES),
+        "force": "force" in requires,
+    }
+
+
+def agent_metadata(agent: Any, agent_spec: str = "") -> dict[str, Any]:
+    """The metadata frame a policy server sends on connect (all plain msgpack types)."""
+    config = getattr(agent, "config", None)
+    return {
+        "type": "metadata",
+        "schema_version": SCHEMA_VERSION,
+        "agent": str(getattr(agent, "name", type(agent).__name__)),
+        "agent_spec": str(agent_spec),
+        "requires": sorted(getattr(agent, "requires", frozenset())),
+        "observation": observation_spec(agent),
+        "action_dim": spec.ACTION_DIM,
+        "action_names": list(spec.ACTION_NAMES),
+        "chunk_size": chunk_length(agent),
+        "model_chunk_size": int(getattr(config, "chunk_size", None) or chunk_length(agent)),
+        "control_hz": spec.CONTROL_HZ,
+    }
+
+
+def agent_factory(agent_spec: str, **overrides: Any) -> Callable[[], Any]:
+    """``agent_spec`` (a checkpoint directory or a registered name) -> a zero-arg builder.
+
+    Raises ``ValueError`` for an unknown name and for agents that read privileged simulator
+    state (``scripted``): those cannot act on a robot through a server.
+    """
+    from fdvla_gym import agents
+
+    path = Path(agent_spec)
+    if path.exists():
+        agents.load(path)  # fail now, not on the first connection
+        return lambda: agents.load(path)
+    if agent_spec not in agents.available():
+        raise ValueError(
+            f"--agent {agent_spec!r} is neither a checkpoint directory nor a registered agent; "
+            f"agents: {', '.join(agents.available())}"
+        )
+    if agent_spec == "scripted":
+        raise ValueError(
+            "the 'scripted' agent reads privileged simulator state and cannot be served; "
+            "serve a trained checkpoint or a learned agent name"
+        )
+    return lambda: agents.make(agent_spec, **overrides)

@@ -1,0 +1,301 @@
+"""The deploy loop: policy (local or remote) -> chunk executor -> robot (behind the safety layer).
+
+One tick (20 Hz by default)::
+
+    obs = robot.get_observation()
+    step = executor.step(obs, tick)          # action due now, or hold-still
+    sent = robot.send_action(step.action)    # what the robot actually got (after safety)
+    subscribers.on_step(record)
+
+Subscribers (``on_episode_start(info)``, ``on_step(record)``, ``on_episode_end(result)``) see
+everything; :class:`EpisodeRecorder` is the one that writes a LeRobot v3 dataset. The hooks are
+the same shape a shared rollout module would offer, so this loop can move there unchanged.
+
+Losing the policy server (the websocket closes, or a request fails) stops the robot at once,
+holds still, and retries the connection in the background; the queue restarts on reconnect.
+An episode ends when the robot says ``done``, after ``max_steps``, or when the safety layer
+latches (the latch survives until a person re-arms it).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from fdvla_gym.deploy.executor import ChunkExecutor, ExecutorStep
+from fdvla_gym.deploy.robots.base import Robot
+from fdvla_gym.deploy.safety import SafetyEvent, SafetyLayer
+
+
+class SafetyLatchedError(RuntimeError):
+    """An episode cannot start while the safety layer is latched (re-arm first)."""
+
+
+@dataclass
+class StepRecord:
+    """One tick as the subscribers see it (``obs`` is what the policy saw before acting)."""
+
+    tick: int
+    obs: dict[str, Any]
+    raw_action: np.ndarray
+    sent_action: np.ndarray
+    source: str
+    due: int | None
+    dropped: int
+    inference_ms: float | None
+    loop_ms: float
+    observation_age_ms: float
+    events: list[SafetyEvent]
+    status: dict[str, Any]
+
+
+@dataclass
+class EpisodeResult:
+    """Outcome of one deployed episode."""
+
+    seed: int | None
+    steps: int = 0
+    success: bool = False
+    episode_return: float = 0.0
+    latched: str | None = None
+    sent_actions: list[np.ndarray] = field(default_factory=list)
+    raw_actions: list[np.ndarray] = field(default_factory=list)
+    events: list[SafetyEvent] = field(default_factory=list)
+    holds: int = 0
+    dropped: int = 0
+    overruns: int = 0
+    link_losses: int = 0
+    stop_times: list[float] = field(default_factory=list)
+    wall_time_s: float = 0.0
+
+
+class Subscriber(Protocol):
+    def on_episode_start(self, info: dict[str, Any]) -> None: ...
+    def on_step(self, record: StepRecord) -> None: ...
+    def on_episode_end(self, result: EpisodeResult) -> None: ...
+
+
+class _Link:
+    """Watches a remote policy's connection and reconnects in the background."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy
+        self.remote = hasattr(policy, "connected") and hasattr(policy, "reconnect")
+        self._thread: threading.Thread | None = None
+
+    def up(self) -> bool:
+        return (not self.remote) or bool(self.policy.connected)
+
+    def retry(self) -> None:
+        if self._thread is None or not self._thread.is_alive():
+            self._thread = threading.Thread(target=self.policy.reconnect, daemon=True)
+            self._thread.start()
+
+
+class DeployRuntime:
+    """Args:
+    policy: local agent or :class:`~fdvla_gym.deploy.client.RemoteAgent`.
+    robot: any :class:`Robot` (wrap it in :class:`SafetyLayer`; the CLI always does).
+    mode / merge / threshold: the :class:`ChunkExecutor` settings.
+    rate_hz: control rate. realtime: pace ticks on the wall clock (False: as fast as possible).
+    max_steps: per-episode cap (None: until the robot reports ``done``).
+    subscribers: objects with ``on_episode_start`` / ``on_step`` / ``on_episode_end``.
+    progress: show a tqdm bar per episode.
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        robot: Robot,
+        mode: str = "sync",
+        rate_hz: float = 20.0,
+        realtime: bool = True,
+        max_steps: int | None = None,
+        subscribers: Iterable[Any] = (),
+        merge: str = "latest",
+        threshold: float = 0.5,
+        progress: bool = False,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        if rate_hz <= 0:
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        self.policy, self.robot = policy, robot
+        self.period = 1.0 / float(rate_hz)
+        self.realtime, self.max_steps, self.progress = realtime, max_steps, progress
+        self.subscribers = list(subscribers)
+        self.clock = clock
+        self.executor = ChunkExecutor(
+            policy, robot.hold_action, mode=mode, threshold=threshold, merge=merge, clock=clock,
+            wait_budget_s=min(0.02, 0.4 * self.period),
+        )  # fmt: skip
+        self.link = _Link(policy)
+
+    def run(self, episodes: int, seed_start: int = 0) -> list[EpisodeResult]:
+        """``episodes`` episodes on seeds ``seed_start, seed_start + 1, ...``; stops after a latch."""
+        results = []
+        for i in range(episodes):
+            result = self.run_episode(seed_start + i)
+            results.append(result)
+            if result.latched:
+                break
+        return results
+
+    def run_episode(self, seed: int | None = None) -> EpisodeResult:
+        """One episode; the robot is stopped when it ends, however it ends."""
+        latched = getattr(self.robot, "latched", None)
+        if latched is not None:
+            raise SafetyLatchedError(
+                f"safety stop latched ({latched.kind}: {latched.detail}); re-arm first"
+            )
+        self.robot.reset(seed)
+        self.policy.reset(seed)
+        self.executor.reset()
+        result = EpisodeResult(seed=seed)
+        self._emit(
+            "on_episode_start",
+            {"seed": seed, "robot": self.robot.name, "policy": getattr(self.policy, "name", "")},
+        )
+        bar = _progress_bar(self.max_steps, seed) if self.progress else None
+        started = self.clock()
+        try:
+            self._loop(result, bar)
+        except BaseException:
+            self.robot.stop()
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
+            if isinstance(self.robot, SafetyLayer):
+                self.robot.idle()
+        result.wall_time_s = self.clock() - started
+        self._emit("on_episode_end", result)
+        return result
+
+    def _loop(self, result: EpisodeResult, bar: Any) -> None:
+        t0, tick, link_was_up = self.clock(), 0, True
+        while True:
+            tick_start = self.clock()
+            obs = self.robot.get_observation()
+            n_events = len(getattr(self.robot, "events", ()))
+            step, link_up = self._policy_step(obs, tick, result, link_was_up)
+            link_was_up = link_up
+            sent = self.robot.send_action(step.action)
+            status = self.robot.status()
+            self._record(result, obs, step, sent, status, tick_start, n_events)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(
+                    hold=result.holds, dropped=result.dropped, success=status.get("is_success")
+                )
+            if (
+                status.get("done")
+                or status.get("safety_latched")
+                or getattr(self.robot, "latched", None)
+            ):
+                break
+            if self.max_steps is not None and result.steps >= self.max_steps:
+                break
+            tick, t0 = self._next_tick(tick, t0, result, step)
+        st = self.robot.status()
+        result.success = bool(st.get("is_success", False))
+        latched = getattr(self.robot, "latched", None)
+        result.latched = None if latched is None else latched.kind
+
+    def _policy_step(
+        self, obs: dict[str, Any], tick: int, result: EpisodeResult, was_up: bool
+    ) -> tuple[ExecutorStep, bool]:
+        from fdvla_gym.deploy.client import DeployConnectionError
+
+        if self.link.up():
+            if not was_up:
+                self.executor.reset()  # a fresh queue after a reconnect
+            try:
+                step = self.executor.step(obs, tick)
+            except DeployConnectionError as err:
+                step = ExecutorStep(self.robot.hold_action(), tick, "hold", error=str(err))
+            if step.error is None or self.link.up():
+                return step, True
+        if was_up:  # the link just went down: stop now, then keep holding
+            self.robot.stop()
+            result.stop_times.append(time.monotonic())
+            result.link_losses += 1
+            self.executor.reset()
+        self.link.retry()
+        return ExecutorStep(self.robot.hold_action(), tick, "hold", error="policy link down"), False
+
+    def _next_tick(
+        self, tick: int, t0: float, result: EpisodeResult, step: ExecutorStep
+    ) -> tuple[int, float]:
+        tick += 1
+        if not self.realtime:
+            return tick, t0
+        now = self.clock()
+        if self.executor.mode == "sync" and step.inference_ms is not None:
+            t0 = max(t0, now - tick * self.period)  # the robot waited for the policy: re-base
+        due = t0 + tick * self.period
+        if now > due + self.period:  # fell behind by more than a tick: skip the missed ticks
+            result.overruns += 1
+            tick = int(math.floor((now - t0) / self.period))
+            due = t0 + tick * self.period
+        if due > now:
+            time.sleep(due - now)
+        return tick, t0
+
+    def _record(self, result: EpisodeResult, obs: dict, step: ExecutorStep, sent: np.ndarray,
+                status: dict, tick_start: float, n_events: int) -> None:  # fmt: skip
+        events = list(getattr(self.robot, "events", ())[n_events:])
+        result.steps += 1
+        result.episode_return += float(status.get("reward", 0.0) or 0.0)
+        result.sent_actions.append(np.asarray(sent, np.float32))
+        result.raw_actions.append(np.asarray(step.action, np.float32))
+        result.events.extend(events)
+        result.holds += step.source == "hold"
+        result.dropped += step.dropped
+        record = StepRecord(
+            tick=step.tick, obs=obs, raw_action=np.asarray(step.action, np.float32),
+            sent_action=np.asarray(sent, np.float32), source=step.source, due=step.due,
+            dropped=step.dropped, inference_ms=step.inference_ms,
+            loop_ms=(self.clock() - tick_start) * 1e3,
+            observation_age_ms=float(status.get("observation_age_s", 0.0)) * 1e3,
+            events=events, status=status,
+        )  # fmt: skip
+        self._emit("on_step", record)
+
+    def _emit(self, hook: str, payload: Any) -> None:
+        for sub in self.subscribers:
+            fn = getattr(sub, hook, None)
+            if fn is not None:
+                fn(payload)
+
+    def close(self) -> None:
+        self.executor.close()
+
+
+def _progress_bar(total: int | None, seed: int | None) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=f"deploy seed {seed}", unit="step", leave=False)
+
+
+def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
+    """JSON-able summary: success rate, per-episode outcome, interventions."""
+    return {
+        "episodes": len(results),
+        "successes": sum(r.success for r in results),
+        "success_rate": (sum(r.success for r in results) / len(results)) if results else 0.0,
+        "per_episode": [
+            {
+                "seed": r.seed, "success": r.success, "steps": r.steps, "return": r.episode_return,
+                "latched": r.latched, "holds": r.holds, "dropped": r.dropped, "overruns": r.overruns,
+                "link_losses": r.link_losses, "safety_events": [e.kind for e in r.events],
+                "wall_time_s": r.wall_time_s,
+            }
+            for r in results
+        ],
+    }  # fmt: skip

@@ -1,0 +1,295 @@
+"""Policy server: any agent behind a websocket, msgpack + numpy (openpi's encoding), no pickle.
+
+Protocol (every frame is one binary msgpack map, see :mod:`fdvla_gym.deploy.codec`):
+
+- on connect the server sends ``{"type": "metadata", "schema_version", "agent", "requires",
+  "observation", "action_dim", "chunk_size", "control_hz", "max_message_bytes", ...}``;
+- ``{"type": "infer", "id", "obs", "timestamp", "chunk": bool}`` ->
+  ``{"type": "actions", "id", "timestamp", "actions": (T, 7) float32, "server_timing"}``
+  (``chunk=False``: ``agent.act`` gives T = 1; ``chunk=True``: :func:`agent_chunk`);
+- ``{"type": "reset", "id", "seed"}`` -> ``{"type": "reset", "id"}``;
+- ``{"type": "ping", "id", "timestamp"}`` -> ``{"type": "pong", "id", "timestamp", "server_time"}``;
+- anything malformed, oversized, of an unknown type, lacking keys or holding object arrays ->
+  ``{"type": "error", "id", "error": "<one line>"}``; the connection and the server stay up.
+
+Each connection gets its own agent (built by the factory, pooled for later connections), so
+stateful agents (action queues, seeds) never mix clients. Inference runs in a thread pool, off the
+event loop: a slow client never stalls the others' pings or replies. ``GET /healthz`` answers 200.
+Loopback (127.0.0.1) by default; ``api_key`` requires ``Authorization: Api-Key <key>``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import logging
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from http import HTTPStatus
+from typing import Any
+
+import numpy as np
+from websockets.asyncio.server import ServerConnection, serve
+from websockets.exceptions import ConnectionClosed
+
+from fdvla_gym.deploy import codec
+from fdvla_gym.deploy.policy import agent_chunk, agent_metadata
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 8765
+DEFAULT_MAX_MESSAGE_BYTES = 8 * 2**20  # two 128^2 cameras are ~100 kB; a 512^2 pair ~1.6 MB
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+log = logging.getLogger(__name__)
+
+
+class RequestError(ValueError):
+    """A request the server answers with an error reply (the connection stays open)."""
+
+
+class PolicyServer:
+    """Serve ``agent_factory()`` agents on ``ws://host:port`` from a background thread.
+
+    Args:
+        agent_factory: builds one agent (``reset`` / ``act``; optionally ``predict_chunk``).
+        host: bind address; loopback by default.
+        port: TCP port; 0 picks a free one (read :attr:`port` after :meth:`start`).
+        api_key: when set, clients must send ``Authorization: Api-Key <key>``.
+        max_message_bytes: larger requests get an error reply; frames over twice this size are
+            refused by the websocket layer (close code 1009).
+        max_clients: concurrent connections (and inference threads); more are refused.
+        agent_spec: what the agent was built from (goes into the metadata).
+    """
+
+    def __init__(
+        self,
+        agent_factory: Callable[[], Any],
+        host: str = DEFAULT_HOST,
+        port: int = DEFAULT_PORT,
+        api_key: str | None = None,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        max_clients: int = 8,
+        agent_spec: str = "",
+    ) -> None:
+        if max_message_bytes < 1024:
+            raise ValueError(f"max_message_bytes must be >= 1024, got {max_message_bytes}")
+        if max_clients < 1:
+            raise ValueError(f"max_clients must be >= 1, got {max_clients}")
+        self.factory = agent_factory
+        self.host, self.port = host, int(port)
+        self.api_key = api_key
+        self.max_message_bytes = int(max_message_bytes)
+        self.max_clients = int(max_clients)
+        self._idle: list[Any] = [agent_factory()]  # one agent now: metadata + a fast first client
+        self.metadata = agent_metadata(self._idle[0], agent_spec)
+        self.metadata["max_message_bytes"] = self.max_message_bytes
+        self._pool = ThreadPoolExecutor(max_workers=self.max_clients, thread_name_prefix="infer")
+        self._lock = threading.Lock()
+        self._clients = 0
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self.requests_served = 0
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self, timeout_s: float = 10.0) -> PolicyServer:
+        """Start listening in a daemon thread; returns once the socket is bound."""
+        if self.host not in LOOPBACK_HOSTS and not self.api_key:
+            log.warning(
+                "serving on %s without an API key: anyone on the network can drive it", self.host
+            )
+        self._thread = threading.Thread(target=self._run, name="policy-server", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout_s):
+            raise TimeoutError(
+                f"policy server on {self.host}:{self.port} did not start in {timeout_s} s"
+            )
+        if self._error is not None:
+            raise OSError(f"policy server cannot listen on {self.host}:{self.port}: {self._error}")
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Close every connection and the listening socket; idempotent."""
+        if self._loop is not None and self._stop is not None and not self._loop.is_closed():
+            try:
+                self._loop.call_soon_threadsafe(self._stop.set)
+            except RuntimeError:
+                pass  # the loop already ended
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+    def serve_forever(self) -> None:
+        """Start and block until Ctrl-C (the CLI's ``fdvla-gym serve``)."""
+        self.start()
+        try:
+            while self._thread is not None and self._thread.is_alive():
+                self._thread.join(0.5)
+        finally:
+            self.stop()
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+    def __enter__(self) -> PolicyServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _run(self) -> None:
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+        try:
+            loop.run_until_complete(self._main())
+        except BaseException as err:  # noqa: BLE001 - reported to start()
+            self._error = err
+            self._ready.set()
+        finally:
+            loop.close()
+
+    async def _main(self) -> None:
+        self._stop = asyncio.Event()
+        async with serve(
+            self._handle,
+            self.host,
+            self.port,
+            max_size=2 * self.max_message_bytes,
+            compression=None,
+            process_request=self._process_request,
+            ping_interval=None,
+        ) as server:
+            self.port = server.sockets[0].getsockname()[1]
+            self._ready.set()
+            await self._stop.wait()
+
+    # ------------------------------------------------------------------ HTTP side
+    def _process_request(self, connection: ServerConnection, request: Any) -> Any:
+        if request.path == "/healthz":
+            return connection.respond(HTTPStatus.OK, "OK\n")
+        if self.api_key is not None:
+            got = request.headers.get("Authorization", "")
+            if not hmac.compare_digest(got.encode(), f"Api-Key {self.api_key}".encode()):
+                return connection.respond(HTTPStatus.UNAUTHORIZED, "missing or wrong API key\n")
+        with self._lock:
+            if self._clients >= self.max_clients:
+                return connection.respond(
+                    HTTPStatus.SERVICE_UNAVAILABLE, f"server is full ({self.max_clients} clients)\n"
+                )
+        return None
+
+    # ------------------------------------------------------------------ connections
+    def _checkout_agent(self) -> Any:
+        with self._lock:
+            self._clients += 1
+            if self._idle:
+                return self._idle.pop()
+        return self.factory()
+
+    def _return_agent(self, agent: Any) -> None:
+        with self._lock:
+            self._clients -= 1
+            self._idle.append(agent)
+
+    async def _handle(self, ws: ServerConnection) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            agent = await loop.run_in_executor(self._pool, self._checkout_agent)
+        except Exception as err:  # noqa: BLE001 - the agent could not be built
+            await ws.send(
+                codec.packb({"type": "error", "id": None, "error": f"agent build failed: {err}"})
+            )
+            return
+        try:
+            await loop.run_in_executor(self._pool, agent.reset, None)
+            await ws.send(codec.packb(self.metadata))
+            async for message in ws:
+                reply = await self._reply(agent, message, loop)
+                await ws.send(reply)
+        except ConnectionClosed:
+            pass
+        finally:
+            self._return_agent(agent)
+
+    async def _reply(self, agent: Any, message: Any, loop: asyncio.AbstractEventLoop) -> bytes:
+        received = time.perf_counter()
+        request_id = None
+        try:
+            if isinstance(message, str):
+                raise RequestError("text frame received; send binary msgpack frames")
+            request = codec.unpackb(message, max_bytes=self.max_message_bytes)
+            if not isinstance(request, dict):
+                raise RequestError(f"a request must be a map, got {type(request).__name__}")
+            request_id = request.get("id")
+            reply = await self._dispatch(agent, request, loop, received)
+        except (codec.CodecError, RequestError, KeyError, ValueError, TypeError) as err:
+            reply = {"type": "error", "id": _plain_id(request_id), "error": _one_line(err)}
+        except Exception as err:  # noqa: BLE001 - an agent failure must not kill the server
+            reply = {
+                "type": "error",
+                "id": _plain_id(request_id),
+                "error": f"{type(err).__name__}: {_one_line(err)}",
+            }
+        self.requests_served += 1
+        return codec.packb(reply)
+
+    async def _dispatch(
+        self, agent: Any, request: dict, loop: asyncio.AbstractEventLoop, received: float
+    ) -> dict[str, Any]:
+        kind = request.get("type")
+        rid = _plain_id(request.get("id"))
+        if kind == "ping":
+            return {
+                "type": "pong",
+                "id": rid,
+                "timestamp": request.get("timestamp"),
+                "server_time": time.time(),
+            }
+        if kind == "reset":
+            seed = request.get("seed")
+            if seed is not None and not isinstance(seed, int):
+                raise RequestError(f"reset seed must be an int or None, got {type(seed).__name__}")
+            await loop.run_in_executor(self._pool, agent.reset, seed)
+            return {"type": "reset", "id": rid}
+        if kind != "infer":
+            raise RequestError(
+                f"unknown request type {kind!r}; expected 'infer', 'reset' or 'ping'"
+            )
+        obs = request.get("obs")
+        if not isinstance(obs, dict):
+            raise RequestError("an 'infer' request needs an 'obs' map")
+        started = time.perf_counter()
+        fn = agent_chunk if request.get("chunk") else _act_as_chunk
+        actions = await loop.run_in_executor(self._pool, fn, agent, obs)
+        done = time.perf_counter()
+        return {
+            "type": "actions",
+            "id": rid,
+            "timestamp": request.get("timestamp"),
+            "actions": np.asarray(actions, dtype=np.float32),
+            "server_timing": {
+                "decode_ms": (started - received) * 1e3,
+                "infer_ms": (done - started) * 1e3,
+                "total_ms": (time.perf_counter() - received) * 1e3,
+            },
+        }
+
+
+def _act_as_chunk(agent: Any, obs: dict) -> np.ndarray:
+    action = np.asarray(agent.act(obs), dtype=np.float32)
+    if action.ndim != 1:
+        raise ValueError(f"agent.act returned shape {action.shape}; expected (7,)")
+    return action[None]
+
+
+def _plain_id(value: Any) -> Any:
+    return value if isinstance(value, (int, str)) or value is None else None
+
+
+def _one_line(err: BaseException) -> str:
+    text = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+    return " ".join(text.split())[:500] or type(err).__name__
