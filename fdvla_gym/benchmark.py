@@ -11,6 +11,11 @@ preset can be completed over several runs::
     <out>/cells/train__<agent>__<task>.json finished training (checkpoint path, wall time)
     <out>/cells/eval__<agent>__<task>__<mode>.json   finished evaluation cell
 
+Every cell records the preset and the protocol (demos, episodes, image size, episode limit,
+training preset and steps) that produced it. A run or a ``--report-only`` refuses an output
+directory holding cells of another preset or protocol (:class:`BenchmarkError`), and
+``--report-only`` on a directory without finished cells is an error, not an empty report.
+
 FD-VLA is evaluated in the sensor-free profile (``force_sensor="none"``): that is its
 deployment setting. Agents that read force are evaluated with the realistic ``ur5e`` sensor.
 """
@@ -38,6 +43,10 @@ SENSOR_FREE_AGENTS = frozenset({"fdvla", "smolvla", "pi0"})
 DISTILLING_AGENTS = frozenset({"fdvla", "fdvla_force_token"})
 
 
+class BenchmarkError(ValueError):
+    """The benchmark's output directory cannot be used as asked (foreign cells, no cells)."""
+
+
 @dataclass(frozen=True)
 class BenchmarkPreset:
     train_preset: str
@@ -61,6 +70,51 @@ PRESETS: dict[str, BenchmarkPreset] = {
     "paper": BenchmarkPreset("paper", demos=50, episodes=30, image_size=128, workers=8,
                              generalisation_agents=("fdvla", "smolvla", "pi0")),
 }  # fmt: skip
+
+
+# what makes two cells comparable (the worker count and the agent lists do not change a cell)
+PROTOCOL_KEYS = ("train_preset", "demos", "episodes", "image_size", "max_episode_steps",
+                 "train_steps")  # fmt: skip
+
+
+def protocol_of(preset: str) -> dict[str, Any]:
+    """The preset's name and the settings that determine its cells' results."""
+    cfg = asdict(PRESETS[preset])
+    return {"preset": preset, **{k: cfg[k] for k in PROTOCOL_KEYS}}
+
+
+def _mismatch(cell: dict, protocol: dict[str, Any]) -> str | None:
+    recorded = cell.get("benchmark_protocol")
+    if not isinstance(recorded, dict):
+        return "records no preset (written by an older fdvla-gym)"
+    if recorded.get("preset") != protocol["preset"]:
+        return f"is of preset {recorded.get('preset')!r}"
+    diff = [
+        f"{k}={recorded.get(k)!r} (now {v!r})" for k, v in protocol.items() if recorded.get(k) != v
+    ]
+    return (
+        f"was made with preset {protocol['preset']!r} as it was then: {', '.join(diff)}"
+        if diff
+        else None
+    )
+
+
+def load_cells(cells_dir: Path, protocol: dict[str, Any], kind: str = "eval") -> list[dict]:
+    """The finished ``kind`` cells in ``cells_dir``; :class:`BenchmarkError` if any was made with
+    another preset or protocol (they are never reported as this preset's)."""
+    cells, foreign = [], []
+    for path in sorted(cells_dir.glob(f"{kind}__*.json")):
+        cell = _read_json(path)
+        if cell is None:
+            continue
+        why = _mismatch(cell, protocol)
+        (foreign.append(f"{path.name} {why}") if why else cells.append(cell))
+    if foreign:
+        raise BenchmarkError(
+            f"{cells_dir} holds {len(foreign)} cell(s) not made with preset {protocol['preset']!r} "
+            f"(e.g. {foreign[0]}); use that cell's --preset, or another --out"
+        )
+    return cells
 
 
 def _agents_needed(preset: BenchmarkPreset, agents: list[str] | None) -> list[str]:
@@ -114,6 +168,13 @@ def run_benchmark(
     task_names = [task_name_for(t) for t in (tasks or TASK_NAMES)]
     agent_names = _agents_needed(cfg, agents)
     cells_dir = out / "cells"
+    protocol = protocol_of(preset)
+    load_cells(cells_dir, protocol, "train")  # refuse foreign cells before any work
+    if not load_cells(cells_dir, protocol, "eval") and report_only:
+        raise BenchmarkError(
+            f"{cells_dir} holds no finished evaluation cells, nothing to report; run "
+            f"'fdvla-gym benchmark --preset {preset} --out {out}' first"
+        )
     activity = {"collected": [], "trained": [], "evaluated": [], "skipped": []}
     started = time.perf_counter()
 
@@ -136,13 +197,15 @@ def run_benchmark(
             if trained is None:
                 t0 = time.perf_counter()
                 run_dir = out / "checkpoints" / agent / task
+                resume = latest_checkpoint(run_dir) is not None
                 result = train_agent(
                     agent,
                     data_dir,
                     preset=cfg.train_preset,
                     steps=cfg.train_steps,
                     out_dir=run_dir,
-                    resume=latest_checkpoint(run_dir) is not None,
+                    resume=resume,
+                    overwrite=not resume,  # a run stopped before its first checkpoint restarts
                     seed=0,
                     progress=progress,
                 )
@@ -150,7 +213,8 @@ def run_benchmark(
                 wall_s = time.perf_counter() - t0 + result.get("resumed_elapsed_s", 0.0)
                 summary = {k: v for k, v in result.items() if k != "agent"}
                 trained = {"agent": agent, "task": task, "checkpoint": str(result["checkpoint"]),
-                           "train_wall_time_s": wall_s, "summary": summary}  # fmt: skip
+                           "train_wall_time_s": wall_s, "summary": summary, "preset": preset,
+                           "benchmark_protocol": protocol}  # fmt: skip
                 _write_json(train_cell, trained)
                 activity["trained"].append(f"{agent}/{task}")
             else:
@@ -177,15 +241,15 @@ def run_benchmark(
                     if (mode == "default" and agent in DISTILLING_AGENTS)
                     else 0,
                 )
-                result.update(
-                    agent=agent, mode=mode, train_wall_time_s=trained["train_wall_time_s"]
-                )
+                result.update(agent=agent, mode=mode, train_wall_time_s=trained["train_wall_time_s"],
+                              preset=preset, benchmark_protocol=protocol)  # fmt: skip
                 _write_json(eval_cell, result)
                 activity["evaluated"].append(f"{agent}/{task}/{mode}")
 
-    cells = [c for c in (_read_json(p) for p in sorted(cells_dir.glob("eval__*.json"))) if c]
+    cells = load_cells(cells_dir, protocol, "eval")
     summary = {
         "preset": preset,
+        "protocol": protocol,
         "config": asdict(cfg),
         "tasks": task_names,
         "agents": agent_names,

@@ -1,11 +1,18 @@
-"""The ``fdvla-gym`` command line: collect, train, eval, benchmark, and listings."""
+"""The ``fdvla-gym`` command line: collect, train, eval, benchmark, check, and listings.
+
+Every expected error (the library's error classes, lock conflicts, bad paths, bad numbers) ends
+the command with one line on stderr and exit status 2, whether it happened in this process or in
+an evaluation worker; ``--debug`` (or ``FDVLA_DEBUG=1``) shows the traceback instead.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
+from concurrent.futures.process import BrokenProcessPool
 
 from fdvla_gym.spec import APPEARANCE_MODES, FORCE_SENSOR_PROFILES
 
@@ -28,8 +35,12 @@ def _cmd_agents(args: argparse.Namespace) -> int:
 
 def _cmd_collect(args: argparse.Namespace) -> int:
     from fdvla_gym.data import collect
+    from fdvla_gym.data.writer import check_not_locked
+
+    check_not_locked(args.out)  # before the progress bar: a locked dataset is one error line
 
     report = collect(
+        force_sensor=args.force_sensor,
         task=args.task,
         episodes=args.episodes,
         out=args.out,
@@ -46,7 +57,24 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 RL_AGENTS = ("sac", "ppo")
 
 
+def _check_rl_out(out: str, overwrite: bool) -> None:
+    from pathlib import Path
+
+    from fdvla_gym.agents.base import CONFIG_FILE
+
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise NotADirectoryError(f"--out {out} is a file, not a checkpoint directory")
+    if (path / CONFIG_FILE).exists() and not overwrite:
+        raise ValueError(
+            f"{out} already holds a trained agent; choose a new --out or pass --overwrite to "
+            "replace it (RL training does not resume)"
+        )
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
+    from fdvla_gym.train import _check_trainable
+
     if args.agent in RL_AGENTS:
         if not args.task:
             raise SystemExit(
@@ -55,6 +83,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         from fdvla_gym.agents.rl import train_rl
 
         out = args.out or f"outputs/train/{args.agent}_{args.task}"
+        _check_rl_out(out, args.overwrite)
         train_rl(
             args.agent,
             args.task,
@@ -66,6 +95,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         )
         print(f"saved {args.agent} checkpoint to {out}")
         return 0
+    _check_trainable(args.agent)
     if not args.data:
         raise SystemExit(
             f"error: --data is required to train {args.agent!r} (a dataset from 'fdvla-gym collect')"
@@ -82,6 +112,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         resume=args.resume,
         seed=args.seed,
         progress=not args.quiet,
+        overwrite=args.overwrite,
+        **{k: v for k in ("keep_last", "keep_every") if (v := getattr(args, k)) is not None},
     )
     result.pop("agent", None)  # the live object; the checkpoint path says where it is
     print(json.dumps(result, indent=2, default=str))
@@ -133,11 +165,58 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_check(args: argparse.Namespace) -> int:
+    from fdvla_gym.data.check import check_dataset
+
+    report = check_dataset(args.dataset)
+    for problem in report["problems"]:
+        print(problem)
+    n = len(report["problems"])
+    if n:
+        print(f"error: dataset {args.dataset} has {n} problem(s), listed above", file=sys.stderr)
+        return 1
+    print(f"{args.dataset}: {report['episodes']} episodes, {report['frames']} frames, "
+          f"{report['images_checked']} images decoded, no problems")  # fmt: skip
+    return 0
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line on stderr (exit status 2); ``--debug`` on every (sub)command."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+        if self.add_help:  # not on argparse's parent parsers
+            self.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                              help="show the full traceback of an error (also: FDVLA_DEBUG=1)")  # fmt: skip
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _int_at_least(low: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
+
+POSITIVE = _int_at_least(1)
+NON_NEGATIVE = _int_at_least(0)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="fdvla-gym",
         description="Force-aware VLA environments and agents (FD-VLA) in PyBullet.",
     )
+    parser.set_defaults(debug=False)
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("envs", help="list the registered environment ids")
@@ -147,11 +226,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("collect", help="record scripted-expert demos as a LeRobot v3 dataset")
     p.add_argument("--task", required=True, help="InsertPlug, CleanWhiteboard or PressButton")
-    p.add_argument("--episodes", type=int, default=50, help="successful episodes to keep")
+    p.add_argument("--episodes", type=NON_NEGATIVE, default=50, help="successful episodes to keep")
     p.add_argument("--out", required=True, help="dataset directory (resumed if it exists)")
-    p.add_argument("--seed-start", type=int, default=0)
+    p.add_argument("--seed-start", type=NON_NEGATIVE, default=0)
     p.add_argument("--appearance", default="default", choices=APPEARANCE_MODES)
-    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--force-sensor", default="ur5e", choices=FORCE_SENSOR_PROFILES,
+                   help="none: a force-free dataset (no observation.force)")  # fmt: skip
+    p.add_argument("--image-size", type=POSITIVE, default=128)
     p.add_argument(
         "--obs-mode",
         default="rgb",
@@ -169,12 +250,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", help="task for RL agents")
     p.add_argument("--preset", default="cpu", choices=("smoke", "cpu", "paper"))
     p.add_argument(
-        "--steps", type=int, default=None, help="optimizer steps (default: the preset's)"
+        "--steps", type=POSITIVE, default=None, help="optimizer steps (default: the preset's)"
     )
-    p.add_argument("--timesteps", type=int, default=20_000, help="env steps for RL agents")
+    p.add_argument("--timesteps", type=POSITIVE, default=20_000, help="env steps for RL agents")
     p.add_argument(
         "--save-every",
-        type=int,
+        type=POSITIVE,
         default=5000,
         help="RL agents: rewrite the checkpoint every N timesteps (it is also saved on Ctrl-C)",
     )
@@ -182,7 +263,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--resume", action="store_true", help="continue from the last checkpoint in --out"
     )
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the training run already in --out (default: refuse)")  # fmt: skip
+    p.add_argument("--keep-last", type=POSITIVE, default=None, metavar="N",
+                   help="keep the last N checkpoints (default: the preset's)")  # fmt: skip
+    p.add_argument("--keep-every", type=NON_NEGATIVE, default=None, metavar="M",
+                   help="also keep every checkpoint whose step is a multiple of M (0: none)")  # fmt: skip
+    p.add_argument("--seed", type=NON_NEGATIVE, default=0)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_train)
 
@@ -191,15 +278,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--agent", required=True, help="checkpoint directory or agent name")
     p.add_argument("--task", required=True)
-    p.add_argument("--episodes", type=int, default=30)
-    p.add_argument("--seed-start", type=int, default=None)
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--episodes", type=POSITIVE, default=30)
+    p.add_argument("--seed-start", type=NON_NEGATIVE, default=None)
+    p.add_argument("--workers", type=POSITIVE, default=1)
     p.add_argument("--appearance", default="default", choices=APPEARANCE_MODES)
     p.add_argument("--force-sensor", default="ur5e", choices=FORCE_SENSOR_PROFILES)
-    p.add_argument("--image-size", type=int, default=None)
-    p.add_argument("--videos", type=int, default=0, help="record the first N episodes as MP4")
+    p.add_argument("--image-size", type=POSITIVE, default=None,
+                   help="camera size (default: the agent's); recorded in eval.json")  # fmt: skip
+    p.add_argument(
+        "--videos", type=NON_NEGATIVE, default=0, help="record the first N episodes as MP4"
+    )
     p.add_argument("--out", default=None, help="directory for eval.json (and videos/)")
-    p.add_argument("--force-tracking", type=int, default=0, metavar="N",
+    p.add_argument("--force-tracking", type=NON_NEGATIVE, default=0, metavar="N",
                    help="force-distilling agents: N extra rollouts comparing predicted and real force tokens")  # fmt: skip
     p.set_defaults(func=_cmd_eval)
 
@@ -217,18 +307,50 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_benchmark)
+
+    p = sub.add_parser(
+        "check", help="decode every frame of a dataset and report every problem at once"
+    )
+    p.add_argument("dataset", help="dataset directory (from 'fdvla-gym collect')")
+    p.set_defaults(func=_cmd_check)
     return parser
 
 
+def _expected_errors() -> tuple[type[BaseException], ...]:
+    """The errors a user can cause (bad inputs, paths, locks); anything else is a bug."""
+    from fdvla_gym.agents.base import MissingObservationKeyError
+    from fdvla_gym.data.errors import DatasetLockedError
+
+    return (ValueError, OSError, MissingObservationKeyError, DatasetLockedError, BrokenProcessPool)
+
+
+def one_line(err: BaseException) -> str:
+    """An exception as one line: its message with line breaks joined by '; '."""
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    return "; ".join(lines) or type(err).__name__
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status."""
+    from fdvla_gym.evaluate import import_pybullet_quietly
+
     args = build_parser().parse_args(argv)
+    import_pybullet_quietly()  # its banner on stderr is not an error line
+    debug = bool(getattr(args, "debug", False)) or os.environ.get("FDVLA_DEBUG", "") not in (
+        "",
+        "0",
+    )
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
+        if debug:
+            raise
         print("interrupted; everything saved so far is kept", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError, PermissionError) as err:
-        print(f"error: {err}", file=sys.stderr)
+    except _expected_errors() as err:
+        if debug:
+            raise
+        print(f"error: {one_line(err)}", file=sys.stderr)
         return 2
 
 

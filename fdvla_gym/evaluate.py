@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -66,6 +67,36 @@ def build_agent(agent_spec: str, env: Any, **overrides: Any) -> Any:
     return agents.make(agent_spec, **overrides)
 
 
+def import_pybullet_quietly() -> None:
+    """Import pybullet with its build-time banner (printed to stderr) silenced."""
+    import sys
+
+    if "pybullet" in sys.modules:
+        return
+    sys.stderr.flush()
+    saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 2)
+    try:
+        import pybullet  # noqa: F401
+    except ImportError:  # pragma: no cover - the env layer reports it when it is needed
+        pass
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
+def _seed_episode(seed: int) -> None:
+    """Seed the global RNGs per episode: results depend on the seed, not on the worker split."""
+    import random
+
+    import torch
+
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
 def _agent_image_size(agent: Any, default: int) -> int:
     config = getattr(agent, "config", None)
     for name in ("env_image_size", "image_size"):
@@ -94,6 +125,8 @@ def run_episodes(
     import fdvla_gym  # noqa: F401  (registers the envs in spawned workers)
     from fdvla_gym.envs.registration import env_id_for
 
+    import_pybullet_quietly()
+
     # one intra-op thread per worker: policies here are small, and an OpenMP pool that waits on
     # a busy second core makes each tiny op ~100x slower (measured: conv1d 0.17 ms vs 32 ms)
     torch.set_num_threads(1)
@@ -110,7 +143,10 @@ def run_episodes(
                 else None
             )
             mode = obs_mode_for(probe) if probe is not None else "state"
-            size = image_size or (_agent_image_size(probe, 128) if probe is not None else 128)
+            if image_size is not None:
+                size = image_size
+            else:
+                size = _agent_image_size(probe, 128) if probe is not None else 128
             if video_seeds and mode == "state":
                 mode = "rgb"  # videos need the cameras
             limit = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
@@ -128,6 +164,7 @@ def run_episodes(
                 else build_agent(agent_spec, env, **(agent_overrides or {}))
             )
         started = time.perf_counter()
+        _seed_episode(int(seed))
         obs, info = env.reset(seed=int(seed))
         agent.reset(seed=int(seed))
         frames = [] if seed in video_seeds else None
@@ -149,6 +186,7 @@ def run_episodes(
             "steps": steps,
             "return": total_reward,
             "wall_time_s": time.perf_counter() - started,
+            "image_size": int(size),
             "metrics": {
                 k: _jsonable(v) for k, v in info.items() if k not in ("force_true", "is_success")
             },
@@ -173,6 +211,49 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, np.ndarray):
         return value.tolist()
     return value
+
+
+def _check_counts(
+    episodes: int,
+    workers: int,
+    image_size: int | None,
+    videos: int,
+    force_tracking_episodes: int,
+    seed_start: int,
+) -> None:
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if image_size is not None and image_size < 1:
+        raise ValueError(f"image_size must be >= 1 (or omitted for the agent's), got {image_size}")
+    if videos < 0 or force_tracking_episodes < 0:
+        raise ValueError(
+            f"videos and force-tracking episodes must be >= 0, got {videos}, {force_tracking_episodes}"
+        )
+    if seed_start < 0:
+        raise ValueError(f"seed_start must be >= 0, got {seed_start}")
+
+
+def _run_sharded(
+    agent: str, task: str, seeds: list[int], workers: int, kwargs: dict[str, Any]
+) -> list[dict[str, Any]]:
+    """Episodes in this process (``workers == 1``) or in spawned worker processes.
+
+    A worker's exception (e.g. a force agent in the sensor-free profile) is re-raised here as
+    itself, once; the other shards are cancelled.
+    """
+    if workers == 1:
+        return run_episodes(agent, task, seeds, **kwargs)
+    shards = [seeds[i::workers] for i in range(workers) if seeds[i::workers]]
+    with ProcessPoolExecutor(max_workers=len(shards), mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(run_episodes, agent, task, shard, **kwargs) for shard in shards]
+        try:
+            records = [r for f in futures for r in f.result()]
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+    return sorted(records, key=lambda r: r["seed"])
 
 
 def evaluate(
@@ -203,10 +284,7 @@ def evaluate(
     from fdvla_gym.envs.registration import env_id_for
 
     env_id_for(task)  # clear error for an unknown task before any work
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+    _check_counts(episodes, workers, image_size, videos, force_tracking_episodes, seed_start)
     seeds = list(range(seed_start, seed_start + episodes))
     video_seeds = seeds[:videos]
     video_dir = str(Path(out) / "videos") if (out is not None and videos) else None
@@ -220,14 +298,7 @@ def evaluate(
         max_episode_steps=max_episode_steps,
     )
     started = time.perf_counter()
-    if workers == 1:
-        records = run_episodes(agent, task, seeds, **kwargs)
-    else:
-        shards = [seeds[i::workers] for i in range(workers) if seeds[i::workers]]
-        with ProcessPoolExecutor(max_workers=len(shards), mp_context=get_context("spawn")) as pool:
-            futures = [pool.submit(run_episodes, agent, task, shard, **kwargs) for shard in shards]
-            records = [r for f in futures for r in f.result()]
-        records.sort(key=lambda r: r["seed"])
+    records = _run_sharded(agent, task, seeds, workers, kwargs)
     successes = sum(r["success"] for r in records)
     low, high = wilson_interval(successes, len(records))
     report = {
@@ -240,6 +311,16 @@ def evaluate(
         "success_rate": successes / len(records),
         "wilson_95": [low, high],
         "seed_start": seed_start,
+        "image_size": records[0]["image_size"],
+        "max_episode_steps": max_episode_steps,
+        "protocol": {
+            "episodes": episodes,
+            "seed_start": seed_start,
+            "appearance": appearance,
+            "force_sensor": force_sensor,
+            "image_size": records[0]["image_size"],
+            "max_episode_steps": max_episode_steps,
+        },  # fmt: skip
         "workers": workers,
         "wall_time_s": time.perf_counter() - started,
         "per_episode": records,

@@ -70,7 +70,7 @@ def force_token_tracking(
 
     import fdvla_gym  # noqa: F401
     from fdvla_gym.envs.registration import env_id_for
-    from fdvla_gym.evaluate import EVAL_SEED_START, _agent_image_size, build_agent
+    from fdvla_gym.evaluate import EVAL_SEED_START, _agent_image_size, _seed_episode, build_agent
 
     agent = build_agent(agent_spec, None)
     mode = getattr(getattr(agent, "config", None), "force_mode", None)
@@ -79,12 +79,13 @@ def force_token_tracking(
             f"agent {getattr(agent, 'name', agent_spec)!r} has no force distillation module "
             f"(force_mode {mode!r}); force-token tracking applies to fdvla and fdvla_force_token"
         )
-    size = image_size or _agent_image_size(agent, 128)
+    size = image_size if image_size is not None else _agent_image_size(agent, 128)
     limit = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
     env = gym.make(env_id_for(task), obs_mode="rgb", image_size=size, force_sensor="ur5e", **limit)
     start = EVAL_SEED_START if seed_start is None else seed_start
     predicted, actual, wrench, measured_fz = [], [], [], []
     for seed in range(start, start + episodes):
+        _seed_episode(seed)
         obs, info = env.reset(seed=seed)
         agent.reset(seed=seed)
         while True:

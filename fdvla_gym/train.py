@@ -33,6 +33,14 @@ periodic atomic checkpoints::
 No pickle: optimizer tensors go to safetensors, everything else to JSON. ``resume=True``
 continues from ``checkpoints/last`` exactly (same data order, RNG streams, optimizer and
 scheduler state), so N straight steps and k + resume + (N - k) steps give identical weights.
+
+A run directory is never overwritten implicitly: training into a directory that already holds a
+run raises :class:`TrainingRunError` unless ``resume=True`` (which checks that the agent, its
+config and the dataset match the run's and names what differs) or ``overwrite=True``.
+``train.json`` records the dataset's fingerprint and the size and sha256 of every training-state
+file; a missing or altered one is a :class:`CheckpointError` on resume. ``keep_last`` /
+``keep_every`` prune old checkpoints (the presets set them). :func:`train_agent` seeds every RNG
+before it builds the agent, so identical commands give bitwise identical checkpoints.
 """
 
 from __future__ import annotations
@@ -52,7 +60,13 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from fdvla_gym.agents.base import WEIGHTS_FILE, CheckpointError, load_safetensors_checked
+from fdvla_gym._fs import file_record, honour_umask
+from fdvla_gym.agents.base import (
+    WEIGHTS_FILE,
+    CheckpointError,
+    load_safetensors_checked,
+    read_checkpoint_config,
+)
 
 CHECKPOINTS_DIR = "checkpoints"
 LAST_LINK = "last"
@@ -62,9 +76,10 @@ LOG_FILE = "train_log.csv"
 
 # Training presets: model size (agent preset; ``<agent>_preset`` where one agent's sizes differ),
 # image size, chunk length, batch size, steps.
+# keep_last / keep_every: checkpoint retention (the last N, and every M-th step; 0: none).
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(agent_preset="tiny", image_size=32, chunk_size=10, batch_size=4, steps=10,
-                  save_every=5, log_every=1),
+                  save_every=5, log_every=1, keep_last=2, keep_every=0),
     # measured on PressButton, 50 demos (fdvla, 30 eval episodes): frozen random VLM, lr 1e-4,
     # 3000 steps 3.3%; trained VLM 23.3%; + lr 3e-4, 6000 steps 36.7%; + 64 image tokens per
     # camera (scale_factor 1) 63.3%
@@ -73,15 +88,20 @@ PRESETS: dict[str, dict[str, Any]] = {
     # CleanWhiteboard 40%
     "cpu": dict(agent_preset="tiny", dp3_preset="cpu", image_size=64, chunk_size=16,
                 batch_size=16, steps=6000, save_every=1000, log_every=10, vla_lr=3e-4,
-                vla_overrides={"scale_factor": 1}),
+                vla_overrides={"scale_factor": 1}, keep_last=2, keep_every=2000),
     "paper": dict(agent_preset="paper", image_size=None, chunk_size=50, batch_size=64, steps=30000,
-                  save_every=5000, log_every=100),
+                  save_every=5000, log_every=100, keep_last=2, keep_every=10000),
 }  # fmt: skip
 
 _DEFAULT_OPTIM = dict(
     lr=1e-4, betas=(0.9, 0.95), weight_decay=1e-10, grad_clip_norm=10.0,
     warmup_steps=1000, decay_steps=30000, decay_lr=2.5e-6,
 )  # fmt: skip
+
+
+class TrainingRunError(ValueError):
+    """A training run directory cannot be used as asked (it would be overwritten, or a resume
+    does not match the run it continues)."""
 
 
 # ----------------------------------------------------------------------------- schedule
@@ -244,6 +264,7 @@ def _save_tensors(tensors: Mapping[str, torch.Tensor], path: Path) -> None:
     from safetensors.torch import save_file
 
     save_file(dict(tensors), str(path))
+    honour_umask(path)
 
 
 def _write_json(obj: Any, path: Path) -> None:
@@ -309,6 +330,170 @@ def latest_checkpoint(out_dir: str | Path) -> Path | None:
     return link.resolve() if link.exists() else None
 
 
+# ----------------------------------------------------------------------------- run safety
+def seed_everything(seed: int) -> None:
+    """Seed python's, numpy's and torch's global RNGs (call before building anything random)."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
+def _holds_run(out_dir: Path) -> bool:
+    return (out_dir / CHECKPOINTS_DIR).exists() or (out_dir / LOG_FILE).exists()
+
+
+def check_run_dir(out_dir: str | Path, resume: bool = False, overwrite: bool = False) -> None:
+    """Refuse to use ``out_dir`` in a way that would silently destroy a run (writes nothing).
+
+    Raises :class:`TrainingRunError` when ``out_dir`` is a file, when it already holds a run and
+    neither ``resume`` nor ``overwrite`` is set, or when both are; :class:`CheckpointError` when
+    ``resume`` is set but there is no checkpoint to resume.
+    """
+    out_dir = Path(out_dir)
+    if resume and overwrite:
+        raise TrainingRunError("--resume and --overwrite exclude each other; pass one of them")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise TrainingRunError(f"--out {out_dir} is a file, not a training run directory")
+    if resume:
+        if latest_checkpoint(out_dir) is None:
+            raise CheckpointError(
+                f"resume=True but {out_dir / CHECKPOINTS_DIR / LAST_LINK} does not exist"
+            )
+    elif _holds_run(out_dir) and not overwrite:
+        last = latest_checkpoint(out_dir)
+        where = f" (last checkpoint: step {int(last.name)})" if last is not None else ""
+        raise TrainingRunError(
+            f"{out_dir} already holds a training run{where}; pass --resume to continue it, "
+            "or choose a new --out, or pass --overwrite to replace it"
+        )
+
+
+def _clear_run(out_dir: Path) -> None:
+    """``overwrite=True``: remove the earlier run's checkpoints and log (nothing else)."""
+    shutil.rmtree(out_dir / CHECKPOINTS_DIR, ignore_errors=True)
+    (out_dir / LOG_FILE).unlink(missing_ok=True)
+
+
+def dataset_fingerprint(dataset: Any) -> dict[str, Any]:
+    """What identifies a training dataset for resume checks (``dataset.fingerprint()`` if any)."""
+    if hasattr(dataset, "fingerprint"):
+        return dict(dataset.fingerprint())
+    return {"type": type(dataset).__name__, "samples": len(dataset)}
+
+
+def _agent_config(agent: Any) -> dict[str, Any] | None:
+    cfg = getattr(agent, "config", None)
+    if cfg is None:
+        return None
+    if hasattr(cfg, "to_dict"):
+        return json.loads(json.dumps(_jsonable(cfg.to_dict())))
+    return json.loads(json.dumps(_jsonable(cfg)))
+
+
+def _differences(run: Mapping[str, Any], now: Mapping[str, Any], limit: int = 4) -> str:
+    keys = sorted(k for k in set(run) | set(now) if run.get(k) != now.get(k))
+    parts = [f"{k}={now.get(k)!r} (run: {run.get(k)!r})" for k in keys[:limit]]
+    return ", ".join(parts) + (f" and {len(keys) - limit} more" if len(keys) > limit else "")
+
+
+def check_resume_match(ckpt: Path, agent: Any, dataset_id: Mapping[str, Any]) -> None:
+    """Refuse to resume ``ckpt`` with another agent, agent config or dataset (names which)."""
+    payload = read_checkpoint_config(ckpt / AGENT_DIR)
+    info = _read_json(ckpt / STATE_DIR / "train.json")
+    name = getattr(agent, "name", None)
+    if payload["agent"] != name:
+        raise TrainingRunError(
+            f"cannot resume {ckpt.parent.parent}: the run trains agent {payload['agent']!r}, "
+            f"not {name!r}; use another --out for a new run"
+        )
+    config = _agent_config(agent)
+    if config is not None and config != payload["config"]:
+        raise TrainingRunError(
+            f"cannot resume {ckpt.parent.parent}: the agent config differs from the run's: "
+            f"{_differences(payload['config'], config)}"
+        )
+    run_data = info.get("dataset")
+    compare = [k for k in dataset_id if k != "root"]
+    if run_data is not None and any(run_data.get(k) != dataset_id[k] for k in compare):
+        raise TrainingRunError(
+            f"cannot resume {ckpt.parent.parent}: the dataset differs from the run's: "
+            f"{_differences({k: run_data.get(k) for k in dataset_id}, dict(dataset_id))}"
+        )
+
+
+def _verify_state_files(state_dir: Path, info: Mapping[str, Any]) -> None:
+    for name, record in sorted(info.get("files", {}).items()):
+        path = state_dir / name
+        if not path.is_file():
+            raise CheckpointError(f"training state {state_dir} is incomplete: {name} is missing")
+        if file_record(path) != record:
+            raise CheckpointError(
+                f"training state file {path} is corrupt: its size or sha256 differs from what "
+                "train.json records"
+            )
+
+
+def prune_checkpoints(
+    ckpt_root: Path, keep_last: int | None, keep_every: int | None, protect: Path
+) -> list[int]:
+    """Delete step checkpoints outside the last ``keep_last`` and the multiples of ``keep_every``.
+
+    ``None`` / 0 keeps all (``keep_last``) or none extra (``keep_every``); ``protect`` (what
+    ``last`` points to) is always kept. Returns the steps removed.
+    """
+    if not keep_last:
+        return []
+    steps = sorted(int(p.name) for p in ckpt_root.iterdir() if p.name.isdigit() and p.is_dir())
+    keep = set(steps[-keep_last:]) | {int(protect.name)}
+    if keep_every:
+        keep |= {s for s in steps if s % keep_every == 0}
+    removed = [s for s in steps if s not in keep]
+    for s in removed:
+        shutil.rmtree(ckpt_root / f"{s:06d}", ignore_errors=True)
+    return removed
+
+
+def _check_retention(keep_last: int | None, keep_every: int | None) -> None:
+    if keep_last is not None and keep_last < 1:
+        raise ValueError(f"keep_last must be >= 1 (or None to keep all), got {keep_last}")
+    if keep_every is not None and keep_every < 0:
+        raise ValueError(f"keep_every must be >= 0, got {keep_every}")
+
+
+def _save_training_state(state_dir: Path, optimizer: Any, scheduler: Any) -> dict[str, Any]:
+    """Write optimizer, scheduler and RNG state; returns their manifest (size, sha256)."""
+    opt_t, opt_meta = optimizer_state_to_files(optimizer.state_dict())
+    _save_tensors(opt_t, state_dir / "optimizer.safetensors")
+    _write_json(opt_meta, state_dir / "optimizer.json")
+    _write_json(scheduler.state_dict(), state_dir / "scheduler.json")
+    rng_t, rng_meta = _rng_state()
+    _save_tensors(rng_t, state_dir / "rng.safetensors")
+    _write_json(rng_meta, state_dir / "rng.json")
+    names = ("optimizer.safetensors", "optimizer.json", "scheduler.json", "rng.safetensors",
+             "rng.json")  # fmt: skip
+    return {name: file_record(state_dir / name) for name in names}
+
+
+def _restore(
+    ckpt: Path, agent: Any, optimizer: Any, scheduler: Any, batch_size: int, seed: int
+) -> tuple[int, float]:
+    """Load weights, optimizer, scheduler and RNG state of ``ckpt``; (step, seconds trained)."""
+    st = ckpt / STATE_DIR
+    info = _read_json(st / "train.json")
+    if int(info.get("batch_size", batch_size)) != batch_size or int(info.get("seed", seed)) != seed:
+        raise TrainingRunError(
+            f"resuming with batch_size={batch_size}, seed={seed} but the checkpoint was trained "
+            f"with batch_size={info.get('batch_size')}, seed={info.get('seed')}"
+        )
+    _verify_state_files(st, info)
+    _load_weights(agent, ckpt / AGENT_DIR)
+    opt_t = load_safetensors_checked(st / "optimizer.safetensors")
+    optimizer.load_state_dict(optimizer_state_from_files(opt_t, _read_json(st / "optimizer.json")))
+    scheduler.load_state_dict(_read_json(st / "scheduler.json"))
+    _set_rng_state(load_safetensors_checked(st / "rng.safetensors"), _read_json(st / "rng.json"))
+    return int(info["step"]), float(info.get("elapsed_s", 0.0))
+
+
 # ----------------------------------------------------------------------------- train
 def train(
     agent: Any,
@@ -331,8 +516,15 @@ def train(
     grad_clip_norm: float | None = None,
     progress: bool = True,
     accelerator: Any = None,
+    overwrite: bool = False,
+    keep_last: int | None = None,
+    keep_every: int | None = None,
 ) -> dict[str, Any]:
     """Train ``agent`` on ``dataset`` for ``steps`` optimiser steps; returns a summary dict.
+
+    An ``out_dir`` that already holds a run needs ``resume=True`` (same agent, config and
+    dataset, else :class:`TrainingRunError`) or ``overwrite=True``. ``keep_last`` /
+    ``keep_every``: checkpoint retention (default: keep every checkpoint).
 
     ``dataset`` yields dicts in the :mod:`fdvla_gym.spec` training format (images (3, H, W) in
     [0, 1], "observation.state" (26,), "action" (chunk, 7), "action_is_pad" (chunk,), "task" str).
@@ -347,6 +539,11 @@ def train(
             f"steps and batch_size must be positive, got steps={steps}, batch_size={batch_size}"
         )
     out_dir = Path(out_dir)
+    _check_retention(keep_last, keep_every)
+    check_run_dir(out_dir, resume=resume, overwrite=overwrite)
+    dataset_id = dataset_fingerprint(dataset)
+    if resume:
+        check_resume_match(latest_checkpoint(out_dir), agent, dataset_id)
     acc = accelerator or Accelerator(cpu=not torch.cuda.is_available())
     if acc.device.type == "cpu" and "OMP_NUM_THREADS" not in os.environ:
         # small models on a 2-core machine: an OpenMP pool that waits on a core busy with the
@@ -386,31 +583,9 @@ def train(
     start = 0
     elapsed_before_s = 0.0  # training time of the runs this one resumes
     if resume:
-        ckpt = latest_checkpoint(out_dir)
-        if ckpt is None:
-            raise CheckpointError(
-                f"resume=True but {out_dir / CHECKPOINTS_DIR / LAST_LINK} does not exist"
-            )
-        st = ckpt / STATE_DIR
-        info = _read_json(st / "train.json")
-        _load_weights(agent, ckpt / AGENT_DIR)
-        opt_t = load_safetensors_checked(st / "optimizer.safetensors")
-        optimizer.load_state_dict(
-            optimizer_state_from_files(opt_t, _read_json(st / "optimizer.json"))
+        start, elapsed_before_s = _restore(
+            latest_checkpoint(out_dir), agent, optimizer, scheduler, batch_size, seed
         )
-        scheduler.load_state_dict(_read_json(st / "scheduler.json"))
-        rng_t = load_safetensors_checked(st / "rng.safetensors")
-        _set_rng_state(rng_t, _read_json(st / "rng.json"))
-        start = int(info["step"])
-        elapsed_before_s = float(info.get("elapsed_s", 0.0))
-        if (
-            int(info.get("batch_size", batch_size)) != batch_size
-            or int(info.get("seed", seed)) != seed
-        ):
-            raise ValueError(
-                f"resuming with batch_size={batch_size}, seed={seed} but the checkpoint was trained "
-                f"with batch_size={info.get('batch_size')}, seed={info.get('seed')}"
-            )
 
     wrapped, optimizer = acc.prepare(agent.model, optimizer)
     original_model = agent.model
@@ -425,6 +600,8 @@ def train(
     log_path = out_dir / LOG_FILE
     log_rows: list[dict[str, Any]] = []
     if acc.is_main_process:
+        if overwrite:
+            _clear_run(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         if resume and log_path.exists():  # drop rows logged after the checkpoint
             with log_path.open() as f:
@@ -455,15 +632,10 @@ def train(
                 agent.save(tmp / AGENT_DIR)
             finally:
                 agent.model = wrapped
-            opt_t, opt_meta = optimizer_state_to_files(optimizer.state_dict())
-            _save_tensors(opt_t, tmp / STATE_DIR / "optimizer.safetensors")
-            _write_json(opt_meta, tmp / STATE_DIR / "optimizer.json")
-            _write_json(scheduler.state_dict(), tmp / STATE_DIR / "scheduler.json")
-            rng_t, rng_meta = _rng_state()
-            _save_tensors(rng_t, tmp / STATE_DIR / "rng.safetensors")
-            _write_json(rng_meta, tmp / STATE_DIR / "rng.json")
+            files = _save_training_state(tmp / STATE_DIR, optimizer, scheduler)
             _write_json(dict(step=step, seed=seed, batch_size=batch_size, steps=steps, settings=cfg,
-                             warmup_steps=warm, decay_steps=decay, elapsed_s=elapsed()),
+                             warmup_steps=warm, decay_steps=decay, elapsed_s=elapsed(),
+                             dataset=dataset_id, files=files),
                         tmp / STATE_DIR / "train.json")  # fmt: skip
             if final.exists():
                 shutil.rmtree(final)
@@ -473,6 +645,7 @@ def train(
                 link_tmp.unlink()
             os.symlink(final.name, link_tmp)
             os.replace(link_tmp, ckpt_root / LAST_LINK)
+            prune_checkpoints(ckpt_root, keep_last, keep_every, protect=final)
             write_log()
         acc.wait_for_everyone()
         return final
@@ -529,30 +702,19 @@ def train(
 # ----------------------------------------------------------------------------- CLI entry
 _TRAIN_KEYS = {
     "batch_size", "lr", "save_every", "log_every", "num_workers", "warmup_steps", "decay_steps",
-    "decay_lr", "weight_decay", "betas", "grad_clip_norm", "progress",
+    "decay_lr", "weight_decay", "betas", "grad_clip_norm", "progress", "overwrite", "keep_last",
+    "keep_every",
 }  # fmt: skip
 
 
-def train_agent(
-    agent_name: str,
-    data_dir: str | Path,
-    preset: str = "cpu",
-    steps: int | None = None,
-    out_dir: str | Path | None = None,
-    resume: bool = False,
-    seed: int = 0,
-    **overrides: Any,
-) -> dict[str, Any]:
-    """Build the dataset (``fdvla_gym.data.DemoDataset``) and the agent for a training preset and
-    train. ``overrides``: training arguments (batch_size, lr, save_every, ...) or agent config
-    fields (e.g. ``chunk_size``, ``image_size``, ``agent_preset`` for the model size)."""
-    from fdvla_gym import agents
-    from fdvla_gym.data import DemoDataset
+# agents trained otherwise: by RL (``train_rl``) or not at all
+NOT_IMITATION_AGENTS = frozenset({"random", "scripted", "sac", "ppo"})
 
-    if preset not in PRESETS:
-        raise ValueError(f"unknown training preset {preset!r}; choose one of {sorted(PRESETS)}")
-    p = dict(PRESETS[preset])
-    train_kw = {k: overrides.pop(k) for k in list(overrides) if k in _TRAIN_KEYS}
+
+def _agent_kwargs(
+    agent_name: str, p: Mapping[str, Any], overrides: dict[str, Any], train_kw: dict[str, Any]
+) -> dict[str, Any]:
+    """The agent's config overrides for preset ``p`` (may set the VLA learning rate)."""
     default_size = p.get(f"{agent_name}_preset", p["agent_preset"])
     agent_kw: dict[str, Any] = {"preset": overrides.pop("agent_preset", default_size)}
     try:
@@ -569,7 +731,63 @@ def train_agent(
         if "vla_lr" in p:
             train_kw.setdefault("lr", p["vla_lr"])
     agent_kw.update(overrides)
+    return agent_kw
+
+
+def _check_trainable(agent_name: str, agent: Any = None) -> None:
+    if agent_name in NOT_IMITATION_AGENTS or (
+        agent is not None and not hasattr(agent, "compute_loss")
+    ):
+        rl = " (train it by RL: --task instead of --data)" if agent_name in ("sac", "ppo") else ""
+        raise ValueError(
+            f"agent {agent_name!r} cannot be trained on demonstrations{rl}; imitation agents: "
+            "the VLA family (fdvla, smolvla, ...) and dp3"
+        )
+
+
+def _check_dataset_has_force(agent: Any, dataset: Any, data_dir: str | Path) -> None:
+    from fdvla_gym import spec
+
+    features = getattr(getattr(dataset, "meta", None), "features", None)
+    needs = bool(getattr(getattr(agent, "config", None), "has_force_token", False))
+    if needs and features is not None and spec.FORCE_FEATURE not in features:
+        raise ValueError(
+            f"agent {agent.name!r} learns from the force window but dataset {data_dir} has no "
+            f"{spec.FORCE_FEATURE} (recorded with force_sensor='none')"
+        )
+
+
+def train_agent(
+    agent_name: str,
+    data_dir: str | Path,
+    preset: str = "cpu",
+    steps: int | None = None,
+    out_dir: str | Path | None = None,
+    resume: bool = False,
+    seed: int = 0,
+    **overrides: Any,
+) -> dict[str, Any]:
+    """Build the dataset (``fdvla_gym.data.DemoDataset``) and the agent for a training preset and
+    train. ``overrides``: training arguments (batch_size, lr, save_every, overwrite, keep_last,
+    keep_every, ...) or agent config fields (e.g. ``chunk_size``, ``image_size``,
+    ``agent_preset`` for the model size). Every RNG is seeded with ``seed`` before the agent is
+    built, so the same call gives bitwise identical checkpoints."""
+    from fdvla_gym import agents
+    from fdvla_gym.data import DemoDataset
+
+    if preset not in PRESETS:
+        raise ValueError(f"unknown training preset {preset!r}; choose one of {sorted(PRESETS)}")
+    _check_trainable(agent_name)
+    p = dict(PRESETS[preset])
+    out_dir = (
+        Path(out_dir) if out_dir is not None else Path("outputs/train") / f"{agent_name}_{preset}"
+    )
+    train_kw = {k: overrides.pop(k) for k in list(overrides) if k in _TRAIN_KEYS}
+    check_run_dir(out_dir, resume=resume, overwrite=bool(train_kw.get("overwrite", False)))
+    agent_kw = _agent_kwargs(agent_name, p, overrides, train_kw)
+    seed_everything(seed)  # before anything random is built
     agent = agents.make(agent_name, **agent_kw)
+    _check_trainable(agent_name, agent)
     cfg = getattr(agent, "config", None)
     chunk = int(getattr(cfg, "chunk_size", p["chunk_size"]))
     n_obs = int(getattr(cfg, "n_obs_steps", 1) or 1)
@@ -577,24 +795,12 @@ def train_agent(
     dataset = DemoDataset(
         data_dir, chunk_size=chunk, n_obs_steps=n_obs, include_point_cloud=wants_points
     )
+    _check_dataset_has_force(agent, dataset, data_dir)
     if hasattr(agent, "set_stats"):
         agent.set_stats(dataset.stats)
-    out_dir = (
-        Path(out_dir)
-        if out_dir is not None
-        else Path("outputs") / "train" / f"{agent_name}_{preset}"
-    )
-    result = train(
-        agent,
-        dataset,
-        steps=int(steps if steps is not None else p["steps"]),
-        batch_size=int(train_kw.pop("batch_size", p["batch_size"])),
-        out_dir=out_dir,
-        resume=resume,
-        seed=seed,
-        save_every=train_kw.pop("save_every", p["save_every"]),
-        log_every=train_kw.pop("log_every", p["log_every"]),
-        **train_kw,
-    )
+    for key in ("batch_size", "save_every", "log_every", "keep_last", "keep_every"):
+        train_kw.setdefault(key, p.get(key))
+    result = train(agent, dataset, steps=int(steps if steps is not None else p["steps"]),
+                   out_dir=out_dir, resume=resume, seed=seed, **train_kw)  # fmt: skip
     result["agent"] = agent
     return result

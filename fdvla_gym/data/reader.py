@@ -7,9 +7,11 @@ Only what ``meta/info.json`` commits is read: episode rows, tasks and data rows 
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
+import zlib
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -27,7 +29,7 @@ from PIL import Image
 from fdvla_gym import spec
 from fdvla_gym.data._io import CODEBASE_VERSION, DATA_PATH, EPISODES_PATH, INFO_PATH, STATS_PATH
 from fdvla_gym.data._io import TASKS_PATH as _TASKS_PATH
-from fdvla_gym.data.errors import DatasetError
+from fdvla_gym.data.errors import CorruptFrameError, DatasetError
 from fdvla_gym.data.stats import (
     STAT_KEYS,
     Stats,
@@ -154,12 +156,56 @@ def column_to_numpy(col: pa.ChunkedArray | pa.Array, ft: Mapping[str, Any]) -> n
     return arr.to_numpy(zero_copy_only=False).reshape(n, *shape)
 
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def check_png(data: bytes) -> None:
+    """Raise ``ValueError`` unless ``data`` is a PNG whose every chunk's CRC is intact.
+
+    PIL checks only some chunks' CRCs; a flipped byte inside the image data can otherwise
+    decode to wrong pixels without an error.
+    """
+    if not isinstance(data, (bytes, bytearray)) or data[:8] != PNG_SIGNATURE:
+        raise ValueError("not a PNG (bad signature)")
+    pos, n = 8, len(data)
+    while pos + 12 <= n:
+        length = int.from_bytes(data[pos : pos + 4], "big")
+        kind = data[pos + 4 : pos + 8]
+        end = pos + 8 + length
+        if end + 4 > n:
+            raise ValueError(f"PNG chunk {kind!r} runs past the end of the data (truncated)")
+        if zlib.crc32(data[pos + 4 : end]) != int.from_bytes(data[end : end + 4], "big"):
+            raise ValueError(f"PNG chunk {kind!r} fails its CRC check")
+        if kind == b"IEND":
+            return
+        pos = end + 4
+    raise ValueError("PNG has no IEND chunk (truncated)")
+
+
 def decode_png(data: bytes, size: tuple[int, int] | None = None) -> np.ndarray:
-    """PNG bytes -> ``(H, W, 3)`` uint8 (resized bilinearly to ``size = (H, W)`` if given)."""
+    """PNG bytes -> ``(H, W, 3)`` uint8 (resized bilinearly to ``size = (H, W)`` if given).
+
+    Raises ``ValueError`` (or PIL's ``OSError``) for corrupt data; see :func:`decode_frame`.
+    """
+    check_png(data)
     img = Image.open(io.BytesIO(data)).convert("RGB")
     if size is not None and (img.height, img.width) != tuple(size):
         img = img.resize((size[1], size[0]), Image.BILINEAR)
     return np.asarray(img)
+
+
+def decode_frame(
+    data: bytes, size: tuple[int, int] | None, root: Path, key: str, episode: int, frame: int
+) -> np.ndarray:
+    """:func:`decode_png`, with a :class:`CorruptFrameError` naming dataset, feature, episode
+    and frame for undecodable data."""
+    try:
+        return decode_png(data, size)
+    except Exception as err:  # PIL raises OSError, SyntaxError, ValueError, zlib.error, ...
+        raise CorruptFrameError(
+            f"dataset {root}: corrupt image {key} in episode {episode}, frame {frame} "
+            f"({type(err).__name__}: {err}); run 'fdvla-gym check {root}' to list every problem"
+        ) from err
 
 
 # ----------------------------------------------------------------------------- dataset
@@ -292,10 +338,11 @@ class LeRobotV3Dataset:
             raise IndexError(f"frame {i} out of range (dataset has {self.total_frames})")
         i = int(i) % self.total_frames
         row = table.slice(i, 1)
+        ep, fr = row["episode_index"][0].as_py(), row["frame_index"][0].as_py()
         out: dict[str, Any] = {}
         for key, ft in self.features.items():
             if ft["dtype"] in ("image", "video"):
-                out[key] = decode_png(row[key][0]["bytes"].as_py())
+                out[key] = decode_frame(row[key][0]["bytes"].as_py(), None, self.root, key, ep, fr)
             elif list(ft["shape"]) == [1]:
                 out[key] = row[key][0].as_py()
             else:
@@ -313,7 +360,10 @@ class LeRobotV3Dataset:
         for key, ft in self.features.items():
             if ft["dtype"] in ("image", "video"):
                 blobs = part[key].combine_chunks().field("bytes").to_pylist()
-                out[key] = np.stack([decode_png(x) for x in blobs])
+                out[key] = np.stack(
+                    [decode_frame(x, None, self.root, key, episode_index, f)
+                     for f, x in enumerate(blobs)]
+                )  # fmt: skip
             else:
                 out[key] = column_to_numpy(part[key], ft)
         out["task"] = [self.tasks[t] for t in out["task_index"]]
@@ -456,7 +506,7 @@ class DemoDataset(torch.utils.data.Dataset):
             preload_images = decoded <= preload_max_bytes
         self._images: dict[str, np.ndarray] | None = None
         if preload_images and self.image_keys:
-            self._images = {k: self._decode_all(self._png[k]) for k in self.image_keys}
+            self._images = {k: self._decode_all(k, self._png[k]) for k in self.image_keys}
             self._png = {}
         self._cache: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
         self._cache_size = int(cache_size)
@@ -466,10 +516,16 @@ class DemoDataset(torch.utils.data.Dataset):
         assert isinstance(col, np.ndarray)
         return col
 
-    def _decode_all(self, blobs: list[bytes]) -> np.ndarray:
+    def _decode(self, key: str, blob: bytes, i: int) -> np.ndarray:
+        ep, fr = int(self._episode_index[i]), int(self._frame_index[i])
+        return decode_frame(blob, self.image_hw, self.root, key, ep, fr)
+
+    def _decode_all(self, key: str, blobs: list[bytes]) -> np.ndarray:
         workers = min(4, os.cpu_count() or 1)
         with ThreadPoolExecutor(max_workers=workers) as pool:
-            imgs = list(pool.map(lambda b: decode_png(b, self.image_hw), blobs, chunksize=64))
+            imgs = list(
+                pool.map(lambda a: self._decode(key, a[1], a[0]), enumerate(blobs), chunksize=64)
+            )
         if not imgs:
             return np.zeros((0, 0, 0, 3), np.uint8)
         return np.stack(imgs)
@@ -480,7 +536,7 @@ class DemoDataset(torch.utils.data.Dataset):
         ck = (key, i)
         img = self._cache.get(ck)
         if img is None:
-            img = decode_png(self._png[key][i], self.image_hw)
+            img = self._decode(key, self._png[key][i], i)
             self._cache[ck] = img
             if len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
@@ -490,6 +546,23 @@ class DemoDataset(torch.utils.data.Dataset):
 
     def __len__(self) -> int:
         return len(self._global)
+
+    def fingerprint(self) -> dict[str, Any]:
+        """What identifies this training data: root, episodes, frames and a digest of the
+        features and the selected episodes' rows (lengths, seeds, per-episode stats)."""
+        rows = self.meta.episodes.iloc[self.episode_indices].to_dict("records")
+        stats = [self.meta.episode_stats[e] for e in self.episode_indices]
+        blob = json.dumps(
+            {"features": self.meta.features, "tasks": self.tasks, "episodes": rows, "stats": stats},
+            sort_keys=True,
+            default=lambda x: x.tolist() if hasattr(x, "tolist") else str(x),
+        )
+        return {
+            "root": str(self.root.resolve()),
+            "episodes": len(self.episode_indices),
+            "frames": len(self),
+            "digest": hashlib.sha256(blob.encode()).hexdigest()[:16],
+        }
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         n = len(self)

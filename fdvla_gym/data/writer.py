@@ -57,7 +57,7 @@ from fdvla_gym.data._io import (
     atomic_write,
     atomic_write_bytes,
 )
-from fdvla_gym.data.errors import DatasetError
+from fdvla_gym.data.errors import DatasetError, DatasetLockedError
 from fdvla_gym.data.stats import (
     STAT_KEYS,
     Stats,
@@ -171,6 +171,27 @@ def _defer_sigint() -> Iterator[None]:
 # ----------------------------------------------------------------------------- writer
 
 
+def _acquire_lock(root: Path) -> int:
+    fd = os.open(root / "meta", os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as e:
+        os.close(fd)
+        raise DatasetLockedError(
+            f"{root} is being written by another process (another collect or "
+            "LeRobotV3Writer holds its lock); wait for it to finish or use another --out"
+        ) from e
+    return fd
+
+
+def check_not_locked(root: str | Path) -> None:
+    """Raise :class:`DatasetLockedError` if a writer holds the dataset at ``root`` (no-op for a
+    directory that is not a dataset yet)."""
+    root = Path(root)
+    if (root / "meta").is_dir():
+        os.close(_acquire_lock(root))
+
+
 class LeRobotV3Writer:
     """Records episodes frame by frame into a LeRobot v3.0 dataset at ``root``.
 
@@ -253,13 +274,7 @@ class LeRobotV3Writer:
     def _lock(self) -> None:
         meta = self.root / "meta"
         meta.mkdir(parents=True, exist_ok=True)
-        fd = os.open(meta, os.O_RDONLY)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as e:
-            os.close(fd)
-            raise RuntimeError(f"{self.root} is being written by another LeRobotV3Writer") from e
-        self._lock_fd = fd
+        self._lock_fd = _acquire_lock(self.root)
 
     @classmethod
     def open_or_create(
