@@ -521,7 +521,9 @@ class VLAAgent:
             seen.add(ptr)
             tensors[key] = t
         tmp = directory / (WEIGHTS_FILE + ".tmp")
-        save_file(tensors, str(tmp), metadata={"format": "pt", "agent": self.name})
+        # one metadata key: safetensors orders several in a per-process random order, and the
+        # same training must give a bitwise identical file
+        save_file(tensors, str(tmp), metadata={"format": "pt"})
         honour_umask(tmp)
         tmp.replace(directory / WEIGHTS_FILE)
         self.normalizer.save(directory / STATS_FILE)
