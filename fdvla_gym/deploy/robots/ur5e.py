@@ -101,7 +101,7 @@ class UR5eRTDERobot(Robot):
         force_window: int | None = spec.DEFAULT_FORCE_WINDOW,
         control_factory: Callable[[str], Any] = _rtde_control,
         receive_factory: Callable[[str], Any] = _rtde_receive,
-        action_scale: ActionScale = ActionScale(),
+        action_scale: ActionScale | None = None,
         max_speed_m_s: float = 0.25,
         max_speed_rad_s: float = 1.0,
         max_goal_lead_m: float = 0.05,
@@ -114,7 +114,7 @@ class UR5eRTDERobot(Robot):
         self.instruction = instruction
         self.force_window = force_window
         self._factories = (control_factory, receive_factory)
-        self.action_scale = action_scale
+        self.action_scale = action_scale or ActionScale()
         self.max_speed = (float(max_speed_m_s), float(max_speed_rad_s))
         self.max_goal_lead_m = float(max_goal_lead_m)
         self._read_state = state_reader(
