@@ -313,6 +313,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("dataset", help="dataset directory (from 'fdvla-gym collect')")
     p.set_defaults(func=_cmd_check)
+
+    from fdvla_gym.deploy.cli import add_deploy_commands
+
+    add_deploy_commands(sub)  # serve, deploy
     return parser
 
 

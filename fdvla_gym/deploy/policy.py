@@ -94,10 +94,11 @@ def agent_metadata(agent: Any, agent_spec: str = "") -> dict[str, Any]:
     }
 
 
-def agent_factory(agent_spec: str, **overrides: Any) -> Callable[[], Any]:
+def agent_factory(agent_spec: str, seed: int = 0, **overrides: Any) -> Callable[[], Any]:
     """``agent_spec`` (a checkpoint directory or a registered name) -> a zero-arg builder.
 
-    Raises ``ValueError`` for an unknown name and for agents that read privileged simulator
+    A registered name is built under ``torch.manual_seed(seed)``, so every agent the factory
+    builds (one per server connection) has the same initial weights. Raises ``ValueError`` for an unknown name and for agents that read privileged simulator
     state (``scripted``): those cannot act on a robot through a server.
     """
     from fdvla_gym import agents
@@ -116,4 +117,12 @@ def agent_factory(agent_spec: str, **overrides: Any) -> Callable[[], Any]:
             "the 'scripted' agent reads privileged simulator state and cannot be served; "
             "serve a trained checkpoint or a learned agent name"
         )
-    return lambda: agents.make(agent_spec, **overrides)
+
+    def build() -> Any:
+        import torch
+
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            return agents.make(agent_spec, **overrides)
+
+    return build

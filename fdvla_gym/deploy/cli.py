@@ -1,0 +1,248 @@
+"""``fdvla-gym serve`` and ``fdvla-gym deploy`` (hooked into :mod:`fdvla_gym.cli`).
+
+::
+
+    fdvla-gym serve --agent <checkpoint|name> [--preset tiny] [--host 127.0.0.1] [--port 8765] [--api-key KEY]
+    fdvla-gym deploy --policy <ws://host:port | checkpoint | agent name> --robot <sim:PressButton | ur5e:HOST>
+                     [--episodes N] [--record DIR] [--mode sync|async] [--merge latest|blend]
+
+The safety layer always wraps the robot (see :mod:`fdvla_gym.deploy.safety`); a latched stop
+ends the run (exit code 3) and stays latched until a person re-arms it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+EXIT_LATCHED = 3
+
+
+def add_deploy_commands(sub: argparse._SubParsersAction) -> None:
+    """Add the ``serve`` and ``deploy`` sub-commands to the ``fdvla-gym`` parser."""
+    p = sub.add_parser("serve", help="serve an agent over websockets (msgpack, no pickle)")
+    p.add_argument("--agent", required=True, help="checkpoint directory or registered agent name")
+    p.add_argument("--preset", default=None, help="named agents: config preset, e.g. tiny")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
+    p.add_argument("--port", type=int, default=8765)
+    p.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key <key>'")
+    p.add_argument("--max-clients", type=int, default=8)
+    p.add_argument("--max-message-mb", type=float, default=8.0)
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser(
+        "deploy", help="run a policy on a robot (sim or UR5e) behind the safety layer"
+    )
+    p.add_argument(
+        "--policy", required=True, help="ws://host:port, a checkpoint directory or an agent name"
+    )
+    p.add_argument(
+        "--robot", required=True, help="sim:<Task> (e.g. sim:PressButton) or ur5e:<HOST>"
+    )
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--seed-start", type=int, default=None, help="default: the evaluation seeds")
+    p.add_argument(
+        "--record", default=None, metavar="DIR", help="record episodes as a LeRobot v3 dataset"
+    )
+    p.add_argument("--mode", default="sync", choices=("sync", "async"))
+    p.add_argument("--merge", default="latest", choices=("latest", "blend"))
+    p.add_argument("--rate", type=float, default=20.0, help="control rate [Hz]")
+    p.add_argument(
+        "--max-steps", type=int, default=None, help="per episode (ur5e default: the task's limit)"
+    )
+    p.add_argument("--api-key", default=None)
+    p.add_argument("--preset", default=None, help="named local agents: config preset, e.g. tiny")
+    p.add_argument("--force-sensor", default="ur5e", choices=("ur5e", "ideal", "none"))
+    p.add_argument("--observation-latency-ms", type=float, default=0.0, help="sim only")
+    p.add_argument("--action-delay-ms", type=float, default=0.0, help="sim only")
+    p.add_argument(
+        "--frame-drop", type=float, default=0.0, help="sim only: camera frame drop probability"
+    )
+    p.add_argument(
+        "--no-realtime", action="store_true", help="sim only: do not pace to the wall clock"
+    )
+    p.add_argument(
+        "--task", default="PressButton", help="ur5e: the task (instruction, episode length)"
+    )
+    p.add_argument("--camera", action="append", default=[], metavar="NAME=SOURCE",
+                   help="ur5e: e.g. --camera main=0 --camera wrist=/dev/video2")  # fmt: skip
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_deploy)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    """Build the agent factory and serve until Ctrl-C."""
+    import torch
+
+    from fdvla_gym.deploy.policy import agent_factory
+    from fdvla_gym.deploy.server import PolicyServer
+
+    torch.set_num_threads(1)
+    overrides = {"preset": args.preset} if args.preset else {}
+    factory = agent_factory(args.agent, **overrides)
+    server = PolicyServer(
+        factory, host=args.host, port=args.port, api_key=args.api_key,
+        max_message_bytes=int(args.max_message_mb * 2**20), max_clients=args.max_clients,
+        agent_spec=args.agent,
+    )  # fmt: skip
+    server.start()
+    meta = server.metadata
+    print(f"serving {meta['agent']} on {server.url} (chunk {meta['chunk_size']}, "
+          f"requires {meta['requires']}); Ctrl-C to stop", flush=True)  # fmt: skip
+    server.serve_forever()
+    return 0
+
+
+def cmd_deploy(args: argparse.Namespace) -> int:
+    """Resolve policy and robot, run the episodes, print a summary; exit 3 after a latch."""
+    from fdvla_gym.deploy.client import DeployConnectionError
+    from fdvla_gym.deploy.runtime import SafetyLatchedError
+
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    try:
+        return _deploy(args)
+    except (DeployConnectionError, SafetyLatchedError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+def _deploy(args: argparse.Namespace) -> int:
+    from fdvla_gym.deploy.runtime import DeployRuntime, summarize
+    from fdvla_gym.evaluate import EVAL_SEED_START
+
+    policy, obs_spec = resolve_policy(args)
+    robot, max_steps = resolve_robot(args, obs_spec)
+    if getattr(policy, "_needs_env", False):
+        policy = _scripted_for(robot)
+    subscribers = []
+    recorder = None
+    if args.record:
+        from fdvla_gym.deploy.record import EpisodeRecorder
+
+        recorder = EpisodeRecorder(args.record, fps=int(round(args.rate)))
+        subscribers.append(recorder)
+    runtime = DeployRuntime(
+        policy, robot, mode=args.mode, merge=args.merge, rate_hz=args.rate,
+        realtime=not args.no_realtime, max_steps=max_steps, subscribers=subscribers,
+        progress=not args.quiet,
+    )  # fmt: skip
+    seed_start = args.seed_start if args.seed_start is not None else EVAL_SEED_START
+    try:
+        results = runtime.run(args.episodes, seed_start)
+    finally:
+        runtime.close()
+        if recorder is not None:
+            recorder.close()
+        robot.close()
+        if hasattr(policy, "close"):
+            policy.close()
+    summary = summarize(results)
+    for ep in summary["per_episode"]:
+        print(f"seed {ep['seed']}: {'success' if ep['success'] else 'failure'} in {ep['steps']} steps "
+              f"(hold {ep['holds']}, dropped {ep['dropped']}, safety events {len(ep['safety_events'])})")  # fmt: skip
+    print(json.dumps({k: v for k, v in summary.items() if k != "per_episode"}))
+    if args.record:
+        print(f"recorded {len(results)} episode(s) to {args.record}")
+    latched = next((r.latched for r in results if r.latched), None)
+    if latched:
+        print(
+            f"safety stop latched ({latched}); the robot stays stopped until re-armed",
+            file=sys.stderr,
+        )
+        return EXIT_LATCHED
+    return 0
+
+
+def resolve_policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
+    """``--policy`` -> (agent or RemoteAgent, observation spec). ``scripted`` binds to the sim later."""
+    from fdvla_gym.deploy.policy import observation_spec
+
+    if args.policy.startswith(("ws://", "wss://")):
+        from fdvla_gym.deploy.client import RemoteAgent
+
+        remote = RemoteAgent(args.policy, api_key=args.api_key)
+        return remote, dict(remote.metadata["observation"])
+    if args.policy == "scripted":
+        if not args.robot.startswith("sim:"):
+            raise ValueError(
+                "the 'scripted' agent reads simulator state: use it with --robot sim:<Task>"
+            )
+        marker = argparse.Namespace(_needs_env=True, requires=frozenset())
+        mode = "rgb" if args.record else "state"  # the expert needs no cameras; a dataset does
+        return marker, {"obs_mode": mode, "image_size": 128, "force": False}
+    from fdvla_gym.deploy.policy import agent_factory
+
+    overrides = {"preset": args.preset} if args.preset else {}
+    agent = agent_factory(args.policy, **overrides)()
+    return agent, observation_spec(agent)
+
+
+def _scripted_for(robot: Any) -> Any:
+    from fdvla_gym import agents
+
+    return agents.make("scripted", env=robot.robot.env)
+
+
+def resolve_robot(args: argparse.Namespace, obs_spec: dict[str, Any]) -> tuple[Any, int | None]:
+    """``--robot`` -> (SafetyLayer-wrapped robot, per-episode step cap)."""
+    from fdvla_gym.deploy.safety import SafetyLayer
+
+    kind, _, target = args.robot.partition(":")
+    if kind == "sim" and target:
+        from fdvla_gym.deploy.robots.sim import SimRobot
+
+        robot = SimRobot(
+            target, obs_mode=obs_spec.get("obs_mode", "rgb"), image_size=int(obs_spec.get("image_size", 128)),
+            force_sensor=args.force_sensor, max_episode_steps=args.max_steps,
+            observation_latency_s=args.observation_latency_ms / 1e3,
+            action_delay_s=args.action_delay_ms / 1e3, frame_drop_prob=args.frame_drop,
+        )  # fmt: skip
+        return SafetyLayer(robot), args.max_steps
+    if kind == "ur5e" and target:
+        return SafetyLayer(_ur5e(args, target, obs_spec)), _ur5e_steps(args)
+    raise ValueError(f"--robot must be sim:<Task> or ur5e:<HOST>, got {args.robot!r}")
+
+
+def _ur5e(args: argparse.Namespace, host: str, obs_spec: dict[str, Any]) -> Any:
+    from fdvla_gym.deploy.robots.camera import OpenCVCamera
+    from fdvla_gym.deploy.robots.ur5e import UR5eRTDERobot
+
+    size = int(obs_spec.get("image_size", 128))
+    cameras = {}
+    for item in args.camera:
+        name, sep, source = item.partition("=")
+        if not sep:
+            raise ValueError(f"--camera must be NAME=SOURCE, got {item!r}")
+        cameras[name] = OpenCVCamera(int(source) if source.isdigit() else source, size)
+    if obs_spec.get("obs_mode", "state") != "state" and not cameras:
+        raise ValueError(
+            "this policy needs camera images: pass --camera main=<dev> --camera wrist=<dev>"
+        )
+    robot = UR5eRTDERobot(
+        host, cameras=cameras, instruction=_instruction(args.task),
+        force_window=None if args.force_sensor == "none" else 24,
+    )  # fmt: skip
+    robot.connect()
+    return robot
+
+
+def _ur5e_steps(args: argparse.Namespace) -> int:
+    from fdvla_gym.envs.registration import MAX_EPISODE_STEPS, task_name_for
+
+    return args.max_steps or MAX_EPISODE_STEPS[task_name_for(args.task)]
+
+
+def _instruction(task: str) -> str:
+    import gymnasium as gym
+
+    import fdvla_gym  # noqa: F401
+    from fdvla_gym.envs.registration import env_id_for
+
+    env = gym.make(env_id_for(task), obs_mode="state")
+    try:
+        return str(env.unwrapped.task.instruction)
+    finally:
+        env.close()
