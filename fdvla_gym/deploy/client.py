@@ -8,6 +8,7 @@ close), and :meth:`RemoteAgent.reconnect` tries once with a short timeout.
 
 from __future__ import annotations
 
+import inspect
 import itertools
 import threading
 import time
@@ -23,6 +24,9 @@ from websockets.sync.client import ClientConnection, connect
 from fdvla_gym.deploy import codec
 from fdvla_gym.deploy.policy import SCHEMA_VERSION
 from fdvla_gym.deploy.server import DEFAULT_MAX_MESSAGE_BYTES
+
+# websockets >= 17 wants ``with connect(...)``; a long-lived client opts out of that explicitly
+DIRECT_CONNECT = {"legacy": True} if "legacy" in inspect.signature(connect).parameters else {}
 
 
 class DeployConnectionError(ConnectionError):
@@ -154,6 +158,7 @@ class RemoteAgent:
                 compression=None,
                 proxy=None,  # never route the robot's policy traffic through a proxy
                 ping_interval=None,
+                **DIRECT_CONNECT,
             )
         except InvalidStatus as err:
             raise DeployConnectionError(

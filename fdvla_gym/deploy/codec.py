@@ -39,12 +39,11 @@ def pack_array(obj: Any) -> Any:
     if isinstance(obj, (np.ndarray, np.generic)):
         _check_dtype(obj.dtype)
     if isinstance(obj, np.ndarray):
-        arr = np.ascontiguousarray(obj)
-        return {
+        return {  # tobytes() is C order whatever the memory layout
             NDARRAY_KEY: True,
-            b"data": arr.tobytes(),
-            b"dtype": arr.dtype.str,
-            b"shape": arr.shape,
+            b"data": obj.tobytes(),
+            b"dtype": obj.dtype.str,
+            b"shape": obj.shape,
         }
     if isinstance(obj, np.generic):
         return {NPGENERIC_KEY: True, b"data": obj.item(), b"dtype": obj.dtype.str}
@@ -81,7 +80,7 @@ def unpack_array(obj: dict) -> Any:
             raise CodecError(
                 f"array of shape {tuple(shape)} and dtype {dtype.str} needs {expected} bytes, got {len(data)}"
             )
-        return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+        return np.frombuffer(data, dtype=dtype).reshape(tuple(shape)).copy()
     if NPGENERIC_KEY in obj:
         dtype = _decode_dtype(obj.get(b"dtype"))
         try:
