@@ -113,8 +113,7 @@ class SafetyLayer(Robot):
         self._last_feed = time.monotonic()
         self._armed = False
         self._closing = threading.Event()
-        self._watchdog = threading.Thread(target=self._watch, name="safety-watchdog", daemon=True)
-        self._watchdog.start()
+        self._watchdog: threading.Thread | None = None  # started by the first action
 
     # ------------------------------------------------------------------ pass-through
     def connect(self) -> None:
@@ -147,6 +146,7 @@ class SafetyLayer(Robot):
         self.robot.stop()
 
     def disconnect(self) -> None:
+        """Stop the watchdog thread and disconnect the robot."""
         self._closing.set()
         self.robot.disconnect()
 
@@ -196,6 +196,11 @@ class SafetyLayer(Robot):
     def send_action(self, action: np.ndarray) -> np.ndarray:
         with self._lock:
             self._last_feed = time.monotonic()
+            if self._watchdog is None and not self._closing.is_set():
+                self._watchdog = threading.Thread(
+                    target=self._watch, name="safety-watchdog", daemon=True
+                )
+                self._watchdog.start()
             if self.latched is None:
                 self._armed = True
                 self._check_faults()
