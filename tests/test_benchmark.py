@@ -79,3 +79,89 @@ def test_unknown_preset_and_agents():
         run_benchmark("huge")
     with pytest.raises(ValueError, match="not part of the comparison"):
         run_benchmark("smoke", agents=["gpt5"])
+
+
+# ----------------------------------------------------------------------------- issue 14
+
+
+def test_cells_record_their_preset_and_protocol(smoke_benchmark):
+    from fdvla_gym.benchmark import protocol_of
+
+    out, _ = smoke_benchmark
+    protocol = protocol_of("smoke")
+    assert protocol["episodes"] == PRESETS["smoke"].episodes
+    for path in (out / "cells").glob("*.json"):
+        cell = json.loads(path.read_text())
+        assert cell["preset"] == "smoke" and cell["benchmark_protocol"] == protocol, path.name
+    for path in (out / "cells").glob("eval__*.json"):
+        assert json.loads(path.read_text())["protocol"]["episodes"] == protocol["episodes"]
+    assert json.loads((out / "benchmark.json").read_text())["protocol"] == protocol
+
+
+def test_cells_of_another_preset_are_refused_and_nothing_changes(smoke_benchmark, tmp_path):
+    import shutil
+
+    from _safety_helpers import tree_hash
+
+    from fdvla_gym.benchmark import BenchmarkError
+
+    out, _ = smoke_benchmark
+    copy = tmp_path / "results"
+    shutil.copytree(out / "cells", copy / "cells")
+    run_benchmark("smoke", copy, progress=False, report_only=True)
+    before = tree_hash(copy)
+    with pytest.raises(BenchmarkError, match="not made with preset 'paper'.*is of preset 'smoke'"):
+        run_benchmark("paper", copy, progress=False, report_only=True)
+    with pytest.raises(BenchmarkError, match="not made with preset 'cpu'"):
+        run_benchmark("cpu", copy, progress=False)  # a run would skip them as finished
+    assert tree_hash(copy) == before
+    # cells written before presets were recorded are not passed off as any preset's
+    cell = next((copy / "cells").glob("eval__*.json"))
+    legacy = json.loads(cell.read_text())
+    del legacy["benchmark_protocol"]
+    cell.write_text(json.dumps(legacy))
+    with pytest.raises(BenchmarkError, match="records no preset"):
+        run_benchmark("smoke", copy, progress=False, report_only=True)
+
+
+def test_report_only_without_cells_is_an_error_and_creates_nothing(tmp_path):
+    from fdvla_gym.benchmark import BenchmarkError
+
+    with pytest.raises(BenchmarkError, match="no finished evaluation cells"):
+        run_benchmark("smoke", tmp_path / "typo", progress=False, report_only=True)
+    assert not (tmp_path / "typo").exists()
+
+
+def _bench_in_subprocess(out):
+    import subprocess
+    import sys
+
+    code = ("from fdvla_gym.benchmark import run_benchmark; "
+            f"run_benchmark('smoke', {str(out)!r}, tasks=['PressButton'], agents=['fdvla', 'dp3'], "
+            "progress=False)")  # fmt: skip
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, timeout=900)
+
+
+def _without_times(x):
+    if isinstance(x, dict):
+        return {k: _without_times(v) for k, v in x.items() if "time" not in k and k != "elapsed_s"}
+    if isinstance(x, list):
+        return [_without_times(v) for v in x]
+    return x
+
+
+def test_identical_benchmarks_give_identical_cells_checkpoints_and_tables(tmp_path):
+    from _safety_helpers import tree_hash
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    _bench_in_subprocess(a)
+    _bench_in_subprocess(b)
+    tables = [(d / "benchmark.md").read_text().split("## Wall time")[0] for d in (a, b)]
+    assert tables[0] == tables[1]
+    for path in sorted((a / "cells").glob("eval__*.json")):
+        texts = [(d / "cells" / path.name).read_text().replace(str(d), "<out>") for d in (a, b)]
+        cells = [_without_times(json.loads(t)) for t in texts]
+        assert cells[0]["per_episode"] and cells[0] == cells[1], path.name
+    weights = {d: {k: v for k, v in tree_hash(d / "checkpoints").items() if "safetensors" in k}
+               for d in (a, b)}  # fmt: skip
+    assert weights[a] and weights[a] == weights[b]

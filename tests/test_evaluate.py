@@ -83,3 +83,14 @@ def test_ridge_readout_r2():
     assert r2[1] < 0.1  # independent noise: not explained
     assert np.isnan(r2[2])  # constant: nothing to explain
     assert pred.shape == y.shape
+
+
+def test_image_size_is_checked_and_recorded(tmp_path):
+    with pytest.raises(ValueError, match="image_size must be >= 1"):
+        evaluate("random", "PressButton", episodes=1, image_size=0)
+    report = evaluate("random", "PressButton", episodes=1, max_episode_steps=2, out=tmp_path)
+    saved = json.loads((tmp_path / "eval.json").read_text())
+    assert report["image_size"] == saved["image_size"] == 128  # the default, resolved
+    small = evaluate("random", "PressButton", episodes=1, max_episode_steps=2, image_size=32)
+    assert small["image_size"] == small["protocol"]["image_size"] == 32
+    assert small["protocol"]["episodes"] == 1 and small["protocol"]["max_episode_steps"] == 2
