@@ -10,7 +10,8 @@ Env observation (``gymnasium.spaces.Dict``)::
     obs["depth"][cam]        (H, W) float32 [m]  only with obs_mode "rgbd" / "pointcloud"
     obs["point_cloud"]       (N_points, 3) float32, robot base frame, workspace-cropped;
                              only with obs_mode "pointcloud"
-    obs["state"]             (STATE_DIM,) float32, order STATE_NAMES
+    obs["state"]             (STATE_DIM,) float32, order STATE_NAMES; (20,) without the
+                             torque entries with joint_torque="none" (state_names(profile))
     obs["force"]             (force_window, 6) float32 wrench [N, Nm] in the tool frame, newest
                              last; absent with force_sensor="none"
     obs["instruction"]       str
@@ -54,7 +55,21 @@ STATE_NAMES: tuple[str, ...] = (
     "tcp.qw",
     "gripper",
 )
-STATE_DIM: int = len(STATE_NAMES)  # 26
+STATE_DIM: int = len(STATE_NAMES)  # 26, with joint torques (joint_torque "ur5e" / "ideal")
+
+JOINT_TORQUE_PROFILES: tuple[str, ...] = ("ur5e", "ideal", "none")
+
+
+def state_names(joint_torque: str = "ur5e") -> tuple[str, ...]:
+    """Names of ``obs["state"]`` for a joint-torque profile (``"none"``: no ``.torque`` entries)."""
+    if joint_torque not in JOINT_TORQUE_PROFILES:
+        raise ValueError(
+            f"joint_torque must be one of {JOINT_TORQUE_PROFILES}, got {joint_torque!r}"
+        )
+    if joint_torque == "none":
+        return tuple(n for n in STATE_NAMES if not n.endswith(".torque"))
+    return STATE_NAMES
+
 
 ACTION_NAMES: tuple[str, ...] = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")
 ACTION_DIM: int = len(ACTION_NAMES)  # 7

@@ -22,7 +22,7 @@ def run_cli(*args, check=True):
 
 
 def test_listings():
-    assert "fdvla_gym/PressButton-v0" in run_cli("envs").stdout
+    assert "fdvla_gym/PressButton-v1" in run_cli("envs").stdout
     out = run_cli("agents").stdout
     for name in ("fdvla", "smolvla", "dp3", "sac", "scripted"):
         assert name in out

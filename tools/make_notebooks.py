@@ -21,7 +21,7 @@ NOTEBOOKS = {
             "print(fdvla_gym.ENV_IDS)"
         ),
         new_code_cell(
-            "env = gym.make('fdvla_gym/PressButton-v0', image_size=IMAGE_SIZE)\n"
+            "env = gym.make('fdvla_gym/PressButton-v1', image_size=IMAGE_SIZE)\n"
             "obs, info = env.reset(seed=0)\n"
             "print(obs['instruction'], obs['state'].shape, obs['force'].shape)\n"
             "fig, axes = plt.subplots(1, 2, figsize=(6, 3))\n"
@@ -48,7 +48,7 @@ NOTEBOOKS = {
         ),
         new_code_cell(
             "for mode in ['novel_background', 'visual_perturbation']:\n"
-            "    other = gym.make('fdvla_gym/PressButton-v0', image_size=IMAGE_SIZE, appearance=mode)\n"
+            "    other = gym.make('fdvla_gym/PressButton-v1', image_size=IMAGE_SIZE, appearance=mode)\n"
             "    o, _ = other.reset(seed=0)\n"
             "    plt.figure(figsize=(3, 3)); plt.imshow(o['images']['main']); plt.title(mode); plt.axis('off')\n"
             "    other.close()\n"

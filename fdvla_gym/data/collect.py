@@ -26,7 +26,7 @@ FALLBACK_MAX_STEPS = 2000
 
 
 def resolve_task(task: str) -> tuple[str, str]:
-    """``"InsertPlug" | "insert_plug" | "fdvla_gym/InsertPlug-v0"`` -> ``("InsertPlug", env id)``.
+    """``"InsertPlug" | "insert_plug" | "fdvla_gym/InsertPlug-v1"`` -> ``("InsertPlug", env id)``.
 
     Raises ``ValueError`` listing the valid names for an unknown task.
     """
@@ -187,7 +187,7 @@ def collect(
     """Record ``episodes`` successful scripted-expert episodes of ``task`` into ``out``.
 
     Args:
-        task: ``"InsertPlug"``, ``"insert_plug"`` or ``"fdvla_gym/InsertPlug-v0"``.
+        task: ``"InsertPlug"``, ``"insert_plug"`` or ``"fdvla_gym/InsertPlug-v1"``.
         episodes: the number of episodes the dataset should hold. An existing dataset at
             ``out`` is resumed: only the missing episodes are recorded, with seeds continuing
             after the last one tried (``max(seed_start, stored next seed)``).

@@ -16,6 +16,7 @@ from fdvla_gym.envs.sensors import (
     WRIST_CAMERA,
     CameraSpec,
     ForceTorqueSensor,
+    JointTorqueSensor,
     depth_to_point_cloud,
 )
 from fdvla_gym.envs.sim import Sim, asset_path
@@ -29,7 +30,7 @@ from fdvla_gym.spec import (
     DEFAULT_POINT_CLOUD_SIZE,
     OBS_MODES,
     PHYSICS_HZ,
-    STATE_DIM,
+    state_names,
 )
 
 if TYPE_CHECKING:  # tasks import this module to subclass the env
@@ -40,12 +41,23 @@ INSTRUCTION_CHARSET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ01234
 # Per-step limits of the action (action 1.0 = this much per control step at 20 Hz).
 MAX_TRANSLATION_M = 0.015  # 0.3 m/s
 MAX_ROTATION_RAD = 0.05  # 1 rad/s
-# The controller target may lead the TCP by at most this much: bounds contact force to
-# about stiffness * offset (600 N/m * 0.05 m = 30 N).
-MAX_TARGET_OFFSET_M = 0.05
+# The controller target may lead the TCP by at most this much: bounds the force the arm can
+# build to about stiffness * offset (5000 N/m * 0.02 m = 100 N), above the protective stop.
+MAX_TARGET_OFFSET_M = 0.02
+# The UR5e safety system stops the arm when the TCP force exceeds its limit (collaborative
+# default here 50 N); it filters the force estimate, modelled as a 25 ms moving mean.
+DEFAULT_PROTECTIVE_STOP_N = 50.0
+PROTECTIVE_STOP_FILTER_STEPS = 6
+PROTECTIVE_STOP_REWARD = -10.0
 # TCP workspace in the robot base frame (m).
 WORKSPACE_LOW = np.array([0.2, -0.35, -0.02])
 WORKSPACE_HIGH = np.array([0.75, 0.35, 0.5])
+# Cameras (v1): the main camera frames the workspace from the front of the bench; the wrist
+# camera sits 8 cm to the side of the tool and 8 cm back along it (tool frame), looking at
+# the tool tip so the contact and its cues are in view.
+MAIN_CAMERA_EYE = (0.78, 0.32, 0.5)
+MAIN_CAMERA_TARGET = (0.45, 0.0, 0.03)
+WRIST_CAMERA_OFFSET = (0.0, 0.08, -0.08)
 # Point-cloud crop in the base frame: the workspace above the table top.
 POINT_CLOUD_LOW = np.array([0.15, -0.4, 0.003])
 POINT_CLOUD_HIGH = np.array([0.8, 0.4, 0.45])
@@ -63,6 +75,13 @@ class ContactRichEnv(gym.Env):
         force_sensor: ``"ur5e"`` (realistic noise, default), ``"ideal"`` or ``"none"``
             (sensor-free deployment: no ``force`` key).
         force_window: number of wrench samples (physics rate, 240 Hz) in ``obs["force"]``.
+        joint_torque: what the state's joint torques are: ``"ur5e"`` (the arm's current-based
+            estimate with friction, model and noise errors, default), ``"ideal"`` (the exact
+            transmitted torques) or ``"none"`` (no torque entries; see
+            :func:`fdvla_gym.spec.state_names`).
+        protective_stop_n: TCP force limit [N] of the simulated UR5e protective stop (filtered
+            over 25 ms); exceeding it stops the arm and ends the episode as a failure
+            (``info["protective_stop"]``, reward -10). ``None`` disables it.
         appearance: ``"default"``, ``"novel_background"`` or ``"visual_perturbation"``.
         point_cloud_size: points in ``obs["point_cloud"]``.
         render_mode: ``None`` or ``"rgb_array"`` (the main camera at 256 x 256).
@@ -78,6 +97,8 @@ class ContactRichEnv(gym.Env):
         image_size: int = DEFAULT_IMAGE_SIZE,
         force_sensor: str = "ur5e",
         force_window: int = DEFAULT_FORCE_WINDOW,
+        joint_torque: str = "ur5e",
+        protective_stop_n: float | None = DEFAULT_PROTECTIVE_STOP_N,
         appearance: str = "default",
         point_cloud_size: int = DEFAULT_POINT_CLOUD_SIZE,
         render_mode: str | None = None,
@@ -93,6 +114,8 @@ class ContactRichEnv(gym.Env):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if point_cloud_size < 1:
             raise ValueError(f"point_cloud_size must be >= 1, got {point_cloud_size}")
+        if protective_stop_n is not None and not protective_stop_n > 0:
+            raise ValueError(f"protective_stop_n must be > 0 or None, got {protective_stop_n!r}")
         self.task = task
         self.obs_mode = obs_mode
         self.image_size = int(image_size)
@@ -108,6 +131,13 @@ class ContactRichEnv(gym.Env):
         self.robot.max_translation_m = MAX_TRANSLATION_M
         self.robot.max_rotation_rad = MAX_ROTATION_RAD
         self.sensor = ForceTorqueSensor(self.sim, self.robot, force_sensor, force_window)
+        self.torque_sensor = JointTorqueSensor(joint_torque, self.robot.n_dof)
+        self.joint_torque = joint_torque
+        self.protective_stop_n = protective_stop_n
+        self.state_names = state_names(joint_torque)
+        self.protective_stopped = False
+        self._done = False
+        self._torque_reading = np.zeros(self.robot.n_dof)
         task.build(self.sim, self.robot, self.sensor)
         self.robot.reset()
         self._base_state = self.sim.save_state()
@@ -154,7 +184,7 @@ class ContactRichEnv(gym.Env):
             obs["point_cloud"] = spaces.Box(
                 -np.inf, np.inf, (self.point_cloud_size, 3), dtype=np.float32
             )
-        obs["state"] = spaces.Box(-np.inf, np.inf, (STATE_DIM,), dtype=np.float32)
+        obs["state"] = spaces.Box(-np.inf, np.inf, (len(self.state_names),), dtype=np.float32)
         if self.force_sensor != "none":
             obs["force"] = spaces.Box(-np.inf, np.inf, (force_window, 6), dtype=np.float32)
         obs["instruction"] = spaces.Text(max_length=128, min_length=1, charset=INSTRUCTION_CHARSET)
@@ -181,12 +211,44 @@ class ContactRichEnv(gym.Env):
             self.task.on_physics_step()
             self.sim.step()
         self.sensor.reset(np.random.default_rng(sensor_seed))
+        q, _ = self.robot.joint_state()
+        self.torque_sensor.reset(np.random.default_rng([sensor_seed, 1]), q)
+        self._read_torques()
+        self.protective_stopped = False
+        self._done = False
         self._elapsed_steps = 0
         obs = self._observation()
         return obs, self._info()
 
     def step(self, action):
         action = self._validate_action(action)
+        if self._done:
+            gym.logger.warn(
+                "step() called after the episode ended (terminated); call reset() first"
+            )
+        if self.protective_stopped:  # a stopped arm stays stopped until reset (re-arm)
+            action = np.zeros_like(action)
+        self._set_controller_target(action)
+        for _ in range(self.substeps):
+            self.robot.apply_control()
+            self.task.on_physics_step()
+            self.sim.step()
+            self.sensor.record()
+        self.sensor.update()
+        self._read_torques()
+        self.task.on_control_step()
+        self._elapsed_steps += 1
+        stopped_now = self._check_protective_stop()
+        obs = self._observation()
+        reward = float(self.task.reward())
+        if stopped_now:
+            reward += PROTECTIVE_STOP_REWARD
+        success = bool(self.task.is_success()) and not self.protective_stopped
+        terminated = success or self.protective_stopped or bool(self.task.is_failed())
+        self._done = terminated
+        return obs, reward, terminated, False, self._info()
+
+    def _set_controller_target(self, action: np.ndarray) -> None:
         robot = self.robot
         tcp_pos, _ = robot.tcp_pose()
         target = robot.target_pos + action[:3] * MAX_TRANSLATION_M
@@ -203,18 +265,29 @@ class ContactRichEnv(gym.Env):
         )
         robot.set_target(target, quat, duration_s=1.0 / CONTROL_HZ)
         robot.gripper = float(np.clip(action[6], -1.0, 1.0))
-        for _ in range(self.substeps):
-            robot.apply_control()
-            self.task.on_physics_step()
-            self.sim.step()
-            self.sensor.record()
-        self.sensor.update()
-        self.task.on_control_step()
-        self._elapsed_steps += 1
-        obs = self._observation()
-        reward = float(self.task.reward())
-        terminated = bool(self.task.is_success())
-        return obs, reward, terminated, False, self._info()
+
+    def _check_protective_stop(self) -> bool:
+        """Trip (and latch) the protective stop on this control step's filtered TCP force."""
+        if self.protective_stop_n is None or self.protective_stopped:
+            return False
+        force = np.linalg.norm(self.sensor.true_window()[:, :3], axis=1)
+        n = PROTECTIVE_STOP_FILTER_STEPS
+        filtered = np.convolve(force[-(self.substeps + n - 1) :], np.ones(n) / n, mode="valid")
+        if filtered.max() <= self.protective_stop_n:
+            return False
+        self.protective_stopped = True
+        tcp_pos, tcp_quat = self.robot.tcp_pose()
+        self.robot.set_target(tcp_pos, tcp_quat)  # stop: hold where the arm is
+        return True
+
+    def _read_torques(self) -> None:
+        """Sample the joint-torque estimate once per control step (the state's torques)."""
+        robot = self.robot
+        q, qd = robot.joint_state()
+        if not self.torque_sensor.enabled:
+            return
+        gravity = self.sim.inverse_dynamics(robot.body, q, [0.0] * robot.n_dof, [0.0] * robot.n_dof)
+        self._torque_reading = self.torque_sensor.measure(q, qd, robot.last_torques, gravity)
 
     def render(self):
         if self.render_mode != "rgb_array":
@@ -226,10 +299,19 @@ class ContactRichEnv(gym.Env):
 
     # ------------------------------------------------------------------ experts
 
-    def make_expert(self, seed: int | None = None, use_force: bool = True):
-        """The task's scripted expert (privileged state). Call after :meth:`reset`."""
+    def make_expert(
+        self, seed: int | None = None, strategy: str = "force", use_force: bool | None = None
+    ):
+        """The task's scripted expert (privileged state). Call after :meth:`reset`.
+
+        ``strategy``: one of ``task.expert_strategies`` (``"force"``, ``"blind"`` = the strongest
+        force-blind expert, then the task's simple blind ones). ``use_force=False`` is an alias
+        of ``strategy="blind"``.
+        """
+        if use_force is not None:
+            strategy = "force" if use_force else "blind"
         rng = np.random.default_rng(seed)
-        expert = self.task.make_expert(rng, use_force=use_force)
+        expert = self.task.make_expert(rng, strategy=strategy)
         expert.reset()
         return expert
 
@@ -258,9 +340,8 @@ class ContactRichEnv(gym.Env):
         q, qd = robot.joint_state()
         pos, quat = robot.tcp_pose()
         pos = pos - robot.base_position
-        return np.concatenate([q, qd, robot.last_torques, pos, quat, [robot.gripper]]).astype(
-            np.float32
-        )
+        torques = [self._torque_reading] if self.torque_sensor.enabled else []
+        return np.concatenate([q, qd, *torques, pos, quat, [robot.gripper]]).astype(np.float32)
 
     def _observation(self) -> dict[str, Any]:
         obs: dict[str, Any] = {}
@@ -280,17 +361,27 @@ class ContactRichEnv(gym.Env):
         return obs
 
     def _info(self) -> dict[str, Any]:
-        info = {"is_success": bool(self.task.is_success()), "force_true": self.sensor.true_window()}
+        info = {
+            "is_success": bool(self.task.is_success()) and not self.protective_stopped,
+            "force_true": self.sensor.true_window(),
+            "protective_stop": self.protective_stopped,
+        }
         info.update(self.task.metrics())
         info["elapsed_steps"] = self._elapsed_steps
         return info
 
     def _camera_pose(self, spec: CameraSpec):
+        """(eye, target, up) in the world: the main camera over the bench, facing the robot;
+        the wrist camera beside the tool, looking at its tip (contact and cues in view)."""
         if spec.name == "main":
-            return (1.05, 0.42, 0.62), (0.45, 0.0, 0.05), (0.0, 0.0, 1.0)
-        pos, quat = self.sim.link_pose(self.robot.body, self.robot.wrist_camera_link)
+            return MAIN_CAMERA_EYE, MAIN_CAMERA_TARGET, (0.0, 0.0, 1.0)
+        pos, quat = self.sim.link_pose(self.body_for_wrist(), self.robot.tcp_link)
         rot = geo.quat_to_matrix(quat)
-        return pos, pos + rot[:, 2] * 0.2, -rot[:, 0]
+        eye = pos + rot @ np.asarray(WRIST_CAMERA_OFFSET)
+        return eye, pos + rot[:, 2] * 0.01, -rot[:, 2]
+
+    def body_for_wrist(self) -> int:
+        return self.robot.body
 
     def _render_camera(self, spec: CameraSpec, size: int, depth: bool):
         eye, target, up = self._camera_pose(spec)

@@ -11,7 +11,10 @@ from fdvla_gym.spec import CONTROL_HZ, TASK_NAMES
 # Episode lengths in control steps at CONTROL_HZ (20 Hz).
 MAX_EPISODE_STEPS: dict[str, int] = {"InsertPlug": 200, "CleanWhiteboard": 300, "PressButton": 150}
 
-ENV_IDS: tuple[str, ...] = tuple(f"fdvla_gym/{name}-v0" for name in TASK_NAMES)
+# v1: joint-torque sensing profiles, protective stop, force-dependent tasks, re-framed cameras
+# (dynamics and state layout changed, so the ids moved on; v0 is gone).
+ENV_VERSION = "v1"
+ENV_IDS: tuple[str, ...] = tuple(f"fdvla_gym/{name}-{ENV_VERSION}" for name in TASK_NAMES)
 
 
 def register_envs() -> None:
@@ -32,7 +35,7 @@ def _norm(name: str) -> str:
 
 
 def task_name_for(task: str) -> str:
-    """``"InsertPlug" | "insert_plug" | "fdvla_gym/InsertPlug-v0"`` -> ``"InsertPlug"``.
+    """``"InsertPlug" | "insert_plug" | "fdvla_gym/InsertPlug-v1"`` -> ``"InsertPlug"``.
 
     Raises ``ValueError`` listing the valid names for an unknown task.
     """
@@ -45,10 +48,10 @@ def task_name_for(task: str) -> str:
     snake = [re.sub(r"(?<!^)(?=[A-Z])", "_", n).lower() for n in TASK_NAMES]
     raise ValueError(
         f"unknown task {task!r}; valid tasks: {', '.join(TASK_NAMES)} "
-        f"(also {', '.join(snake)} or ids fdvla_gym/<Name>-v0)"
+        f"(also {', '.join(snake)} or ids fdvla_gym/<Name>-{ENV_VERSION})"
     )
 
 
 def env_id_for(task: str) -> str:
-    """Map ``InsertPlug`` / ``insert_plug`` / ``fdvla_gym/InsertPlug-v0`` to the registered id."""
-    return f"fdvla_gym/{task_name_for(task)}-v0"
+    """Map ``InsertPlug`` / ``insert_plug`` / ``fdvla_gym/InsertPlug-v1`` to the registered id."""
+    return f"fdvla_gym/{task_name_for(task)}-{ENV_VERSION}"

@@ -50,7 +50,9 @@ def dh_forward_kinematics(q: np.ndarray, flange_to_tcp: np.ndarray | None = None
 class ControllerGains:
     """Cartesian impedance gains; defaults give a compliant but accurate arm."""
 
-    translational_stiffness: float = 800.0  # N/m
+    # v1: a stiff arm, closer to a position-controlled UR5e, so that contact force depends on
+    # the hidden compliance of what it touches rather than on the arm's own spring
+    translational_stiffness: float = 8000.0  # N/m
     rotational_stiffness: float = 40.0  # Nm/rad
     translational_damping_ratio: float = 1.0
     rotational_damping_ratio: float = 1.0

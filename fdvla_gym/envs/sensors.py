@@ -15,6 +15,7 @@ import numpy as np
 from scipy.signal import lfilter
 
 from fdvla_gym.envs.sim import CameraImage, Sim
+from fdvla_gym.spec import JOINT_TORQUE_PROFILES
 
 GRAVITY = 9.81
 
@@ -208,8 +209,8 @@ class CameraSpec:
 
 
 # Azure Kinect-like workspace camera and RealSense D405-like short-range wrist camera.
-MAIN_CAMERA = CameraSpec("main", fov_deg=58.0, near=0.1, far=3.0)
-WRIST_CAMERA = CameraSpec("wrist", fov_deg=62.0, near=0.03, far=1.0)
+MAIN_CAMERA = CameraSpec("main", fov_deg=50.0, near=0.1, far=3.0)
+WRIST_CAMERA = CameraSpec("wrist", fov_deg=70.0, near=0.03, far=1.0)
 
 
 def depth_to_point_cloud(image: CameraImage) -> np.ndarray:
@@ -227,3 +228,142 @@ def depth_to_point_cloud(image: CameraImage) -> np.ndarray:
     cam = np.stack([x_cam, y_cam, z_cam, np.ones_like(z_cam)], axis=-1).reshape(-1, 4)
     world = cam @ np.linalg.inv(view).T
     return world[:, :3]
+
+
+# ---------------------------------------------------------------------- joint-torque sensing
+
+
+@dataclass(frozen=True)
+class JointTorqueProfile:
+    """What a UR5e's current-based joint-torque estimate gets wrong, per joint (base ... wrist 3).
+
+    A UR5e has no joint torque sensors: the controller estimates each joint's output torque from
+    its motor current, ``tau_est = k_t_model * i - friction_model(qd)``. The motor current pays
+    for the transmitted torque *and* the gearbox friction, so the estimate carries
+
+    * **friction the model compensates only in part.** Strain-wave (harmonic-drive) gearboxes
+      have a Coulomb/Stribeck friction of a few percent of rated torque plus a viscous part
+      (Kovincic et al., "Dynamic parameter identification of the Universal Robots UR5", ARW
+      2019; Wolf et al., "Extending a dynamic friction model with nonlinear viscous and thermal
+      dependency for a motor and harmonic drive gear", ICRA 2018; Tadese et al., "Calibrating
+      the dynamic model of collaborative robots with strain-wave transmissions", Math. Probl.
+      Eng. 2020). Near zero velocity the sign of the Coulomb part depends on the motion history
+      (pre-sliding hysteresis), which a velocity-based friction model cannot know: in
+      quasi-static contact the residual is up to the full Coulomb level. Modelled with a Dahl
+      pre-sliding state ``z`` in [-1, 1] (``dz/dq = (1 - z sgn(dq)) / presliding_rad``; the true
+      friction is ``coulomb * z + viscous * qd``) against a model
+      ``coulomb * (1 + e_c) * tanh(qd / stribeck_velocity) + viscous * (1 + e_v) * qd`` whose
+      per-episode errors ``e_c, e_v`` have std ``coulomb_model_error`` / ``viscous_model_error``.
+    * **torque-constant error**: per episode and joint ``(1 + e_kt)``, std ``kt_error`` (motor
+      constants vary with temperature and between units by a few percent).
+    * **gravity / payload model error**: the reported torque is the output torque; the estimate
+      of the gravity load it includes is off by ``e_g * g(q)``, std ``gravity_error`` (payload
+      mass and centre-of-mass settings are entered by hand on a real UR).
+    * white noise (``white_std``) and quantisation (``resolution``), sampled at the control rate.
+
+    Magnitudes are taken in the ranges those papers report for strain-wave joints (Coulomb
+    friction ~4-5 % of rated torque). UR publishes no accuracy for its current-based torque
+    estimate that could be checked offline, so none is claimed; the test suite checks that the
+    error statistics match these parameters, and ``benchmarks/force_information.py`` measures
+    how much contact force the resulting state still carries.
+    """
+
+    coulomb_nm: tuple[float, ...]
+    viscous_nm_s: tuple[float, ...]
+    coulomb_model_error: float
+    viscous_model_error: float
+    stribeck_velocity: float  # rad/s
+    presliding_rad: float
+    kt_error: float
+    gravity_error: float
+    white_std: tuple[float, ...]
+    resolution: float  # Nm
+
+    @classmethod
+    def ur5e(cls) -> JointTorqueProfile:
+        return cls(
+            coulomb_nm=(6.0, 6.0, 4.5, 1.5, 1.5, 1.5),  # ~4-5 % of 150 / 28 Nm rated torque
+            viscous_nm_s=(6.0, 6.0, 4.0, 1.0, 1.0, 1.0),
+            coulomb_model_error=0.2,
+            viscous_model_error=0.2,
+            stribeck_velocity=0.01,
+            presliding_rad=0.002,
+            kt_error=0.03,
+            gravity_error=0.03,
+            white_std=(0.3, 0.3, 0.25, 0.08, 0.08, 0.08),
+            resolution=0.01,
+        )
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class JointTorqueSensor:
+    """The joint torques the state reports (``obs["state"]`` ``<joint>.torque`` entries).
+
+    Profiles: ``"ur5e"`` (the current-based estimate of :class:`JointTorqueProfile`),
+    ``"ideal"`` (exactly the torque each joint transmits, the motor torque of the simulation)
+    and ``"none"`` (the state has no torque entries). :meth:`measure` is the estimator itself,
+    pure apart from its per-episode errors and pre-sliding state, so it can be tested directly.
+    """
+
+    def __init__(self, profile: str, n_joints: int = 6) -> None:
+        if profile not in JOINT_TORQUE_PROFILES:
+            raise ValueError(
+                f"joint_torque must be one of {JOINT_TORQUE_PROFILES}, got {profile!r}"
+            )
+        self.profile_name = profile
+        self.model = JointTorqueProfile.ur5e() if profile == "ur5e" else None
+        self.n_joints = n_joints
+        self._rng = np.random.default_rng(0)
+        self.reset(self._rng)
+
+    @property
+    def enabled(self) -> bool:
+        return self.profile_name != "none"
+
+    def reset(self, rng: np.random.Generator, q: np.ndarray | None = None) -> None:
+        """New episode: draw the model errors and an unknown pre-sliding state."""
+        n = self.n_joints
+        self._rng = rng
+        self._q_prev = None if q is None else np.asarray(q, dtype=float).copy()
+        if self.model is None:
+            return
+        m = self.model
+        self.coulomb_error = rng.normal(0.0, m.coulomb_model_error, n)
+        self.viscous_error = rng.normal(0.0, m.viscous_model_error, n)
+        self.kt_error = rng.normal(0.0, m.kt_error, n)
+        self.gravity_error = rng.normal(0.0, m.gravity_error, n)
+        self.z = rng.uniform(-1.0, 1.0, n)  # after power-on the pre-sliding state is unknown
+
+    def measure(
+        self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray, gravity: np.ndarray
+    ) -> np.ndarray:
+        """(n_joints,) reported torques for transmitted torques ``tau`` at ``(q, qd)``.
+
+        ``gravity``: (n_joints,) gravity torques g(q), the part of ``tau`` a payload/gravity
+        model error scales. Advances the pre-sliding state by ``q - q_previous``.
+        """
+        tau = np.asarray(tau, dtype=float)
+        if self.model is None:
+            self._q_prev = np.asarray(q, dtype=float).copy()
+            return tau.copy()
+        m = self.model
+        q = np.asarray(q, dtype=float)
+        qd = np.asarray(qd, dtype=float)
+        dq = np.zeros_like(q) if self._q_prev is None else q - self._q_prev
+        self._q_prev = q.copy()
+        # Dahl pre-sliding: z follows the direction of motion within presliding_rad
+        self.z = np.clip(self.z + dq / m.presliding_rad * (1.0 - self.z * np.sign(dq)), -1, 1)
+        coulomb = np.asarray(m.coulomb_nm)
+        viscous = np.asarray(m.viscous_nm_s)
+        friction = coulomb * self.z + viscous * qd
+        friction_model = (
+            coulomb * (1 + self.coulomb_error) * np.tanh(qd / m.stribeck_velocity)
+            + viscous * (1 + self.viscous_error) * qd
+        )
+        motor = tau + friction
+        estimate = motor * (1 + self.kt_error) - friction_model
+        estimate += self.gravity_error * np.asarray(gravity, dtype=float)
+        estimate += self._rng.standard_normal(self.n_joints) * np.asarray(m.white_std)
+        return np.round(estimate / m.resolution) * m.resolution

@@ -191,11 +191,24 @@ class Sim:
         travel: float,
         base_rgba=(0.9, 0.8, 0.1, 1),
         cap_rgba=(0.85, 0.05, 0.05, 1),
+        cap_shape: str = "cylinder",
     ) -> int:
         """A static housing with a cap on a vertical prismatic joint (joint 0), e.g. a push button.
 
         The cap rests at joint position 0 and can be pushed down by ``travel`` metres.
+        ``cap_shape``: ``"cylinder"`` (radius ``cap_half_extents[0]``) or ``"box"``.
         """
+        if cap_shape == "box":
+            return self._create_slider(
+                base_half_extents,
+                base_position,
+                cap_half_extents,
+                cap_offset,
+                cap_mass,
+                travel,
+                base_rgba,
+                cap_rgba,
+            )
         base_col = p.createCollisionShape(
             p.GEOM_BOX, halfExtents=base_half_extents, physicsClientId=self.client
         )
@@ -239,6 +252,40 @@ class Sim:
             body, 0, jointLowerLimit=-travel, jointUpperLimit=0.0, physicsClientId=self.client
         )
         # the cap is moved only by the spring/latch forces the task applies (no default motor)
+        p.setJointMotorControl2(body, 0, p.VELOCITY_CONTROL, force=0.0, physicsClientId=self.client)
+        return body
+
+    def _create_slider(
+        self, base_half, base_position, cap_half, cap_offset, cap_mass, travel, base_rgba, cap_rgba
+    ) -> int:
+        """Box housing with a box cap on a vertical prismatic joint (see create_slider_body)."""
+        shapes = []
+        for half, rgba in ((base_half, base_rgba), (cap_half, cap_rgba)):
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=self.client)
+            vis = p.createVisualShape(
+                p.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=self.client
+            )
+            shapes.append((col, vis))
+        body = p.createMultiBody(
+            baseMass=0.0,
+            baseCollisionShapeIndex=shapes[0][0],
+            baseVisualShapeIndex=shapes[0][1],
+            basePosition=base_position,
+            linkMasses=[cap_mass],
+            linkCollisionShapeIndices=[shapes[1][0]],
+            linkVisualShapeIndices=[shapes[1][1]],
+            linkPositions=[(0, 0, cap_offset)],
+            linkOrientations=[(0, 0, 0, 1)],
+            linkInertialFramePositions=[(0, 0, 0)],
+            linkInertialFrameOrientations=[(0, 0, 0, 1)],
+            linkParentIndices=[0],
+            linkJointTypes=[p.JOINT_PRISMATIC],
+            linkJointAxis=[(0, 0, 1)],
+            physicsClientId=self.client,
+        )
+        p.changeDynamics(
+            body, 0, jointLowerLimit=-travel, jointUpperLimit=0.0, physicsClientId=self.client
+        )
         p.setJointMotorControl2(body, 0, p.VELOCITY_CONTROL, force=0.0, physicsClientId=self.client)
         return body
 
@@ -344,6 +391,12 @@ class Sim:
     def set_joint_force(self, body: int, joint: int, force: float) -> None:
         p.setJointMotorControl2(
             body, joint, p.TORQUE_CONTROL, force=float(force), physicsClientId=self.client
+        )
+
+    def apply_force(self, body: int, link: int, force, position) -> None:
+        """Apply a world-frame force [N] at a world point on a link for the next physics step."""
+        p.applyExternalForce(
+            body, link, list(force), list(position), p.WORLD_FRAME, physicsClientId=self.client
         )
 
     def release_joint(self, body: int, joint: int) -> None:

@@ -91,7 +91,7 @@ def test_random_agent_is_seeded():
 def test_invalid_config_in_checkpoint_names_the_file(tmp_path, name):
     import json
 
-    env = gym.make("fdvla_gym/PressButton-v0", obs_mode="state")
+    env = gym.make("fdvla_gym/PressButton-v1", obs_mode="state")
     agent = _make(name, env)
     env.close()
     agent.save(tmp_path)

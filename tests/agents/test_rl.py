@@ -23,7 +23,7 @@ def test_train_save_load_act(tmp_path, algorithm, overrides):
     assert (tmp_path / algorithm / "model.safetensors").exists()
     assert not list((tmp_path / algorithm).glob("*.pkl"))
     loaded = agents.load(tmp_path / algorithm)
-    env = gym.make("fdvla_gym/PressButton-v0", obs_mode="state")
+    env = gym.make("fdvla_gym/PressButton-v1", obs_mode="state")
     obs, _ = env.reset(seed=1)
     assert np.array_equal(agent.act(obs), loaded.act(obs))
     # the policy learned something: its weights differ from a fresh init

@@ -46,7 +46,7 @@ def test_two_episode_collection_layout_and_round_trip(tmp_path):
     assert info["fps"] == spec.CONTROL_HZ and info["robot_type"] == "ur5e"
     assert info["total_episodes"] == 2 and info["total_frames"] == 14 and info["total_tasks"] == 1
     assert info["fdvla_gym"]["next_seed"] == 4
-    assert info["fdvla_gym"]["env_id"] == "fdvla_gym/PressButton-v0"
+    assert info["fdvla_gym"]["env_id"] == "fdvla_gym/PressButton-v1"
     feats = info["features"]
     assert feats["observation.force"]["shape"] == [4, 6]
     assert feats["observation.force_true"]["shape"] == [4, 6]
@@ -161,10 +161,10 @@ def test_interrupt_mid_episode_keeps_finished_episodes_and_resumes(tmp_path, sig
 
 
 def test_task_names():
-    assert resolve_task("InsertPlug") == ("InsertPlug", "fdvla_gym/InsertPlug-v0")
+    assert resolve_task("InsertPlug") == ("InsertPlug", "fdvla_gym/InsertPlug-v1")
     assert resolve_task("insert_plug")[0] == "InsertPlug"
     assert resolve_task("clean_whiteboard")[0] == "CleanWhiteboard"
-    assert resolve_task("fdvla_gym/PressButton-v0")[1] == "fdvla_gym/PressButton-v0"
+    assert resolve_task("fdvla_gym/PressButton-v1")[1] == "fdvla_gym/PressButton-v1"
     with pytest.raises(ValueError, match="InsertPlug, CleanWhiteboard, PressButton"):
         resolve_task("OpenDoor")
 
@@ -216,7 +216,7 @@ def test_real_env_collection(tmp_path):
     # the recorded frames are the env's own: replaying the seed reproduces them
     import gymnasium as gym
 
-    env = gym.make("fdvla_gym/PressButton-v0", obs_mode="rgb", image_size=32)
+    env = gym.make("fdvla_gym/PressButton-v1", obs_mode="rgb", image_size=32)
     try:
         obs, _ = env.reset(seed=report["saved_seeds"][0])
         first = ds[0]

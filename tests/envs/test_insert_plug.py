@@ -11,13 +11,14 @@ from fdvla_gym.envs.tasks.insert_plug import (
     InsertPlugEnv,
 )
 
-ENV_ID = "fdvla_gym/InsertPlug-v0"
+ENV_ID = "fdvla_gym/InsertPlug-v1"
 METRICS = ("insertion_depth_m", "max_insertion_depth_m", "lateral_error_m", "tilt_deg", "seated")
 
 
 def run_expert(env, seed, expert_seed=None, use_force=True, max_steps=200):
     obs, info = env.reset(seed=seed)
-    expert = env.make_expert(seed=seed if expert_seed is None else expert_seed, use_force=use_force)
+    strategy = "force" if use_force else "open_loop"
+    expert = env.make_expert(seed=seed if expert_seed is None else expert_seed, strategy=strategy)
     for _ in range(max_steps):
         obs, _, terminated, truncated, info = env.step(expert.act(obs))
         if terminated or truncated:
@@ -80,7 +81,7 @@ def test_resting_on_the_rim_is_not_seated(env):
     # from above, the tip pushed onto the rim 6 mm beside the hole centre: it stays on the rim
     expert = env.make_expert(seed=0)
     for step in range(40):
-        target = hole + np.array([CLEARANCE_M + 0.0045, 0.0, 0.01 if step < 20 else -0.01])
+        target = hole + np.array([CLEARANCE_M + 0.0045, 0.0, 0.01 if step < 20 else -0.003])
         info = env.step(expert.orientation_hold(expert.move_toward(target, 0.005)))[-1]
     tcp, _ = env.robot.tcp_pose()
     assert abs(tcp[2] - hole[2]) < 0.002  # resting on the rim, pushed by the controller
@@ -105,7 +106,7 @@ def _rate(seeds, use_force=True, random=False):
     wins = []
     for seed in seeds:
         obs, info = env.reset(seed=seed)
-        expert = env.unwrapped.make_expert(seed=seed, use_force=use_force)
+        expert = env.unwrapped.make_expert(seed=seed, strategy="force" if use_force else "blind")
         while True:
             action = env.action_space.sample() if random else expert.act(obs)
             obs, _, terminated, truncated, info = env.step(action)
@@ -118,8 +119,8 @@ def _rate(seeds, use_force=True, random=False):
 
 @pytest.mark.slow
 def test_statistical_rates():
-    force = _rate(range(100))
-    open_loop = _rate(range(100), use_force=False)
+    force = _rate(range(5000, 5100))
+    open_loop = _rate(range(5000, 5100), use_force=False)
     assert force >= 0.95, force
-    assert open_loop <= force - 0.4, (force, open_loop)
+    assert open_loop <= 0.4, (force, open_loop)
     assert _rate(range(20), random=True) == 0.0

@@ -14,7 +14,7 @@ from fdvla_gym.spec import TASK_NAMES
 
 def test_env_ids_exported():
     assert len(ENV_IDS) == 3
-    assert set(ENV_IDS) == {f"fdvla_gym/{t}-v0" for t in TASK_NAMES}
+    assert set(ENV_IDS) == {f"fdvla_gym/{t}-v1" for t in TASK_NAMES}
     for env_id in ENV_IDS:
         assert env_id in gym.registry
         assert gym.spec(env_id).max_episode_steps == MAX_EPISODE_STEPS[task_name_for(env_id)]
@@ -43,8 +43,8 @@ def test_sb3_check_env_on_wrapper(env_id):
 
 
 def test_task_name_lookup():
-    assert env_id_for("press_button") == "fdvla_gym/PressButton-v0"
-    assert env_id_for("InsertPlug") == "fdvla_gym/InsertPlug-v0"
+    assert env_id_for("press_button") == "fdvla_gym/PressButton-v1"
+    assert env_id_for("InsertPlug") == "fdvla_gym/InsertPlug-v1"
     with pytest.raises(ValueError, match="unknown task 'Juggle'"):
         env_id_for("Juggle")
 

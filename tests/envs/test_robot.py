@@ -73,7 +73,8 @@ def test_impedance_tracks_targets_in_free_space():
 
 def test_pushing_into_a_surface_gives_a_physical_force():
     """Compliance: a target below a rigid surface yields a force ~ stiffness x penetration."""
-    env = gym.make(ENV_IDS[2], obs_mode="state", force_sensor="ideal")
+    # no protective stop: the push is far beyond 50 N at the v1 stiffness
+    env = gym.make(ENV_IDS[2], obs_mode="state", force_sensor="ideal", protective_stop_n=None)
     env.reset(seed=0)
     inner = env.unwrapped
     robot, sim = inner.robot, inner.sim

@@ -29,6 +29,9 @@ class Task(ABC):
     name: str = ""
     instruction: str = ""
     tool: str = ""
+    # expert strategies of make_expert: "force" (reads the F/T sensor), "blind" (the strongest
+    # force-blind expert), then the task's simple blind strategies
+    expert_strategies: tuple[str, ...] = ("force", "blind")
 
     def __init__(self) -> None:
         self.sim: Sim | None = None
@@ -63,10 +66,20 @@ class Task(ABC):
     @abstractmethod
     def metrics(self) -> dict[str, Any]: ...
 
+    def is_failed(self) -> bool:
+        """True once the episode has failed for good (e.g. a jammed plug); ends the episode."""
+        return False
+
     @abstractmethod
-    def make_expert(self, rng: np.random.Generator, use_force: bool = True) -> Expert:
-        """Scripted expert from privileged state. ``use_force=False`` gives the open-loop variant
-        that runs on the task's nominal physical parameters and never reads the F/T sensor."""
+    def make_expert(self, rng: np.random.Generator, strategy: str = "force") -> Expert:
+        """Scripted expert, one of :attr:`expert_strategies`.
+
+        ``"force"`` reads the F/T sensor. ``"blind"`` is the strongest force-blind expert: it
+        gets what the cameras and joint encoders could give (the true visible geometry, the
+        measured TCP pose) but no force, torque or contact deformation, and it does not
+        difference its commanded reference against the measured TCP (with the known impedance
+        that would be a force sensor). The other strategies are simple blind baselines.
+        """
 
     def background_bodies(self) -> list[tuple[int, int]]:
         """(body, link) pairs whose colour the appearance modes may change (task objects excluded)."""
@@ -76,10 +89,16 @@ class Task(ABC):
 class Expert(ABC):
     """A scripted policy with access to the task (privileged state)."""
 
-    def __init__(self, task: Task, rng: np.random.Generator, use_force: bool = True) -> None:
+    def __init__(self, task: Task, rng: np.random.Generator, strategy: str = "force") -> None:
+        if strategy not in task.expert_strategies:
+            raise ValueError(
+                f"unknown expert strategy {strategy!r} for {task.name}; "
+                f"valid: {', '.join(task.expert_strategies)}"
+            )
         self.task = task
         self.rng = rng
-        self.use_force = use_force
+        self.strategy = strategy
+        self.use_force = strategy == "force"
 
     def reset(self) -> None:
         """Restart the script (the env must have been reset)."""

@@ -1,4 +1,4 @@
-"""CleanWhiteboard: wipe every marker scribble off a whiteboard whose height is hidden."""
+"""CleanWhiteboard: wipe every marker scribble off a whiteboard on hidden-stiffness mounts."""
 
 from __future__ import annotations
 
@@ -7,12 +7,20 @@ from typing import Any
 import numpy as np
 
 from fdvla_gym.envs import geometry as geo
+from fdvla_gym.envs.env import ContactRichEnv
 from fdvla_gym.envs.tasks.base import DOWN_QUAT, Expert, Task
 
 BOARD_HALF_XY = (0.15, 0.20)  # 30 x 40 cm
-BOARD_HALF_THICKNESS = 0.03  # the box sinks into the table when the board is low
-NOMINAL_SURFACE_Z = 0.03  # board surface height (world z) the open-loop expert assumes
-SURFACE_Z_RANGE = 0.02  # +- around the nominal: the hidden parameter force reveals
+BOARD_HALF_THICKNESS = 0.008  # a 16 mm board on a stand (its mounts below it)
+BOARD_MASS = 2.0
+STAND_HALF_HEIGHT = 0.02
+NOMINAL_SURFACE_Z = 0.065  # board surface height (world z), visible
+SURFACE_Z_RANGE = 0.02  # +- around the nominal (visible to the cameras)
+# The board rests on foam mounts: hidden per-episode stiffness (log-uniform) with a hidden
+# gradient across the board, so the press depth for a given force varies by episode and place.
+MOUNT_STIFFNESS_RANGE = (500.0, 20000.0)  # N/m at the board centre
+MOUNT_GRADIENT_RANGE = 0.6  # log-compliance slope per half board length, uniform +-
+MOUNT_TRAVEL_M = 0.02  # the mounts bottom out after this
 BOARD_RGBA = (0.96, 0.96, 0.95, 1.0)
 BOARD_FRICTION = 0.6  # combined with the felt's default 0.5 -> mu ~ 0.3
 # the felt is compliant: a soft, damped contact instead of PyBullet's rigid default
@@ -32,7 +40,11 @@ MARKER_COLOURS = (
 
 # eraser felt face: 80 mm along tool x, 50 mm along tool y (tool x = world -y when pointing down)
 ERASER_HALF = (0.04, 0.025)
-ERASE_FORCE_N = 5.0  # minimum normal force between felt and board for a mark to be erased
+# marks erase only within a band of normal force: below it the felt skims the ink, above it
+# the felt stalls (stick-slip: it grips the board and stops wiping)
+ERASE_FORCE_RANGE = (8.0, 13.0)  # N
+STALL_FRICTION = 1.5  # felt-board friction while stalled
+ERASE_FORCE_N = ERASE_FORCE_RANGE[0]
 ERASE_CHECK_EVERY = 3  # physics steps between erase checks (80 Hz)
 # erasing needs sustained pressure: the force is averaged over the last 100 ms (24 physics
 # steps), so the brief force transient of a light touch does not erase
@@ -51,20 +63,32 @@ class CleanWhiteboardTask(Task):
     name = "CleanWhiteboard"
     instruction = "clean the whiteboard"
     tool = "eraser"
+    expert_strategies = ("force", "blind", "deep_wipe")
 
     def build_scene(self) -> None:
         sim = self.sim
         half = (*BOARD_HALF_XY, BOARD_HALF_THICKNESS)
-        self.board = sim.create_box(
-            half, (0.45, 0.0, NOMINAL_SURFACE_Z - BOARD_HALF_THICKNESS), rgba=BOARD_RGBA
+        # a thin static mount frame with the board on a vertical prismatic joint (joint 0)
+        self.board = sim.create_slider_body(
+            (BOARD_HALF_XY[0] - 0.03, BOARD_HALF_XY[1] - 0.03, STAND_HALF_HEIGHT),
+            (0.45, 0.0, NOMINAL_SURFACE_Z - self._board_offset()),
+            half,
+            cap_offset=self._board_offset() - BOARD_HALF_THICKNESS,
+            cap_mass=BOARD_MASS,
+            travel=MOUNT_TRAVEL_M,
+            base_rgba=(0.3, 0.3, 0.32, 1.0),
+            cap_rgba=BOARD_RGBA,
+            cap_shape="box",
         )
         sim.set_dynamics(
             self.board,
-            -1,
+            0,
             lateralFriction=BOARD_FRICTION,
             contactStiffness=FELT_CONTACT_STIFFNESS,
             contactDamping=FELT_CONTACT_DAMPING,
         )
+        self.stalled = False
+        self.board_deflection = 0.0
         self.marks = [
             sim.create_box(
                 MARK_HALF,
@@ -92,12 +116,21 @@ class CleanWhiteboardTask(Task):
         surface = NOMINAL_SURFACE_Z + rng.uniform(-SURFACE_Z_RANGE, SURFACE_Z_RANGE)
         self.board_xy = np.array([x, y])
         self.surface_z = float(surface)
-        self.sim.reset_body_pose(self.board, (x, y, surface - BOARD_HALF_THICKNESS))
+        self.sim.reset_body_pose(self.board, (x, y, surface - self._board_offset()))
+        self.sim.reset_joints(self.board, [0], [0.0])
+        self.sim.release_joint(self.board, 0)
+        lo, hi = np.log(MOUNT_STIFFNESS_RANGE)
+        self.mount_compliance = 1.0 / float(np.exp(rng.uniform(lo, hi)))
+        self.mount_gradient = rng.uniform(-MOUNT_GRADIENT_RANGE, MOUNT_GRADIENT_RANGE, 2)
+        self._set_stalled(False)
+        self.board_deflection = 0.0
         n_strokes = int(rng.integers(2, 5))
         self.mark_pos = self._scribble(rng, n_strokes)
         self.erased = np.zeros(N_MARKS, dtype=bool)
         strokes = np.array_split(np.arange(N_MARKS), n_strokes)
         self.mark_rgba = [MARKER_COLOURS[0]] * N_MARKS
+        self.mark_quat = [np.array([0.0, 0.0, 0.0, 1.0])] * N_MARKS
+        self._shown_deflection = 0.0
         for stroke in strokes:
             colour = MARKER_COLOURS[int(rng.integers(len(MARKER_COLOURS)))]
             for k, i in enumerate(stroke):
@@ -111,6 +144,7 @@ class CleanWhiteboardTask(Task):
                 d = b - a
                 heading = float(np.arctan2(d[1], d[0]))
                 quat = geo.quat_from_axis_angle(np.array([0.0, 0.0, heading]))
+                self.mark_quat[i] = quat
                 self.sim.reset_body_pose(self.marks[i], self.mark_pos[i], quat)
         for i, body in enumerate(self.marks):
             # restoreState does not restore colours: set them every episode
@@ -125,6 +159,9 @@ class CleanWhiteboardTask(Task):
             "surface_z": self.surface_z,
             "surface_offset": self.surface_z - NOMINAL_SURFACE_Z,
             "n_strokes": float(n_strokes),
+            "mount_stiffness": 1.0 / self.mount_compliance,
+            "mount_gradient_x": float(self.mount_gradient[0]),
+            "mount_gradient_y": float(self.mount_gradient[1]),
         }
         start = np.array(
             [x + rng.uniform(-0.08, 0.08), y + rng.uniform(-0.1, 0.1), rng.uniform(0.17, 0.24)]
@@ -170,7 +207,7 @@ class CleanWhiteboardTask(Task):
         """(N_MARKS,) bool: mark centres under the felt face (within 1 cm of it vertically)."""
         tcp, quat = self.robot.tcp_pose()
         rot = self.sim.quat_to_matrix(quat)
-        d = self.mark_pos - tcp
+        d = self.mark_pos - np.array([0.0, 0.0, self.board_deflection]) - tcp
         lx, ly = d @ rot[:, 0], d @ rot[:, 1]
         return (
             (np.abs(lx) <= ERASER_HALF[0])
@@ -178,14 +215,31 @@ class CleanWhiteboardTask(Task):
             & (np.abs(d[:, 2]) < 0.01)
         )
 
+    @staticmethod
+    def _board_offset() -> float:
+        """Board surface above the stand's centre (the stand clears the travel)."""
+        return 2 * BOARD_HALF_THICKNESS + MOUNT_TRAVEL_M + 0.002 + STAND_HALF_HEIGHT
+
+    def compliance_at(self, xy: np.ndarray) -> float:
+        """Hidden mount compliance [m/N] under the world point ``xy``."""
+        u = (np.asarray(xy)[..., :2] - self.board_xy) / np.array(BOARD_HALF_XY)
+        return float(self.mount_compliance * np.exp(np.clip(u, -1, 1) @ self.mount_gradient))
+
     def _erase_check(self) -> None:
         force = self.normal_force
-        if force < ERASE_FORCE_N:
+        self._set_stalled(force > ERASE_FORCE_RANGE[1])
+        if not ERASE_FORCE_RANGE[0] <= force <= ERASE_FORCE_RANGE[1]:
             return
         newly = self.footprint_mask() & ~self.erased
         for i in np.flatnonzero(newly):
             self.sim.set_color(self.marks[i], -1, BOARD_RGBA)
         self.erased |= newly
+
+    def _set_stalled(self, stalled: bool) -> None:
+        if stalled != self.stalled:
+            friction = STALL_FRICTION if stalled else BOARD_FRICTION
+            self.sim.set_dynamics(self.board, 0, lateralFriction=friction)
+        self.stalled = stalled
 
     def on_physics_step(self) -> None:
         # contacts of the last physics step; the erase force is their 100 ms moving average
@@ -197,6 +251,22 @@ class CleanWhiteboardTask(Task):
         self._physics_count += 1
         if self._physics_count % ERASE_CHECK_EVERY == 0:
             self._erase_check()
+        # the mounts: a spring of the local compliance under the eraser
+        position, velocity = self.sim.joint_position(self.board, 0)
+        self.board_deflection = -position
+        tcp, _ = self.robot.tcp_pose()
+        stiffness = 1.0 / self.compliance_at(tcp)
+        damping = 2.0 * np.sqrt(stiffness * BOARD_MASS)  # critically damped mounts
+        spring = max(-position, 0.0) * stiffness + BOARD_MASS * 9.81  # mounts carry the board
+        self.sim.set_joint_force(self.board, 0, spring - damping * velocity)
+
+    def on_control_step(self) -> None:
+        # the visual-only marks ride on the board surface
+        if abs(self.board_deflection - self._shown_deflection) > 5e-4:
+            self._shown_deflection = self.board_deflection
+            shift = np.array([0.0, 0.0, self.board_deflection])
+            for i, body in enumerate(self.marks):
+                self.sim.reset_body_pose(body, self.mark_pos[i] - shift, self.mark_quat[i])
 
     # ------------------------------------------------------------------ outcome
 
@@ -230,19 +300,21 @@ class CleanWhiteboardTask(Task):
             "surface_z": self.surface_z,
         }
 
-    def make_expert(self, rng: np.random.Generator, use_force: bool = True) -> Expert:
-        return CleanWhiteboardExpert(self, rng, use_force)
+    def make_expert(self, rng: np.random.Generator, strategy: str = "force") -> Expert:
+        return CleanWhiteboardExpert(self, rng, strategy)
 
 
 class CleanWhiteboardExpert(Expert):
     """Approach, find the board by touch, wipe lanes over the marks at a regulated force, lift.
 
-    Privileged: mark positions and board x/y (not its height). With force: tare the sensor while
+    Privileged: mark positions and the visible board pose. ``force``: tare the sensor while
     hovering, descend until the averaged reading shows contact, then wipe back-and-forth lanes
-    (strokes along world x, lanes 6 cm apart in y so the 8 cm felt overlaps) while a proportional
-    law moves the target height to hold the push force at a target (7.5-10 N); remaining marks are
-    then visited one by one. Open loop: wipe at the press depth that gives the target force on
-    the nominal board height, never reading the sensor.
+    (strokes along world x, lanes 6 cm apart in y so the 8 cm felt overlaps) while an integral
+    law moves the target height to hold the push force at a target inside the erase band
+    (10-11 N); remaining marks are then visited one by one. ``blind`` (strongest
+    force-blind): the same lanes at the constant press depth below the visible surface that
+    erases every mark on most boards of the hidden-mount prior (:func:`best_blind_wipe_depth`).
+    ``deep_wipe``: a press depth that reaches the band even on the softest mounts.
     """
 
     def reset(self) -> None:
@@ -251,17 +323,17 @@ class CleanWhiteboardExpert(Expert):
         self.phase = "approach"
         self.speed = rng.uniform(0.010, 0.014)
         self.wipe_speed = rng.uniform(0.008, 0.0115)
-        self.force_target = rng.uniform(7.5, 10.0)
-        self.gain = rng.uniform(0.12, 0.2)
-        self.feel_speed = rng.uniform(0.0015, 0.0025)
-        self.hover_z = NOMINAL_SURFACE_Z + SURFACE_Z_RANGE + rng.uniform(0.025, 0.035)
+        self.force_target = rng.uniform(10.0, 11.0)
+        self.gain = rng.uniform(0.00012, 0.00018)  # m of target height per newton of error
+        self.feel_speed = rng.uniform(0.0008, 0.0012)
+        self.hover_z = task.surface_z + rng.uniform(0.025, 0.035)
         self.tare = np.zeros(6)
         self.tare_steps = 0
         self.z_cmd = self.hover_z
         self.waypoints = self._plan_lanes(task.mark_pos[~task.erased])
         self.wp_index = 0
-        stiffness = task.robot.gains.translational_stiffness
-        self.nominal_press_z = NOMINAL_SURFACE_Z - self.force_target / stiffness
+        depth = {"blind": best_blind_wipe_depth, "deep_wipe": deep_wipe_depth}.get(self.strategy)
+        self.blind_press_z = task.surface_z - depth() if depth else task.surface_z
 
     def _plan_lanes(self, marks: np.ndarray) -> list[np.ndarray]:
         """Boustrophedon over the marks: strokes along x, lanes along y (xy waypoints)."""
@@ -323,25 +395,23 @@ class CleanWhiteboardExpert(Expert):
         elif self.phase == "descend":
             goal = robot.target_pos.copy()
             if self.use_force:
-                # fast down to just above the highest board the prior allows, then feel for it
-                near = NOMINAL_SURFACE_Z + SURFACE_Z_RANGE + 0.005
+                # fast down to just above the visible surface, then feel for it
+                near = task.surface_z + 0.005
                 goal[2] -= 0.006 if goal[2] > near else self.feel_speed
                 action = self.move_toward(goal, 0.006)
                 if self.push_force() > 3.0:
                     self.z_cmd = robot.target_pos[2]
                     self.phase = "wipe"
             else:
-                goal[2] = self.nominal_press_z
-                action = self.move_toward(goal, 0.006)
+                goal[2] = self.blind_press_z
+                action = self.move_toward(goal, 0.003)
                 if abs(robot.target_pos[2] - goal[2]) < 1e-3:
-                    self.z_cmd = self.nominal_press_z
+                    self.z_cmd = self.blind_press_z
                     self.phase = "wipe"
         elif self.phase in ("wipe", "revisit"):
             if self.use_force:
                 error = self.push_force() - self.force_target
-                step = np.clip(
-                    self.gain * error / robot.gains.translational_stiffness, -0.0015, 0.0015
-                )
+                step = np.clip(self.gain * error, -0.001, 0.001)
                 self.z_cmd += step
             waypoint = self._current_waypoint()
             if waypoint is None:
@@ -376,39 +446,62 @@ class CleanWhiteboardExpert(Expert):
         return self.waypoints[self.wp_index]
 
 
-def _env_class():
-    from fdvla_gym.envs.env import ContactRichEnv
+def _wipe_compliance_prior(samples: int = 2000, seed: int = 12345):
+    """(min, max) series compliance [m/N] over the marked region, per prior sample."""
+    from fdvla_gym.envs.robot import ControllerGains
 
-    class CleanWhiteboardEnv(ContactRichEnv):
-        """Wipe marker scribbles off a whiteboard (``fdvla_gym/CleanWhiteboard-v0``).
-
-        **Description.** A UR5e with an 80 x 50 mm felt eraser must erase every mark of a few
-        random marker strokes on a whiteboard lying on the table. A mark is erased only where
-        the felt covers it while pressing on the board with at least 5 N of normal force. The
-        board's height is hidden and randomised (+- 2 cm), so only the F/T reading tells whether
-        the eraser presses hard enough.
-
-        **Action space.** ``Box(-1, 1, (7,))``: TCP delta translation (x 1.5 cm), delta rotation
-        axis-angle (x 0.05 rad), gripper (unused by the eraser, reported in the state).
-
-        **Observation space.** ``Dict``: ``images`` {main, wrist} (H, W, 3) uint8; ``state`` (26,);
-        ``force`` (window, 6) (absent with ``force_sensor="none"``); ``instruction``; plus
-        ``depth`` / ``point_cloud`` by ``obs_mode``. See :mod:`fdvla_gym.spec`.
-
-        **Randomisation.** Board x/y and surface height (3 cm +- 2 cm), 2-4 strokes of 30 marks
-        in total (shape, position, colour), initial TCP pose.
-
-        **Success.** Every mark erased. ``info`` metrics: ``erased_fraction``,
-        ``marks_remaining``, ``normal_force_n`` (eraser-board contact force, privileged),
-        ``surface_z``. Episode ends (terminated) on success; 300 steps (15 s) limit.
-
-        **Arguments.** As :class:`~fdvla_gym.envs.env.ContactRichEnv`.
-        """
-
-        def __init__(self, **kwargs):
-            super().__init__(CleanWhiteboardTask(), **kwargs)
-
-    return CleanWhiteboardEnv
+    rng = np.random.default_rng(seed)
+    lo, hi = np.log(MOUNT_STIFFNESS_RANGE)
+    centre = 1.0 / np.exp(rng.uniform(lo, hi, samples))
+    slope = rng.uniform(-MOUNT_GRADIENT_RANGE, MOUNT_GRADIENT_RANGE, (samples, 2))
+    reach = np.array(MARK_REGION_HALF) / np.array(BOARD_HALF_XY)
+    spread = np.abs(slope) @ reach  # the marks reach this far up and down the gradient
+    fixed = 1.0 / ControllerGains().translational_stiffness + 1.0 / FELT_CONTACT_STIFFNESS
+    return fixed + centre * np.exp(-spread), fixed + centre * np.exp(spread)
 
 
-CleanWhiteboardEnv = _env_class()
+def best_blind_wipe_depth() -> float:
+    """Constant press depth below the visible surface that erases all marks on most boards [m]."""
+    c_min, c_max = _wipe_compliance_prior()
+    lo, hi = ERASE_FORCE_RANGE
+    grid = np.linspace(0.0, 0.03, 601)
+    rate = [np.mean((d / c_max >= lo) & (d / c_min <= hi)) for d in grid]
+    return float(grid[int(np.argmax(rate))])
+
+
+def deep_wipe_depth() -> float:
+    """A press depth that reaches the erase band even on the softest boards of the prior [m]."""
+    _, c_max = _wipe_compliance_prior()
+    return float(np.percentile(c_max, 99) * ERASE_FORCE_RANGE[0])
+
+
+class CleanWhiteboardEnv(ContactRichEnv):
+    """Wipe marker scribbles off a whiteboard (``fdvla_gym/CleanWhiteboard-v1``).
+
+    **Description.** A UR5e with an 80 x 50 mm felt eraser must erase every mark of a few
+    random marker strokes on a whiteboard lying on the table. A mark is erased only where
+    the felt covers it while pressing on the board with at least 5 N of normal force. The
+    board's height is hidden and randomised (+- 2 cm), so only the F/T reading tells whether
+    the eraser presses hard enough.
+
+    **Action space.** ``Box(-1, 1, (7,))``: TCP delta translation (x 1.5 cm), delta rotation
+    axis-angle (x 0.05 rad), gripper (unused by the eraser, reported in the state).
+
+    **Observation space.** ``Dict``: ``images`` {main, wrist} (H, W, 3) uint8; ``state`` (26,);
+    ``force`` (window, 6) (absent with ``force_sensor="none"``); ``instruction``; plus
+    ``depth`` / ``point_cloud`` by ``obs_mode``. See :mod:`fdvla_gym.spec`.
+
+    **Randomisation.** Board x/y and surface height (3 cm +- 2 cm), 2-4 strokes of 30 marks
+    in total (shape, position, colour), initial TCP pose.
+
+    **Success.** Every mark erased. ``info`` metrics: ``erased_fraction``,
+    ``marks_remaining``, ``normal_force_n`` (eraser-board contact force, privileged),
+    ``surface_z``. Episode ends (terminated) on success; 300 steps (15 s) limit.
+
+    **Arguments.** As :class:`~fdvla_gym.envs.env.ContactRichEnv`.
+    """
+
+    max_episode_steps = 300
+
+    def __init__(self, **kwargs):
+        super().__init__(CleanWhiteboardTask(), **kwargs)

@@ -7,6 +7,7 @@ from typing import Any
 import numpy as np
 
 from fdvla_gym.envs import geometry as geo
+from fdvla_gym.envs.env import ContactRichEnv
 from fdvla_gym.envs.tasks.base import DOWN_QUAT, Expert, Task
 
 PEG_HALF = 0.009  # the plug tool's square 18 mm peg (tools/make_urdf.py, tool "plug")
@@ -19,26 +20,40 @@ SOCKET_HALF = 0.04  # 80 x 80 mm socket block
 SOCKET_BASE_M = 0.1  # block below the hole bottom (hidden in the table when the socket is low)
 SOCKET_TOP_RANGE = (0.035, 0.06)  # m above the table, the socket height the tool must find
 NOMINAL_SOCKET_TOP = 0.0475
-SEAT_TOLERANCE_M = 0.002  # seated: within 2 mm of full depth
+SEAT_TOLERANCE_M = 0.0025  # seated: within 2.5 mm of full depth (the collision margin takes ~1)
 MAX_TILT_DEG = 3.0
 SOCKET_FRICTION = 0.4
-# The expert's vision-grade estimate of the socket x, y: error magnitude (m), bigger than the clearance.
+# What the cameras resolve of the socket: the experts' vision-grade estimate of its x, y is
+# off by this much (m), more than the clearance, and its height by ESTIMATE_TOP_STD.
 ESTIMATE_ERROR_RANGE = (0.0005, 0.005)
-ESTIMATE_TOP_STD = 0.002  # and of its height
+ESTIMATE_TOP_STD = 0.003
+# The contact spring at the hole bottom: the last SEAT_TRAVEL_M of insertion needs a hidden
+# push (the plug "clicks" in); a lateral force above JAM_FORCE_N with the peg in the hole jams it.
+SEAT_FORCE_RANGE = (10.0, 30.0)  # N
+SEAT_TRAVEL_M = 0.004
+JAM_FORCE_N = 25.0
 
 
 class InsertPlugTask(Task):
     """A static socket with a square hole; the plug (peg) is part of the tool.
 
+    Why force decides: the socket position is known only to what the cameras resolve (a few
+    millimetres, more than the clearance), so the hole is found by touch (spiral search under a
+    light force on the rim); the contacts at the hole bottom need a hidden push (10-30 N) over
+    the 4 mm detent to click in; pressing too hard trips the 50 N protective stop, and a lateral
+    force above 25 N with the peg in the hole jams it (the episode fails). Visible cue: the
+    plug's seating depth.
+
     Randomisation: socket x, y on the table, socket height (top 35-60 mm above the table),
-    initial TCP pose above the socket. The socket is axis-aligned with the tool (the peg is
-    square, yaw fixed). Success: the peg tip within 2 mm of the hole bottom (28 mm deep), inside
-    the hole, tool tilt < 3 degrees.
+    hidden seat force, initial TCP pose above the socket. The socket is axis-aligned with the
+    tool (the peg is square, yaw fixed). Success: clicked in, the peg tip within 2 mm of the
+    hole bottom (28 mm deep), inside the hole, tool tilt < 3 degrees.
     """
 
     name = "InsertPlug"
     instruction = "insert the plug into the socket"
     tool = "plug"
+    expert_strategies = ("force", "blind", "open_loop")
 
     def build_scene(self) -> None:
         wall = SOCKET_HALF - HOLE_HALF
@@ -65,9 +80,17 @@ class InsertPlugTask(Task):
         x = rng.uniform(0.38, 0.55)
         y = rng.uniform(-0.15, 0.15)
         top = rng.uniform(*SOCKET_TOP_RANGE)
-        self.params = {"socket_x": x, "socket_y": y, "socket_top": top}
+        self.params = {
+            "socket_x": x,
+            "socket_y": y,
+            "socket_top": top,
+            "seat_force": rng.uniform(*SEAT_FORCE_RANGE),
+        }
         self.sim.reset_body_pose(self.socket, (x, y, top))
         self.max_depth = 0.0
+        self.clicked = False
+        self.jammed = False
+        self.seat_push = 0.0
         start = np.array(
             [
                 x + rng.uniform(-0.06, 0.06),
@@ -101,14 +124,37 @@ class InsertPlugTask(Task):
         _, quat = self.robot.tcp_pose()
         return float(np.degrees(geo.rotation_angle_between(quat, DOWN_QUAT)))
 
+    def on_physics_step(self) -> None:
+        depth = self.insertion_depth()
+        self.seat_push = 0.0
+        start = HOLE_DEPTH_M - SEAT_TOLERANCE_M - SEAT_TRAVEL_M
+        if self.clicked or depth < start:
+            return
+        progress = (depth - start) / SEAT_TRAVEL_M
+        if progress >= 0.75:  # past the detent's crest: it clicks in
+            self.clicked = True
+            return
+        # the contact spring's detent: resistance rises to the seat force, then gives
+        tcp, _ = self.robot.tcp_pose()
+        self.seat_push = self.params["seat_force"] * progress / 0.75
+        self.sim.apply_force(self.robot.body, self.robot.tcp_link, (0, 0, self.seat_push), tcp)
+
     def on_control_step(self) -> None:
         self.max_depth = max(self.max_depth, self.insertion_depth())
+        if self.insertion_depth() > 0.003 and not self.jammed:
+            lateral = np.linalg.norm(self.sensor.true_window()[-12:, :2], axis=1)
+            self.jammed = bool(np.median(lateral) > JAM_FORCE_N)
+
+    def is_failed(self) -> bool:
+        return self.jammed
 
     # ------------------------------------------------------------------ outcome
 
     def is_seated(self) -> bool:
         return bool(
-            self.insertion_depth() >= HOLE_DEPTH_M - SEAT_TOLERANCE_M
+            self.clicked
+            and not self.jammed
+            and self.insertion_depth() >= HOLE_DEPTH_M - SEAT_TOLERANCE_M
             and self.tilt_deg() < MAX_TILT_DEG
         )
 
@@ -132,35 +178,43 @@ class InsertPlugTask(Task):
             "tilt_deg": self.tilt_deg(),
             "seated": self.is_seated(),
             "socket_top_m": self.params.get("socket_top", 0.0),
+            "clicked": bool(self.clicked),
+            "jammed": bool(self.jammed),
+            "seat_force_n": self.params.get("seat_force", 0.0),
         }
 
-    def make_expert(self, rng: np.random.Generator, use_force: bool = True) -> Expert:
-        return InsertPlugExpert(self, rng, use_force)
+    def make_expert(self, rng: np.random.Generator, strategy: str = "force") -> Expert:
+        return InsertPlugExpert(self, rng, strategy)
 
 
 class InsertPlugExpert(Expert):
-    """Approach, find the hole by touch, insert, seat.
+    """Approach the socket as the cameras see it, find the hole, insert, click in, hold.
 
-    The expert knows the socket only as a vision-grade estimate: x, y off by 0.5-5 mm (more
-    than the 1.5 mm clearance in most episodes) and the height off by ~2 mm. With force: tare
-    the sensor above the socket, descend until the measured push force shows contact, then
-    (on the rim) run a spiral search with a light downward force until the peg drops into the
-    hole (depth jump + force drop), push down until the force rises again (bottomed out) and
-    hold. Open loop: go to the estimate and push to the full depth of the nominal socket height.
+    Every strategy knows the socket only as a vision-grade estimate: x, y off by 0.5-5 mm
+    (more than the clearance in most episodes) and the height off by ~3 mm. ``force``: tare
+    the sensor above the socket, descend until the push force shows contact, run a spiral
+    search holding a light force on the rim until the peg drops into the hole, push down,
+    ramp the push until the contacts click in (the push force drops), then hold lightly.
+    ``blind`` (strongest force-blind): descend to a fixed depth below the estimated rim, run
+    the same spiral at that height and detect the hole from the measured TCP height (encoder
+    proprioception), then push to a fixed depth below the estimated hole bottom and hold.
+    ``open_loop``: plunge at the estimate to the estimated full depth and hold.
     """
+
+    BLIND_SEARCH_DEPTH_M = 0.003  # below the estimated rim
+    BLIND_PUSH_M = 0.003  # below the estimated hole bottom
 
     def reset(self) -> None:
         rng = self.rng
         angle = rng.uniform(0.0, 2 * np.pi)
         magnitude = rng.uniform(*ESTIMATE_ERROR_RANGE)
         self.estimate_error = magnitude * np.array([np.cos(angle), np.sin(angle)])
-        self.top_error = float(np.clip(rng.normal(0.0, ESTIMATE_TOP_STD), -0.004, 0.004))
+        self.top_error = float(np.clip(rng.normal(0.0, ESTIMATE_TOP_STD), -0.008, 0.008))
         self.phase = "approach"
         self.speed = rng.uniform(0.008, 0.013)
-        self.descend_rate = rng.uniform(0.002, 0.003)
         self.hover = rng.uniform(0.012, 0.02)
         self.contact_n = rng.uniform(2.5, 3.5)
-        self.search_press = rng.uniform(0.006, 0.008)  # target below the rim: ~4 N at 600 N/m
+        self.search_n = rng.uniform(4.0, 6.0)
         self.spiral_pitch = rng.uniform(0.0018, 0.0024)
         self.spiral_speed = rng.uniform(0.001, 0.0015)
         self.insert_rate = rng.uniform(0.0015, 0.0025)
@@ -169,88 +223,139 @@ class InsertPlugExpert(Expert):
         self.baseline = 0.0
         self.tare_steps = 0
         self.contact_z = 0.0
+        self.search_z = 0.0
         self.hole_xy = np.zeros(2)
-        self.goal_z = 0.0
         self.push_z = 0.0
-        self.steps = 0
+        self.seat_start_z = 0.0
+        self.peak = 0.0
+        self.peak_z = 0.0
 
     def estimate(self) -> tuple[np.ndarray, float]:
-        """(x, y) and top height of the socket as the expert believes them."""
-        task: InsertPlugTask = self.task
-        pos = task.socket_position()
-        if self.use_force:
-            return pos[:2] + self.estimate_error, float(pos[2] + self.top_error)
-        return pos[:2] + self.estimate_error, NOMINAL_SOCKET_TOP
+        """(x, y) and top height of the socket as the cameras resolve them."""
+        pos = self.task.socket_position()
+        return pos[:2] + self.estimate_error, float(pos[2] + self.top_error)
+
+    def lateral_force(self) -> np.ndarray:
+        """(2,) measured lateral force on the tool in the world frame [N]."""
+        wrench = self.task.sensor.measured_window()[-12:, :3].mean(axis=0)
+        return (self.task.robot.tool_frame_rotation() @ wrench)[:2]
 
     def push_force(self) -> float:
         """Measured downward push on the surface (N, > 0 pushing), tare removed."""
-        return float(-self.task.sensor.measured_window()[:, 2].mean()) - self.baseline
+        return float(-self.task.sensor.measured_window()[-12:, 2].mean()) - self.baseline
 
     def act(self, obs: dict) -> np.ndarray:
         robot = self.task.robot
         est_xy, est_top = self.estimate()
         tcp, _ = robot.tcp_pose()
-        self.steps += 1
-        # open loop: hover high enough for the tallest socket (it cannot know the height)
-        hover = (
-            self.hover if self.use_force else self.hover + SOCKET_TOP_RANGE[1] - NOMINAL_SOCKET_TOP
-        )
-        above = np.array([est_xy[0], est_xy[1], est_top + hover])
-        if self.phase == "approach":
+        above = np.array([est_xy[0], est_xy[1], est_top + self.hover + 0.008])
+        phase = self.phase
+        if phase == "approach":
             action = self.move_toward(above, self.speed)
             if (
                 np.linalg.norm(robot.target_pos - above) < 0.001
                 and np.linalg.norm(tcp - above) < 0.002
             ):
                 self.phase = "settle"
-        elif self.phase == "settle":  # let the arm settle; with force, zero the sensor (drift bias)
+        elif phase == "settle":  # let the arm settle; with force, zero the sensor (drift bias)
             action = self.move_toward(above, self.speed)
             self.tare_steps += 1
             if self.tare_steps >= 3:
                 if self.use_force:
                     self.baseline = float(-self.task.sensor.measured_window()[:, 2].mean())
-                self.phase = "descend" if self.use_force else "plunge"
-        elif self.phase == "plunge":  # open loop: to the nominal full depth (+3 mm), then hold
-            goal = np.array([est_xy[0], est_xy[1], est_top - HOLE_DEPTH_M - 0.003])
-            action = self.move_toward(goal, self.descend_rate)
-        elif self.phase == "descend":
-            goal = np.array([est_xy[0], est_xy[1], est_top - HOLE_DEPTH_M - 0.02])
-            action = self.move_toward(goal, self.descend_rate)
-            if self.push_force() > self.contact_n:
-                self.contact_z = float(tcp[2])
-                if self.contact_z < est_top - 0.01:  # went straight into the hole: seat it
-                    self._start_insert(tcp)
-                else:
-                    self.center = est_xy.copy()
-                    self.phase = "search"
-        elif self.phase == "search":
-            push = self.push_force()
-            drop = self.contact_z - float(tcp[2])
-            # in the hole: the tip sank below the rim and the rim's reaction force is gone
-            if (drop > 0.003 and push < self.contact_n) or drop > 0.006:
-                self._start_insert(tcp)
-                action = self.move_toward(np.array([tcp[0], tcp[1], self.push_z]), 0.01)
-            else:
-                r = self.spiral_pitch * self.theta / (2 * np.pi)
-                self.theta += self.spiral_speed / max(r, 0.001)
-                r = self.spiral_pitch * self.theta / (2 * np.pi)
-                if r > 0.009:  # searched past any plausible error: start over
-                    self.theta = 0.0
-                xy = self.center + r * np.array([np.cos(self.theta), np.sin(self.theta)])
-                goal = np.array([xy[0], xy[1], self.contact_z - self.search_press])
-                action = self.move_toward(goal, 0.006)
-        elif self.phase == "insert":
-            self.push_z -= self.insert_rate
-            goal = np.array([self.hole_xy[0], self.hole_xy[1], self.push_z])
-            action = self.move_toward(goal, 0.01)
-            if self.push_force() > self.seat_n:  # bottomed out: the push force rises
-                self.phase = "hold"
-                self.goal_z = float(tcp[2]) - 0.003
+                self.phase = {"force": "descend", "blind": "blind_descend"}.get(
+                    self.strategy, "plunge"
+                )
+        elif phase == "plunge":
+            goal = np.array([est_xy[0], est_xy[1], est_top - HOLE_DEPTH_M - self.BLIND_PUSH_M])
+            action = self.move_toward(goal, 0.002)
+        elif phase == "descend":
+            action = self._descend(est_xy, est_top, tcp)
+        elif phase == "blind_descend":
+            self.search_z = est_top - self.BLIND_SEARCH_DEPTH_M
+            goal = np.array([est_xy[0], est_xy[1], self.search_z])
+            near = self.task.robot.target_pos[2] < est_top + 0.01
+            action = self.move_toward(goal, 0.0004 if near else 0.002)
+            if abs(robot.target_pos[2] - self.search_z) < 1e-4:
+                # where the TCP came to rest (the rim, or air): the encoders' reference height
+                self.contact_z, self.center = float(tcp[2]), est_xy.copy()
+                self.phase = "search"
+        elif phase == "search":
+            action = self._search(tcp)
+        elif phase == "insert":
+            action = self._insert(tcp)
+        elif phase == "seat":
+            action = self._seat(tcp)
         else:  # hold: a light push on the seated plug
-            action = self.move_toward(
-                np.array([self.hole_xy[0], self.hole_xy[1], self.goal_z]), 0.005
-            )
+            action = self.move_toward(np.array([*self.hole_xy, self.push_z]), 0.005)
         return self.orientation_hold(action)
+
+    def _descend(self, est_xy, est_top, tcp) -> np.ndarray:
+        rate = 0.002 if self.task.robot.target_pos[2] > est_top + 0.01 else 0.0004
+        goal = np.array([est_xy[0], est_xy[1], est_top - HOLE_DEPTH_M - 0.02])
+        action = self.move_toward(goal, rate)
+        if self.push_force() > self.contact_n:
+            self.contact_z = float(tcp[2])
+            self.search_z = float(self.task.robot.target_pos[2])
+            if self.contact_z < est_top - 0.01:  # went straight into the hole: seat it
+                self._start_insert(tcp)
+            else:
+                self.center = est_xy.copy()
+                self.phase = "search"
+        return action
+
+    def _search(self, tcp) -> np.ndarray:
+        drop = self.contact_z - float(tcp[2])
+        if self.use_force:
+            push = self.push_force()
+            # hold a light push on the rim: integral law on the target height
+            self.search_z -= float(np.clip(1.2e-4 * (self.search_n - push), -5e-4, 5e-4))
+            in_hole = (drop > 0.003 and push < self.contact_n) or drop > 0.006
+        else:  # encoders only: the TCP sank well below the estimated rim
+            in_hole = tcp[2] < self.contact_z - 0.0015
+        if in_hole:
+            self._start_insert(tcp)
+            return self.move_toward(np.array([tcp[0], tcp[1], self.push_z]), 0.01)
+        if self.use_force:  # a rim edge pushes the peg sideways: yield to it, don't advance
+            lateral = self.lateral_force()
+            if np.linalg.norm(lateral) > 6.0:
+                self.center = self.center + lateral * 1.5e-4
+                xy = self.task.robot.target_pos[:2] + lateral * 1.5e-4
+                return self.move_toward(np.array([xy[0], xy[1], self.search_z]), 0.006)
+        r = self.spiral_pitch * self.theta / (2 * np.pi)
+        self.theta += self.spiral_speed / max(r, 0.001)
+        r = self.spiral_pitch * self.theta / (2 * np.pi)
+        if r > 0.009:  # searched past any plausible error: start over
+            self.theta = 0.0
+        xy = self.center + r * np.array([np.cos(self.theta), np.sin(self.theta)])
+        return self.move_toward(np.array([xy[0], xy[1], self.search_z]), 0.006)
+
+    def _insert(self, tcp) -> np.ndarray:
+        if not self.use_force:
+            _, est_top = self.estimate()
+            self.push_z = est_top - HOLE_DEPTH_M - self.BLIND_PUSH_M
+            self.phase = "hold"
+            return self.move_toward(np.array([*self.hole_xy, self.push_z]), 0.002)
+        self.push_z -= self.insert_rate
+        action = self.move_toward(np.array([*self.hole_xy, self.push_z]), 0.01)
+        if self.push_force() > self.seat_n:  # reached the contacts: the push force rises
+            self.push_z = float(self.task.robot.target_pos[2])
+            self.seat_start_z = float(tcp[2])
+            self.phase = "seat"
+        return action
+
+    def _seat(self, tcp) -> np.ndarray:
+        """Ramp the push until the contacts give (the push force drops), then hold lightly."""
+        push = self.push_force()
+        if push > self.peak:
+            self.peak, self.peak_z = push, float(tcp[2])
+        # the detent gave: the push force dropped and the plug moved on
+        if self.peak > 8.0 and push < self.peak - 3.0 and tcp[2] < self.peak_z - 0.0008:
+            self.push_z = float(tcp[2]) - 6.0 / 8000.0
+            self.phase = "hold"
+        else:
+            self.push_z -= 0.0003 * float(np.clip((45.0 - push) / 15.0, 0.1, 1.0))
+        return self.move_toward(np.array([*self.hole_xy, self.push_z]), 0.005)
 
     def _start_insert(self, tcp: np.ndarray) -> None:
         self.hole_xy = tcp[:2].copy()
@@ -258,40 +363,35 @@ class InsertPlugExpert(Expert):
         self.phase = "insert"
 
 
-def _env_class():
-    from fdvla_gym.envs.env import ContactRichEnv
+class InsertPlugEnv(ContactRichEnv):
+    """Insert the plug into the socket (``fdvla_gym/InsertPlug-v1``).
 
-    class InsertPlugEnv(ContactRichEnv):
-        """Insert the plug into the socket (``fdvla_gym/InsertPlug-v0``).
+    **Description.** A UR5e holds a square 18 mm plug (peg, rigid part of the tool) above a
+    socket with a 21 mm square hole, 28 mm deep. The 1.5 mm per-side clearance (about 0.5 mm
+    effective with PyBullet's collision margin) is below what the cameras resolve: the F/T
+    reading tells the peg resting on the rim from the peg dropping into the hole; the hole's
+    contacts need a hidden push (10-30 N) to click in; over 50 N trips the protective stop and
+    a lateral force over 25 N in the hole jams the plug. See :class:`InsertPlugTask`.
 
-        **Description.** A UR5e holds a square 18 mm plug (peg, rigid part of the tool) above a
-        socket with a 21 mm square hole, 28 mm deep. The 1.5 mm per-side clearance (about 0.5 mm
-        effective with PyBullet's collision margin) is below what vision at 128 x 128 resolves:
-        the F/T reading tells the peg resting on the rim from the peg dropping into the hole,
-        and the force rising when it bottoms out (seated).
+    **Action space.** ``Box(-1, 1, (7,))``: TCP delta translation (x 1.5 cm), delta rotation
+    axis-angle (x 0.05 rad), gripper (unused: the plug is held rigidly, reported in the state).
 
-        **Action space.** ``Box(-1, 1, (7,))``: TCP delta translation (x 1.5 cm), delta rotation
-        axis-angle (x 0.05 rad), gripper (unused: the plug is held rigidly, reported in the state).
+    **Observation space.** ``Dict``: ``images`` {main, wrist} (H, W, 3) uint8; ``state``
+    (26,) or (20,) with ``joint_torque="none"``; ``force`` (window, 6) (absent with
+    ``force_sensor="none"``); ``instruction``; plus ``depth`` / ``point_cloud`` by ``obs_mode``.
 
-        **Observation space.** ``Dict``: ``images`` {main, wrist} (H, W, 3) uint8; ``state`` (26,);
-        ``force`` (window, 6) (absent with ``force_sensor="none"``); ``instruction``; plus
-        ``depth`` / ``point_cloud`` by ``obs_mode``. See :mod:`fdvla_gym.spec`.
+    **Randomisation.** Socket x/y, socket height (top 35-60 mm above the table); hidden: seat
+    force; initial TCP pose above the socket. Socket yaw is fixed (aligned with the square peg).
 
-        **Randomisation.** Socket x/y on the table, socket height (top 35-60 mm above the table),
-        initial TCP pose above the socket. Socket yaw is fixed (aligned with the square peg).
+    **Success.** Clicked in and seated: peg tip within 2.5 mm of the hole bottom, inside the hole,
+    tool tilt < 3 degrees. ``info`` has ``insertion_depth_m``, ``max_insertion_depth_m``,
+    ``lateral_error_m``, ``tilt_deg``, ``seated``, ``clicked``, ``jammed``. The episode ends
+    (terminated) on success, a jam or a protective stop; 200 steps (10 s) limit.
 
-        **Success.** Plug seated: peg tip within 2 mm of the hole bottom (insertion depth >= 26 mm),
-        inside the hole, tool tilt < 3 degrees. ``info`` has ``insertion_depth_m``,
-        ``max_insertion_depth_m``, ``lateral_error_m``, ``tilt_deg``, ``seated``. Episode ends
-        (terminated) on success; 200 steps (10 s) limit.
+    **Arguments.** As :class:`~fdvla_gym.envs.env.ContactRichEnv`.
+    """
 
-        **Arguments.** As :class:`~fdvla_gym.envs.env.ContactRichEnv`.
-        """
+    max_episode_steps = 200
 
-        def __init__(self, **kwargs):
-            super().__init__(InsertPlugTask(), **kwargs)
-
-    return InsertPlugEnv
-
-
-InsertPlugEnv = _env_class()
+    def __init__(self, **kwargs):
+        super().__init__(InsertPlugTask(), **kwargs)

@@ -6,35 +6,68 @@ from typing import Any
 
 import numpy as np
 
+from fdvla_gym.envs.env import ContactRichEnv
 from fdvla_gym.envs.tasks.base import DOWN_QUAT, Expert, Task
 
 HOUSING_HALF = (0.04, 0.04, 0.025)
 CAP_RADIUS = 0.022
-CAP_HALF_HEIGHT = 0.01
-CAP_PROTRUSION = 0.015  # cap top above the housing top at rest
-TRAVEL_BEYOND_LATCH_M = 0.004  # hard stop below the latch
-LATCH_DEPTH_M = 0.009  # nominal; the real latch depth is hidden and randomised
-LATCH_DEPTH_RANGE = (0.006, 0.012)
-LATCHED_SPRING_N_PER_M = 150.0  # weak spring below the latch
-DETENT_N = 3.0  # extra resistance just before the latch gives
-PRELOAD_N = 3.0
-NOMINAL_STIFFNESS = 800.0
-STIFFNESS_RANGE = (300.0, 2000.0)  # N/m, the hidden parameter force reveals
+CAP_HALF_HEIGHT = 0.02
+CAP_PROTRUSION = 0.04  # mushroom cap top above the housing top at rest (room for travel)
 CAP_MASS = 0.1
 CAP_DAMPING = 4.0  # N s/m
+# Hidden mechanics (per episode). The latch gives at LATCH_FORCE_RANGE, reached at the latch
+# depth; the button sits in a sheet-metal panel whose stiffness is in series with the spring.
+LATCH_FORCE_RANGE = (12.0, 45.0)  # N: below the 50 N protective stop, wide across buttons
+LATCH_DEPTH_RANGE = (0.003, 0.015)  # m of spring travel to the latch
+PANEL_STIFFNESS_RANGE = (2000.0, 20000.0)  # N/m, log-uniform (thin to rigid panels)
+PRELOAD_RANGE = (2.0, 5.0)  # N
+DETENT_RANGE = (2.0, 5.0)  # N of extra resistance just before the latch gives
+OVERTRAVEL_M = 0.002  # spring travel from the latch to the hard stop
+HARD_STOP_N_PER_M = 2.0e5
+LATCHED_SPRING_N_PER_M = 150.0  # weak spring below the latch
+MAX_CAP_TRAVEL_M = 0.06  # joint limit (the hard stop is the stiff spring above)
+NOMINAL_LATCH_FORCE = 28.5
+NOMINAL_LATCH_DEPTH = 0.009
+NOMINAL_PANEL_STIFFNESS = 6300.0
+
+
+def _solve_series(pieces, displacement: float, panel_k: float) -> tuple[float, float]:
+    """Spring travel ``x`` and force ``f(x)`` with ``x + f(x) / panel_k = displacement``.
+
+    ``pieces``: ``[(x_start, a, b)]`` with ``f(x) = a + b x`` from ``x_start`` on (increasing).
+    """
+    for i, (x0, a, b) in enumerate(pieces):
+        x = (displacement - a / panel_k) / (1.0 + b / panel_k)
+        x_end = pieces[i + 1][0] if i + 1 < len(pieces) else np.inf
+        if x < x_end:
+            x = max(x, x0)
+            return x, a + b * x
+    raise AssertionError("unreachable: the last piece is unbounded")
 
 
 class PressButtonTask(Task):
-    """Emergency-stop button on a spring (stiffness randomised) that latches past its latch depth.
+    """Emergency-stop button whose latch force is hidden, in a panel whose compliance is hidden.
 
-    Randomisation: button position on the table (x, y), housing height, and the hidden
-    mechanics: spring stiffness (300-2000 N/m), preload, latch depth (6-12 mm); initial TCP pose. Success: the cap is pressed past the latch
-    depth, is still latched (held down, no rebound) and the tool has let go of it (>= 5 mm above).
+    Physics: the cap rides a preloaded spring; its latch gives after the latch depth at the
+    latch force (12-45 N), then the cap snaps 2 mm to a hard stop and stays latched. The housing
+    is mounted in a panel (2-20 kN/m) in series with the spring, so the press depth that reaches
+    a given force varies from button to button by a factor of about four. Why force decides: to
+    latch, the arm must push with the latch force; once the cap is on its hard stop, every
+    further millimetre of press depth adds the series stiffness to the force, and the UR5e's
+    protective stop (50 N) ends the episode. No single press depth both latches every button
+    and stays under the stop; a force-aware press stops at the force drop of the latch giving.
+    Visible cue: the cap's travel (spring + panel). Hidden from the cameras: every mechanical
+    parameter (the rendered scene does not depend on them; a test checks it).
+
+    Randomisation: button x, y, housing height (visible); latch force, latch depth, panel
+    stiffness, preload, detent (hidden); initial TCP pose. Success: latched, cap still down
+    and the tool let go (>= 5 mm clear).
     """
 
     name = "PressButton"
     instruction = "press the emergency stop button"
     tool = "pusher"
+    expert_strategies = ("force", "blind", "deep_press")
 
     def build_scene(self) -> None:
         self.button = self.sim.create_slider_body(
@@ -43,38 +76,47 @@ class PressButtonTask(Task):
             (CAP_RADIUS, CAP_RADIUS, CAP_HALF_HEIGHT),
             cap_offset=HOUSING_HALF[2] + CAP_PROTRUSION - CAP_HALF_HEIGHT,
             cap_mass=CAP_MASS,
-            travel=LATCH_DEPTH_M + TRAVEL_BEYOND_LATCH_M,
+            travel=MAX_CAP_TRAVEL_M,
         )
-        self.latch_depth = LATCH_DEPTH_M
-        self.travel = LATCH_DEPTH_M + TRAVEL_BEYOND_LATCH_M
         self.sim.set_dynamics(self.button, 0, lateralFriction=0.8)
         self.latched = False
         self.max_depth = 0.0
+        self.spring_travel = 0.0
+        self.button_force = 0.0
 
     def reset(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         x = rng.uniform(0.38, 0.55)
         y = rng.uniform(-0.15, 0.15)
         housing_half_height = rng.uniform(0.02, 0.035)
+        latch_force = rng.uniform(*LATCH_FORCE_RANGE)
+        latch_depth = rng.uniform(*LATCH_DEPTH_RANGE)
+        preload = rng.uniform(*PRELOAD_RANGE)
+        detent = rng.uniform(*DETENT_RANGE)
+        lo, hi = np.log(PANEL_STIFFNESS_RANGE)
         self.params = {
             "button_x": x,
             "button_y": y,
             "housing_half_height": housing_half_height,
-            "stiffness": rng.uniform(*STIFFNESS_RANGE),
-            "preload": rng.uniform(2.0, 4.0),
-            "latch_depth": rng.uniform(*LATCH_DEPTH_RANGE),
+            "latch_force": latch_force,
+            "latch_depth": latch_depth,
+            "preload": preload,
+            "detent": detent,
+            "stiffness": (latch_force - preload - detent) / latch_depth,
+            "panel_stiffness": float(np.exp(rng.uniform(lo, hi))),
         }
-        self.latch_depth = self.params["latch_depth"]
-        self.travel = self.latch_depth + TRAVEL_BEYOND_LATCH_M
-        # the housing sits on the table; a taller housing is modelled by raising the body
-        base_z = housing_half_height
+        self.latch_depth = latch_depth
         self.sim.reset_body_pose(
-            self.button, (x, y, base_z + (housing_half_height - HOUSING_HALF[2]))
+            self.button, (x, y, housing_half_height + (housing_half_height - HOUSING_HALF[2]))
         )
-        self.sim.set_dynamics(self.button, 0, jointLowerLimit=-self.travel, jointUpperLimit=0.0)
+        self.sim.set_dynamics(
+            self.button, 0, jointLowerLimit=-MAX_CAP_TRAVEL_M, jointUpperLimit=0.0
+        )
         self.sim.reset_joints(self.button, [0], [0.0])
         self.sim.release_joint(self.button, 0)
         self.latched = False
         self.max_depth = 0.0
+        self.spring_travel = 0.0
+        self.button_force = 0.0
         start = np.array(
             [x + rng.uniform(-0.1, 0.1), y + rng.uniform(-0.1, 0.1), rng.uniform(0.2, 0.28)]
         )
@@ -83,6 +125,7 @@ class PressButtonTask(Task):
     # ------------------------------------------------------------------ physics
 
     def depth(self) -> float:
+        """Cap travel below its rest position (spring + panel deflection) [m]."""
         return -self.sim.joint_position(self.button, 0)[0]
 
     def cap_top_z(self) -> float:
@@ -90,24 +133,38 @@ class PressButtonTask(Task):
         pos, _ = self.sim.body_pose(self.button)
         return float(pos[2] + HOUSING_HALF[2] + CAP_PROTRUSION)
 
+    def _spring_pieces(self) -> list[tuple[float, float, float]]:
+        """The spring force f(x) = a + b x on [x_start, next x_start) (see _solve_series)."""
+        prm, latch = self.params, self.latch_depth
+        h = latch + OVERTRAVEL_M  # the hard stop: f = LK * overtravel + HS * (x - h)
+        stop = (h, LATCHED_SPRING_N_PER_M * OVERTRAVEL_M - HARD_STOP_N_PER_M * h, HARD_STOP_N_PER_M)
+        if self.latched:
+            return [(latch, -LATCHED_SPRING_N_PER_M * latch, LATCHED_SPRING_N_PER_M), stop]
+        k, pre, det = prm["stiffness"], prm["preload"], prm["detent"]
+        ramp = det / (0.4 * latch)
+        return [(0.0, pre, k), (0.6 * latch, pre - ramp * 0.6 * latch, k + ramp)]
+
     def on_physics_step(self) -> None:
         depth, velocity = self.sim.joint_position(self.button, 0)
         depth = -depth
         self.max_depth = max(self.max_depth, depth)
-        latch = self.latch_depth
-        if not self.latched and depth >= latch:
+        panel = self.params["panel_stiffness"]
+        if not self.latched and depth <= self.params["preload"] / panel:
+            x, force = 0.0, panel * max(depth, 0.0)  # below the preload only the panel gives
+        else:
+            x, force = _solve_series(self._spring_pieces(), depth, panel)
+        if not self.latched and x >= self.latch_depth:
             self.latched = True
             # the latch: the cap can no longer come back above the latch depth
             self.sim.set_dynamics(
-                self.button, 0, jointLowerLimit=-self.travel, jointUpperLimit=-latch + 2e-4
+                self.button,
+                0,
+                jointLowerLimit=-MAX_CAP_TRAVEL_M,
+                jointUpperLimit=-self.latch_depth + 2e-4,
             )
-        if self.latched:
-            up_force = LATCHED_SPRING_N_PER_M * max(depth - latch, 0.0)
-        else:
-            k = self.params["stiffness"]
-            detent = DETENT_N * min(max((depth - 0.6 * latch) / (0.4 * latch), 0.0), 1.0)
-            up_force = self.params["preload"] + k * max(depth, 0.0) + detent
-        self.sim.set_joint_force(self.button, 0, up_force - CAP_DAMPING * velocity)
+            x, force = _solve_series(self._spring_pieces(), depth, panel)
+        self.spring_travel, self.button_force = x, force
+        self.sim.set_joint_force(self.button, 0, force - CAP_DAMPING * velocity)
 
     # ------------------------------------------------------------------ outcome
 
@@ -137,20 +194,25 @@ class PressButtonTask(Task):
             "button_depth_m": self.depth(),
             "button_latched": bool(self.latched),
             "max_button_depth_m": self.max_depth,
-            "button_stiffness": self.params.get("stiffness", 0.0),
+            "button_force_n": self.button_force,
+            "latch_force_n": self.params.get("latch_force", 0.0),
             "latch_depth_m": self.latch_depth,
+            "panel_stiffness": self.params.get("panel_stiffness", 0.0),
         }
 
-    def make_expert(self, rng: np.random.Generator, use_force: bool = True) -> Expert:
-        return PressButtonExpert(self, rng, use_force)
+    def make_expert(self, rng: np.random.Generator, strategy: str = "force") -> Expert:
+        return PressButtonExpert(self, rng, strategy)
 
 
 class PressButtonExpert(Expert):
-    """Approach, press, release.
+    """Approach the visible cap, press, release.
 
-    With force: keep lowering the target slowly while watching the measured push force; the
-    latch giving shows as a sudden force drop, then let go. Open loop: press to the depth the
-    nominal spring needs, then let go.
+    ``force``: lower the target slowly (more slowly as the push force nears the protective
+    stop) while watching the measured push force; the latch giving shows as a sudden force
+    drop, then let go. ``blind`` (strongest force-blind): press to the depth below the visible
+    cap top that latches the most buttons of the task's hidden-parameter distribution without
+    the stop (:func:`best_blind_press_depth`, computed from the prior), hold, let go.
+    ``deep_press``: press deep enough to latch the stiffest button and panel, then let go.
     """
 
     def reset(self) -> None:
@@ -158,9 +220,14 @@ class PressButtonExpert(Expert):
         self.peak_force = 0.0
         self.press_offset = 0.0
         self.speed = self.rng.uniform(0.009, 0.014)
-        self.press_rate = self.rng.uniform(0.0012, 0.0018)
+        self.press_rate = self.rng.uniform(0.0004, 0.0006)
         self.aim = self.rng.normal(0.0, 0.002, size=2)
         self.hold_steps = 0
+        self.baseline = 0.0
+        if self.strategy == "blind":
+            self.goal_depth = best_blind_press_depth()
+        elif self.strategy == "deep_press":
+            self.goal_depth = deep_press_depth()
 
     def act(self, obs: dict) -> np.ndarray:
         task: PressButtonTask = self.task
@@ -177,24 +244,11 @@ class PressButtonExpert(Expert):
             touch[2] = top + 0.002
             action = self.move_toward(touch, 0.006)
             if abs(robot.target_pos[2] - touch[2]) < 0.001:
+                if self.use_force:  # zero the sensor before touching (UR's "zero F/T sensor")
+                    self.baseline = float(task.sensor.measured_window()[:, 2].mean())
                 self.phase = "press"
         elif self.phase == "press":
-            push = -self.contact_force_z()
-            self.peak_force = max(self.peak_force, push)
-            if self.use_force:
-                self.press_offset += self.press_rate
-                gave_way = self.peak_force > 6.0 and push < 0.4 * self.peak_force
-                if gave_way or self.press_offset > 0.045:
-                    self.phase = "release"
-            else:
-                nominal_force = self.task_nominal_latch_force()
-                # target depth for the nominal spring: latch depth + controller deflection + margin
-                goal = LATCH_DEPTH_M + nominal_force / robot.gains.translational_stiffness + 0.001
-                self.press_offset = min(self.press_offset + self.press_rate, goal)
-                if self.press_offset >= goal:
-                    self.hold_steps += 1
-                    if self.hold_steps > 10:
-                        self.phase = "release"
+            self._press_step()
             target = above.copy()
             target[2] = top - self.press_offset
             action = self.move_toward(target, 0.01)
@@ -204,44 +258,93 @@ class PressButtonExpert(Expert):
             action = self.move_toward(target, 0.01)
         return self.orientation_hold(action)
 
-    def task_nominal_latch_force(self) -> float:
-        return 3.0 + NOMINAL_STIFFNESS * LATCH_DEPTH_M + DETENT_N
+    def _press_step(self) -> None:
+        if self.use_force:
+            push = -self.contact_force_z()
+            self.peak_force = max(self.peak_force, push)
+            # slow down near the protective stop: each step adds up to ~stiffness * rate
+            margin = float(np.clip((46.0 - push) / 15.0, 0.15, 1.0))
+            self.press_offset += self.press_rate * margin
+            gave_way = self.peak_force > 8.0 and push < self.peak_force - max(
+                2.5, 0.08 * self.peak_force
+            )
+            if gave_way or self.press_offset > 0.06:
+                self.phase = "release"
+            return
+        self.press_offset = min(self.press_offset + 0.0008, self.goal_depth)
+        if self.press_offset >= self.goal_depth:
+            self.hold_steps += 1
+            if self.hold_steps > 10:
+                self.phase = "release"
 
     def contact_force_z(self) -> float:
         # privileged access to the measured (noisy) sensor window; works in every sensor profile
-        return float(self.task.sensor.measured_window()[-12:, 2].mean())
+        return float(self.task.sensor.measured_window()[-12:, 2].mean()) - self.baseline
 
 
-def _env_class():
-    from fdvla_gym.envs.env import ContactRichEnv
+def _press_depth_window(samples: int = 4000, seed: int = 12345):
+    """Hidden-parameter samples of the prior: (depth that latches, depth that trips the stop).
 
-    class PressButtonEnv(ContactRichEnv):
-        """Press an emergency-stop button until it latches (``fdvla_gym/PressButton-v0``).
+    Quasi-static: depth below the cap top = spring travel + force x (arm + panel compliance).
+    """
+    from fdvla_gym.envs.env import DEFAULT_PROTECTIVE_STOP_N
+    from fdvla_gym.envs.robot import ControllerGains
 
-        **Description.** A UR5e with a rod-shaped pusher must press an e-stop button whose
-        spring stiffness is hidden and randomised, until it latches, then let go. The latch
-        giving way shows in the F/T reading as a sudden drop of the push force.
-
-        **Action space.** ``Box(-1, 1, (7,))``: TCP delta translation (x 1.5 cm), delta rotation
-        axis-angle (x 0.05 rad), gripper (unused by the pusher, reported in the state).
-
-        **Observation space.** ``Dict``: ``images`` {main, wrist} (H, W, 3) uint8; ``state`` (26,);
-        ``force`` (window, 6) (absent with ``force_sensor="none"``); ``instruction``; plus
-        ``depth`` / ``point_cloud`` by ``obs_mode``. See :mod:`fdvla_gym.spec`.
-
-        **Randomisation.** Button x/y, housing height; hidden: spring stiffness 300-2000 N/m,
-        preload 2-4 N, latch depth 6-12 mm; initial TCP pose.
-
-        **Success.** Cap pressed past its latch depth, still latched, tool >= 5 mm clear.
-        Episode ends (terminated) on success; 150 steps (7.5 s) limit.
-
-        **Arguments.** As :class:`~fdvla_gym.envs.env.ContactRichEnv`.
-        """
-
-        def __init__(self, **kwargs):
-            super().__init__(PressButtonTask(), **kwargs)
-
-    return PressButtonEnv
+    rng = np.random.default_rng(seed)
+    force = rng.uniform(*LATCH_FORCE_RANGE, samples)
+    latch = rng.uniform(*LATCH_DEPTH_RANGE, samples)
+    lo, hi = np.log(PANEL_STIFFNESS_RANGE)
+    compliance = 1.0 / ControllerGains().translational_stiffness + 1.0 / np.exp(
+        rng.uniform(lo, hi, samples)
+    )
+    latches = latch + force * compliance
+    trips = latch + OVERTRAVEL_M + DEFAULT_PROTECTIVE_STOP_N * compliance
+    return latches, trips
 
 
-PressButtonEnv = _env_class()
+def best_blind_press_depth() -> float:
+    """The press depth below the visible cap top that succeeds on most of the prior [m]."""
+    latches, trips = _press_depth_window()
+    grid = np.linspace(0.0, 0.08, 801)
+    rate = [np.mean((latches <= d) & (d <= trips)) for d in grid]
+    return float(grid[int(np.argmax(rate))])
+
+
+def deep_press_depth() -> float:
+    """A press depth that latches every button of the prior (99th percentile + 1 mm) [m]."""
+    latches, _ = _press_depth_window()
+    return float(np.percentile(latches, 99) + 0.001)
+
+
+class PressButtonEnv(ContactRichEnv):
+    """Press an emergency-stop button until it latches (``fdvla_gym/PressButton-v1``).
+
+    **Description.** A UR5e with a rod-shaped pusher must press an e-stop button until it
+    latches, then let go. The latch force (12-45 N) and the panel's compliance are hidden, so
+    the depth that latches the button without tripping the 50 N protective stop differs from
+    button to button; the latch giving shows in the F/T reading as a sudden drop of the push
+    force. See :class:`PressButtonTask` for the physics.
+
+    **Action space.** ``Box(-1, 1, (7,))``: TCP delta translation (x 1.5 cm), delta rotation
+    axis-angle (x 0.05 rad), gripper (unused by the pusher, reported in the state).
+
+    **Observation space.** ``Dict``: ``images`` {main, wrist} (H, W, 3) uint8; ``state``
+    (26,) or (20,) with ``joint_torque="none"``; ``force`` (window, 6) (absent with
+    ``force_sensor="none"``); ``instruction``; plus ``depth`` / ``point_cloud`` by ``obs_mode``.
+
+    **Cameras.** The button (housing + cap) covers about 100 pixels of the main camera at 64²
+    (about 400 at 128²); the wrist camera sees the cap and its travel.
+
+    **Randomisation.** Button x/y, housing height; hidden: latch force, latch depth 3-15 mm,
+    panel stiffness 2-20 kN/m, preload, detent; initial TCP pose.
+
+    **Success.** Cap latched, still down, tool >= 5 mm clear. The episode ends (terminated) on
+    success or a protective stop (failure); 150 steps (7.5 s) limit.
+
+    **Arguments.** As :class:`~fdvla_gym.envs.env.ContactRichEnv`.
+    """
+
+    max_episode_steps = 150
+
+    def __init__(self, **kwargs):
+        super().__init__(PressButtonTask(), **kwargs)
