@@ -135,6 +135,7 @@ class DeployRuntime:
             wait_budget_s=min(0.02, 0.4 * self.period),
         )  # fmt: skip
         self.link = _Link(policy)
+        self._link_up = True
 
     def run(self, episodes: int, seed_start: int = 0) -> list[EpisodeResult]:
         """``episodes`` episodes on seeds ``seed_start, seed_start + 1, ...``; stops after a latch."""
@@ -178,13 +179,13 @@ class DeployRuntime:
         return result
 
     def _loop(self, result: EpisodeResult, bar: Any) -> None:
-        t0, tick, link_was_up = self.clock(), 0, True
+        t0, tick = self.clock(), 0
+        self._link_up = True
         while True:
             tick_start = self.clock()
             obs = self.robot.get_observation()
             n_events = len(getattr(self.robot, "events", ()))
-            step, link_up = self._policy_step(obs, tick, result, link_was_up)
-            link_was_up = link_up
+            step = self._policy_step(obs, tick, result)
             sent = self.robot.send_action(step.action)
             status = self.robot.status()
             self._record(result, obs, step, sent, status, tick_start, n_events)
@@ -207,31 +208,46 @@ class DeployRuntime:
         latched = getattr(self.robot, "latched", None)
         result.latched = None if latched is None else latched.kind
 
-    def _policy_step(
-        self, obs: dict[str, Any], tick: int, result: EpisodeResult, was_up: bool
-    ) -> tuple[ExecutorStep, bool]:
+    def _policy_step(self, obs: dict[str, Any], tick: int, result: EpisodeResult) -> ExecutorStep:
         from fdvla_gym.deploy.client import DeployConnectionError
 
         if self.link.up():
-            if not was_up:
+            if not self._link_up:
                 self.executor.reset()  # a fresh queue after a reconnect
+                self._link_up = True
             try:
                 step = self.executor.step(obs, tick)
             except DeployConnectionError as err:
                 step = ExecutorStep(self.robot.hold_action(), tick, "hold", error=str(err))
             if step.error is None or self.link.up():
-                return step, True
-        if was_up:  # the link just went down: stop now, then keep holding
+                return step
+        self._link_lost(result)
+        self.link.retry()
+        return ExecutorStep(self.robot.hold_action(), tick, "hold", error="policy link down")
+
+    def _link_lost(self, result: EpisodeResult) -> None:
+        """First sight of a lost policy link: stop the robot now; the loop then holds still."""
+        if self._link_up:
+            self._link_up = False
             self.robot.stop()
             result.stop_times.append(time.monotonic())
             result.link_losses += 1
             self.executor.reset()
-        self.link.retry()
-        return ExecutorStep(self.robot.hold_action(), tick, "hold", error="policy link down"), False
+
+    def _sleep_until(self, due: float, result: EpisodeResult) -> None:
+        """Sleep to ``due``, watching a remote link every 5 ms (a loss stops the robot at once)."""
+        while True:
+            now = self.clock()
+            if now >= due:
+                return
+            if self.link.remote and self._link_up and not self.link.up():
+                self._link_lost(result)
+            time.sleep(min(0.005, due - now) if self.link.remote else due - now)
 
     def _next_tick(
         self, tick: int, t0: float, result: EpisodeResult, step: ExecutorStep
     ) -> tuple[int, float]:
+        """The next tick index (skipping ticks the loop fell behind on) and the clock origin."""
         tick += 1
         if not self.realtime:
             return tick, t0
@@ -243,8 +259,7 @@ class DeployRuntime:
             result.overruns += 1
             tick = int(math.floor((now - t0) / self.period))
             due = t0 + tick * self.period
-        if due > now:
-            time.sleep(due - now)
+        self._sleep_until(due, result)
         return tick, t0
 
     def _record(self, result: EpisodeResult, obs: dict, step: ExecutorStep, sent: np.ndarray,

@@ -122,7 +122,7 @@ def test_killing_the_server_stops_the_robot_within_one_period_and_the_client_rec
     result = box["result"]
     assert result.link_losses == 1
     assert robot.stop_times, "the robot was never stopped"
-    assert robot.stop_times[0] - t_kill <= period + 0.015, (
+    assert robot.stop_times[0] - t_kill <= period, (
         f"stopped {1e3 * (robot.stop_times[0] - t_kill):.0f} ms after the kill"
     )
     moving_after = [a for t, a in robot.sent[sent_while_down:] if a[0] > 0]
