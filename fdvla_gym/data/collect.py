@@ -181,6 +181,7 @@ def collect(
     progress: bool = True,
     *,
     force_sensor: str = "ur5e",
+    joint_torque: str = "ur5e",
     record_depth: bool = False,
     env_factory: Callable[..., Any] | None = None,
 ) -> dict[str, Any]:
@@ -195,7 +196,8 @@ def collect(
         seed_start: first env seed of a new dataset. Episode ``k`` uses the next untried seed;
             failed episodes are dropped (and counted), each saved episode stores its seed in the
             episodes table column ``seed``.
-        appearance, image_size, obs_mode, force_sensor: passed to ``gym.make``.
+        appearance, image_size, obs_mode, force_sensor, joint_torque: passed to ``gym.make``;
+            both sensor profiles and the state names are recorded in ``meta/info.json``.
         force_window: passed to ``gym.make`` when given (default: the env's window).
         max_attempts: the most episodes tried in this call (default ``max(10, 3 * needed)``).
         progress: tqdm progress bar (episodes/s, success so far).
@@ -233,7 +235,12 @@ def collect(
         existing_eps = meta.total_episodes
         stored = dict(meta.info.get("fdvla_gym") or {})
         seeds = [int(s) for s in meta.episodes["seed"]] if "seed" in meta.episodes else []
-        settings = {"env_id": env_id, "appearance": appearance, "force_sensor": force_sensor}
+        settings = {
+            "env_id": env_id,
+            "appearance": appearance,
+            "force_sensor": force_sensor,
+            "joint_torque": joint_torque,
+        }
         clash = {k: (stored[k], v) for k, v in settings.items() if k in stored and stored[k] != v}
         if clash:
             raise DatasetError(
@@ -275,6 +282,7 @@ def collect(
         "image_size": image_size,
         "appearance": appearance,
         "force_sensor": force_sensor,
+        "joint_torque": joint_torque,
     }
     if force_window is not None:
         make_kwargs["force_window"] = force_window
@@ -295,6 +303,9 @@ def collect(
             obs, info = env.reset(seed=seed)
             if writer is None:
                 features = features_from_observation(obs, info, record_depth=record_depth)
+                state_names = getattr(env.unwrapped, "state_names", None)
+                if state_names is not None:
+                    features[spec.STATE_FEATURE]["names"] = list(state_names)
                 writer = LeRobotV3Writer.open_or_create(out, spec.CONTROL_HZ, ROBOT_TYPE, features)
             expert = env.unwrapped.make_expert(seed=seed)
             expert.reset()
@@ -314,6 +325,8 @@ def collect(
                 appearance=appearance,
                 obs_mode=obs_mode,
                 force_sensor=force_sensor,
+                joint_torque=joint_torque,
+                state_names=list(getattr(env.unwrapped, "state_names", spec.STATE_NAMES)),
                 next_seed=seed + 1,
             )
             if success:
