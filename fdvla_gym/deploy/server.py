@@ -96,7 +96,9 @@ class PolicyServer:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, timeout_s: float = 10.0) -> PolicyServer:
-        """Start listening in a daemon thread; returns once the socket is bound."""
+        """Start listening in a daemon thread; returns once the socket is bound (idempotent)."""
+        if self._thread is not None and self._thread.is_alive():
+            return self
         if self.host not in LOOPBACK_HOSTS and not self.api_key:
             log.warning(
                 "serving on %s without an API key: anyone on the network can drive it", self.host

@@ -242,3 +242,15 @@ def test_connection_refused_names_the_url():
 def test_scripted_agent_cannot_be_served():
     with pytest.raises(ValueError, match="privileged"):
         agent_factory("scripted")
+
+
+def test_serve_forever_after_start_keeps_serving_until_stopped():
+    server = PolicyServer(agent_factory("random"), port=0).start()
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    time.sleep(0.6)  # serve_forever must not have started (and torn down) a second server
+    with RemoteAgent(server.url) as remote:
+        assert remote.act({}).shape == (spec.ACTION_DIM,)
+    server.stop()
+    thread.join(5)
+    assert not thread.is_alive()
