@@ -460,6 +460,60 @@ def _check_retention(keep_last: int | None, keep_every: int | None) -> None:
         raise ValueError(f"keep_every must be >= 0, got {keep_every}")
 
 
+def _optim_config(
+    agent: Any, steps: int, overrides: Mapping[str, Any]
+) -> tuple[dict[str, Any], int, int]:
+    """Optimiser settings (agent's, then non-None ``overrides``), warm-up and decay steps."""
+    cfg = _settings(agent)
+    cfg.update({k: v for k, v in overrides.items() if v is not None})
+    if overrides.get("warmup_steps") is None and overrides.get("decay_steps") is None:
+        # agent defaults: fit them to this run
+        warm, decay = scaled_schedule(steps, int(cfg["warmup_steps"]), int(cfg["decay_steps"]))
+    else:
+        warm, decay = int(cfg["warmup_steps"]), int(cfg["decay_steps"])
+    return cfg, warm, decay
+
+
+def _make_optimizer(
+    agent: Any, cfg: Mapping[str, Any], warm: int, decay: int
+) -> tuple[list[torch.nn.Parameter], torch.optim.Optimizer, Any]:
+    """AdamW over the agent's trainable parameters and its cosine-with-warm-up scheduler."""
+    params = list(agent.trainable_parameters())
+    if not params:
+        raise ValueError("the agent has no trainable parameters")
+    optimizer = torch.optim.AdamW(params, lr=float(cfg["lr"]), betas=tuple(cfg["betas"]),
+                                  weight_decay=float(cfg["weight_decay"]))  # fmt: skip
+    schedule = CosineWithWarmup(warm, decay, float(cfg["lr"]), float(cfg["decay_lr"]))
+    return params, optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+
+
+def _write_log(log_path: Path, rows: list[dict[str, Any]]) -> None:
+    """Rewrite the CSV loss log atomically (columns: union of the rows' keys, in order)."""
+    if not rows:
+        return
+    fields: list[str] = []
+    for r in rows:
+        fields.extend(k for k in r if k not in fields)
+    tmp = log_path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(log_path)
+
+
+def _publish_checkpoint(tmp: Path, final: Path) -> None:
+    """Rename a complete checkpoint into place and point ``last`` at it (atomic swaps)."""
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    link_tmp = final.parent / f".last-{final.name}"
+    if link_tmp.is_symlink() or link_tmp.exists():
+        link_tmp.unlink()
+    os.symlink(final.name, link_tmp)
+    os.replace(link_tmp, final.parent / LAST_LINK)
+
+
 def _save_training_state(state_dir: Path, optimizer: Any, scheduler: Any) -> dict[str, Any]:
     """Write optimizer, scheduler and RNG state; returns their manifest (size, sha256)."""
     opt_t, opt_meta = optimizer_state_to_files(optimizer.state_dict())
@@ -550,15 +604,9 @@ def train(
         # data loader or the simulator makes tiny ops up to ~100x slower; set OMP_NUM_THREADS
         # to use more threads on an idle many-core machine
         torch.set_num_threads(1)
-    cfg = _settings(agent)
-    for name, value in dict(lr=lr, weight_decay=weight_decay, betas=betas, grad_clip_norm=grad_clip_norm,
-                            warmup_steps=warmup_steps, decay_steps=decay_steps, decay_lr=decay_lr).items():  # fmt: skip
-        if value is not None:
-            cfg[name] = value
-    if warmup_steps is None and decay_steps is None:  # agent defaults: fit them to this run
-        warm, decay = scaled_schedule(steps, int(cfg["warmup_steps"]), int(cfg["decay_steps"]))
-    else:
-        warm, decay = int(cfg["warmup_steps"]), int(cfg["decay_steps"])
+    cfg, warm, decay = _optim_config(agent, steps, dict(lr=lr, weight_decay=weight_decay, betas=betas,
+                                     grad_clip_norm=grad_clip_norm, warmup_steps=warmup_steps,
+                                     decay_steps=decay_steps, decay_lr=decay_lr))  # fmt: skip
     save_every = save_every or max(1, steps)
 
     torch.manual_seed(seed + acc.process_index)
@@ -568,17 +616,7 @@ def train(
     if hasattr(agent, "to"):
         agent.to(acc.device)
     module = _module(agent)
-    params = [p for p in agent.trainable_parameters()]
-    if not params:
-        raise ValueError("the agent has no trainable parameters")
-    optimizer = torch.optim.AdamW(
-        params,
-        lr=float(cfg["lr"]),
-        betas=tuple(cfg["betas"]),
-        weight_decay=float(cfg["weight_decay"]),
-    )
-    schedule = CosineWithWarmup(warm, decay, float(cfg["lr"]), float(cfg["decay_lr"]))
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+    params, optimizer, scheduler = _make_optimizer(agent, cfg, warm, decay)
 
     start = 0
     elapsed_before_s = 0.0  # training time of the runs this one resumes
@@ -608,17 +646,8 @@ def train(
                 log_rows = [r for r in csv.DictReader(f) if int(r["step"]) <= start]
 
     def write_log() -> None:
-        if not acc.is_main_process or not log_rows:
-            return
-        fields: list[str] = []
-        for r in log_rows:
-            fields.extend(k for k in r if k not in fields)
-        tmp = log_path.with_suffix(".csv.tmp")
-        with tmp.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=fields)
-            w.writeheader()
-            w.writerows(log_rows)
-        tmp.replace(log_path)
+        if acc.is_main_process:
+            _write_log(log_path, log_rows)
 
     def checkpoint(step: int) -> Path:
         ckpt_root = out_dir / CHECKPOINTS_DIR
@@ -637,14 +666,7 @@ def train(
                              warmup_steps=warm, decay_steps=decay, elapsed_s=elapsed(),
                              dataset=dataset_id, files=files),
                         tmp / STATE_DIR / "train.json")  # fmt: skip
-            if final.exists():
-                shutil.rmtree(final)
-            os.replace(tmp, final)
-            link_tmp = ckpt_root / f".last-{step:06d}"
-            if link_tmp.is_symlink() or link_tmp.exists():
-                link_tmp.unlink()
-            os.symlink(final.name, link_tmp)
-            os.replace(link_tmp, ckpt_root / LAST_LINK)
+            _publish_checkpoint(tmp, final)
             prune_checkpoints(ckpt_root, keep_last, keep_every, protect=final)
             write_log()
         acc.wait_for_everyone()
