@@ -126,6 +126,10 @@ class ChunkExecutor:
         if self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)
 
+    def will_block(self) -> bool:
+        """True when the next :meth:`step` waits for the policy (sync mode, queue used up)."""
+        return self.mode == "sync" and not self.queue
+
     # ------------------------------------------------------------------ per tick
     def step(self, obs: Mapping[str, Any], tick: int) -> ExecutorStep:
         """The action for control tick ``tick`` given the newest observation ``obs``."""

@@ -62,6 +62,8 @@ class EpisodeRecorder:
     def __init__(
         self, root: str | Path, fps: int = spec.CONTROL_HZ, robot_type: str = "ur5e"
     ) -> None:
+        from fdvla_gym.data import writer  # noqa: F401  (import the parquet stack now, not mid-episode)
+
         self.root, self.fps, self.robot_type = Path(root), int(fps), robot_type
         self.writer: Any = None
         self.features: dict[str, dict[str, Any]] | None = None

@@ -11,6 +11,10 @@ Subscribers (``on_episode_start(info)``, ``on_step(record)``, ``on_episode_end(r
 everything; :class:`EpisodeRecorder` is the one that writes a LeRobot v3 dataset. The hooks are
 the same shape a shared rollout module would offer, so this loop can move there unchanged.
 
+The safety watchdog watches this loop. In ``sync`` mode it is paused while the loop waits for a
+chunk on purpose (the robot holds still; the client's request timeout bounds the wait) and
+re-armed by the next action.
+
 Losing the policy server (the websocket closes, or a request fails) stops the robot at once,
 holds still, and retries the connection in the background; the queue restarts on reconnect.
 An episode ends when the robot says ``done``, after ``max_steps``, or when the safety layer
@@ -164,6 +168,7 @@ class DeployRuntime:
         )
         bar = _progress_bar(self.max_steps, seed) if self.progress else None
         started = self.clock()
+        n_events = len(getattr(self.robot, "events", ()))
         try:
             self._loop(result, bar)
         except BaseException:
@@ -175,6 +180,7 @@ class DeployRuntime:
             if isinstance(self.robot, SafetyLayer):
                 self.robot.idle()
         result.wall_time_s = self.clock() - started
+        result.events = list(getattr(self.robot, "events", ())[n_events:])  # incl. between ticks
         self._emit("on_episode_end", result)
         return result
 
@@ -215,6 +221,8 @@ class DeployRuntime:
             if not self._link_up:
                 self.executor.reset()  # a fresh queue after a reconnect
                 self._link_up = True
+            if self.executor.will_block() and isinstance(self.robot, SafetyLayer):
+                self.robot.idle()  # sync: the loop waits for the policy on purpose (robot holds)
             try:
                 step = self.executor.step(obs, tick)
             except DeployConnectionError as err:

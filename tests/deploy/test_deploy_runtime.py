@@ -192,3 +192,33 @@ def test_deployed_episodes_are_recorded_as_a_lerobot_v3_dataset(tmp_path):
         ds.column("action.raw")[:6], np.stack(results[0].raw_actions), atol=1e-7
     )
     assert ds.column("deploy.safety").shape == (12, len(info["features"]["deploy.safety"]["names"]))
+
+
+class _SlowChunks(_Quick):
+    def act_chunk(self, obs):
+        time.sleep(0.3)
+        return np.full((3, spec.ACTION_DIM), 0.1, np.float32)
+
+
+def test_sync_waits_for_a_slow_policy_without_tripping_the_watchdog():
+    robot = KinematicRobot()
+    safe = SafetyLayer(robot, SafetyLimits(cone_axis=(0, 0, -1), watchdog_timeout_s=0.1))
+    runtime = DeployRuntime(_SlowChunks(), safe, mode="sync", realtime=True, max_steps=7)
+    result = runtime.run_episode(seed=0)
+    assert result.latched is None and result.steps == 7 and len(robot.sent) == 7
+    safe.close()
+
+
+def test_a_hung_control_loop_trips_the_watchdog():
+    class Hang:
+        def on_step(self, record):
+            if record.tick == 2:
+                time.sleep(0.4)
+
+    robot = KinematicRobot()
+    safe = SafetyLayer(robot, SafetyLimits(cone_axis=(0, 0, -1), watchdog_timeout_s=0.1))
+    runtime = DeployRuntime(_Quick(), safe, realtime=True, max_steps=20, subscribers=[Hang()])
+    result = runtime.run_episode(seed=0)
+    assert result.latched == "watchdog" and result.steps == 3 and len(robot.sent) == 3
+    assert [e.kind for e in result.events] == ["watchdog"]
+    safe.close()
