@@ -224,9 +224,13 @@ def _success(task: str, checkpoint: str | None, episodes: int, obs_s: float, act
     robot = SafetyLayer(sim)
     agent = agent or agents.make("scripted", env=sim.env)
     runtime = DeployRuntime(agent, robot, mode="sync", realtime=False)
-    results = runtime.run(episodes, seed_start=EVAL_SEED_START)
+    successes = 0
+    for i in range(episodes):
+        successes += runtime.run_episode(EVAL_SEED_START + i).success
+        if robot.latched is not None:  # e.g. a protective stop: counted as a failure, re-armed
+            robot.rearm()
     robot.close()
-    return sum(r.success for r in results) / episodes
+    return successes / episodes
 
 
 def bench_sweep(task: str, checkpoint: str | None, episodes: int, levels: list[float]) -> dict:

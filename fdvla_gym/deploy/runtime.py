@@ -209,6 +209,8 @@ class DeployRuntime:
             if self.max_steps is not None and result.steps >= self.max_steps:
                 break
             tick, t0 = self._next_tick(tick, t0, result, step)
+        if isinstance(self.robot, SafetyLayer):
+            self.robot.check_faults()  # e.g. the episode ended in a protective stop
         st = self.robot.status()
         result.success = bool(st.get("is_success", False))
         latched = getattr(self.robot, "latched", None)

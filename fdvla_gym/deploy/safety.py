@@ -213,6 +213,13 @@ class SafetyLayer(Robot):
                 return self.robot.hold_action()
             return self.robot.send_action(safe)
 
+    def check_faults(self) -> SafetyEvent | None:
+        """Latch now if the robot reports a protective / emergency stop or a lost link."""
+        with self._lock:
+            if self.latched is None:
+                self._check_faults()
+            return self.latched
+
     def _check_faults(self) -> None:
         st = self.robot.status()
         for fault in ("protective_stop", "emergency_stop"):

@@ -222,3 +222,21 @@ def test_a_hung_control_loop_trips_the_watchdog():
     assert result.latched == "watchdog" and result.steps == 3 and len(robot.sent) == 3
     assert [e.kind for e in result.events] == ["watchdog"]
     safe.close()
+
+
+def test_an_episode_ending_in_a_protective_stop_latches_the_safety_layer():
+    robot = KinematicRobot()
+    safe = SafetyLayer(robot, SafetyLimits(cone_axis=(0, 0, -1)))
+
+    class StopsAtThree(_Quick):
+        n = 0
+
+        def act(self, obs):
+            StopsAtThree.n += 1
+            if StopsAtThree.n == 3:
+                robot.faults["protective_stop"] = True
+            return super().act(obs)
+
+    result = DeployRuntime(StopsAtThree(), safe, realtime=False, max_steps=3).run_episode(seed=0)
+    assert result.latched == "robot_fault" and safe.latched.detail == "protective_stop"
+    safe.close()
