@@ -197,6 +197,7 @@ def resolve_robot(args: argparse.Namespace, obs_spec: dict[str, Any]) -> tuple[A
         robot = SimRobot(
             target, obs_mode=obs_spec.get("obs_mode", "rgb"), image_size=int(obs_spec.get("image_size", 128)),
             force_sensor=args.force_sensor, max_episode_steps=args.max_steps,
+            env_kwargs={"joint_torque": obs_spec.get("joint_torque", "ur5e")},
             observation_latency_s=args.observation_latency_ms / 1e3,
             action_delay_s=args.action_delay_ms / 1e3, frame_drop_prob=args.frame_drop,
         )  # fmt: skip
@@ -224,6 +225,7 @@ def _ur5e(args: argparse.Namespace, host: str, obs_spec: dict[str, Any]) -> Any:
     robot = UR5eRTDERobot(
         host, cameras=cameras, instruction=_instruction(args.task),
         force_window=None if args.force_sensor == "none" else 24,
+        state_names=obs_spec.get("state_names"),
     )  # fmt: skip
     robot.connect()
     return robot
