@@ -227,7 +227,8 @@ def _success(task: str, checkpoint: str | None, episodes: int, obs_s: float, act
     successes = 0
     for i in range(episodes):
         successes += runtime.run_episode(EVAL_SEED_START + i).success
-        if robot.latched is not None:  # e.g. a protective stop: counted as a failure, re-armed
+        if robot.latched is not None:  # e.g. a protective stop: a failure; clear it and re-arm
+            sim.reset(seed=None)  # what a person does on the pendant before re-arming
             robot.rearm()
     robot.close()
     return successes / episodes
