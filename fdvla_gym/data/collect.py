@@ -282,8 +282,9 @@ def collect(
         "image_size": image_size,
         "appearance": appearance,
         "force_sensor": force_sensor,
-        "joint_torque": joint_torque,
     }
+    if joint_torque != "ur5e":  # the env's default; custom env factories need not know it
+        make_kwargs["joint_torque"] = joint_torque
     if force_window is not None:
         make_kwargs["force_window"] = force_window
     factory = env_factory or _gym_make

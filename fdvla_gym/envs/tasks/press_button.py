@@ -332,8 +332,8 @@ class PressButtonEnv(ContactRichEnv):
     (26,) or (20,) with ``joint_torque="none"``; ``force`` (window, 6) (absent with
     ``force_sensor="none"``); ``instruction``; plus ``depth`` / ``point_cloud`` by ``obs_mode``.
 
-    **Cameras.** The button (housing + cap) covers about 100 pixels of the main camera at 64²
-    (about 400 at 128²); the wrist camera sees the cap and its travel.
+    **Cameras.** The main camera frames the bench (not the whole arm); the wrist camera sits
+    beside the pusher and sees the cap and its travel. (Pixel coverage per size not yet measured.)
 
     **Randomisation.** Button x/y, housing height; hidden: latch force, latch depth 3-15 mm,
     panel stiffness 2-20 kN/m, preload, detent; initial TCP pose.
