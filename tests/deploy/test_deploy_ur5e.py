@@ -239,3 +239,49 @@ def test_fake_connection_failure_is_the_same_clean_error():
     robot = UR5eRTDERobot("127.0.0.1", control_factory=fake.factory, receive_factory=fake.factory)
     with pytest.raises(DeployConnectionError, match=r"127\.0\.0\.1:30004"):
         robot.connect()
+
+
+def test_opencv_camera_crops_resizes_and_converts_bgr_lazily(monkeypatch):
+    import sys
+    import types
+
+    from fdvla_gym.deploy.robots.camera import OpenCVCamera
+
+    frame = np.zeros((48, 64, 3), np.uint8)
+    frame[:, :, 0] = 200  # blue in OpenCV's BGR order
+    frame[:, :8] = 0  # the left border, cropped away
+
+    class Capture:
+        def __init__(self, source):
+            self.source, self.released = source, False
+
+        def isOpened(self):  # noqa: N802
+            return True
+
+        def read(self):
+            return True, frame
+
+        def release(self):
+            self.released = True
+
+    fake_cv2 = types.SimpleNamespace(
+        VideoCapture=Capture, INTER_AREA=3,
+        resize=lambda img, size, interpolation: img[: size[1], : size[0]],
+    )  # fmt: skip
+    camera = OpenCVCamera(0, size=32)
+    assert camera._cap is None  # nothing opened (cv2 not even imported) before the first read
+    monkeypatch.setitem(sys.modules, "cv2", fake_cv2)
+    img = camera.read()
+    assert img.shape == (32, 32, 3) and img.dtype == np.uint8
+    assert (img[..., 2] == 200).all() and (img[..., 0] == 0).all()  # RGB now; border cropped
+    camera.close()
+
+
+def test_opencv_camera_without_opencv_is_a_clear_error(monkeypatch):
+    import sys
+
+    from fdvla_gym.deploy.robots.camera import OpenCVCamera
+
+    monkeypatch.setitem(sys.modules, "cv2", None)
+    with pytest.raises(ImportError, match="opencv-python-headless"):
+        OpenCVCamera(0).read()

@@ -153,6 +153,7 @@ class SimRobot(Robot):
             "emergency_stop": False,
             "stopped": bool(st.get("stopped", False)),
             "gripper": float(self.env.unwrapped.robot.gripper),
+            "observation_age_s": self.latency_steps / self.control_hz,
             **{
                 k: st[k]
                 for k in ("terminated", "truncated", "reward", "return", "steps")
