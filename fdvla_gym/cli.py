@@ -11,7 +11,7 @@ import argparse
 import json
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures.process import BrokenProcessPool
 
 from fdvla_gym.spec import APPEARANCE_MODES, FORCE_SENSOR_PROFILES
@@ -73,7 +73,7 @@ def _check_rl_out(out: str, overwrite: bool) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from fdvla_gym.train import _check_trainable
+    from fdvla_gym.train import check_trainable
 
     if args.agent in RL_AGENTS:
         if not args.task:
@@ -95,7 +95,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         )
         print(f"saved {args.agent} checkpoint to {out}")
         return 0
-    _check_trainable(args.agent)
+    check_trainable(args.agent)
     if not args.data:
         raise SystemExit(
             f"error: --data is required to train {args.agent!r} (a dataset from 'fdvla-gym collect')"
@@ -193,7 +193,9 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def _int_at_least(low: int):
+def _int_at_least(low: int) -> Callable[[str], int]:
+    """An argparse ``type``: an integer >= ``low``, else a one-line usage error."""
+
     def parse(text: str) -> int:
         try:
             value = int(text)

@@ -756,7 +756,8 @@ def _agent_kwargs(
     return agent_kw
 
 
-def _check_trainable(agent_name: str, agent: Any = None) -> None:
+def check_trainable(agent_name: str, agent: Any = None) -> None:
+    """Raise ``ValueError`` unless ``agent_name`` (or the built ``agent``) learns from demos."""
     if agent_name in NOT_IMITATION_AGENTS or (
         agent is not None and not hasattr(agent, "compute_loss")
     ):
@@ -799,7 +800,7 @@ def train_agent(
 
     if preset not in PRESETS:
         raise ValueError(f"unknown training preset {preset!r}; choose one of {sorted(PRESETS)}")
-    _check_trainable(agent_name)
+    check_trainable(agent_name)
     p = dict(PRESETS[preset])
     out_dir = (
         Path(out_dir) if out_dir is not None else Path("outputs/train") / f"{agent_name}_{preset}"
@@ -809,7 +810,7 @@ def train_agent(
     agent_kw = _agent_kwargs(agent_name, p, overrides, train_kw)
     seed_everything(seed)  # before anything random is built
     agent = agents.make(agent_name, **agent_kw)
-    _check_trainable(agent_name, agent)
+    check_trainable(agent_name, agent)
     cfg = getattr(agent, "config", None)
     chunk = int(getattr(cfg, "chunk_size", p["chunk_size"]))
     n_obs = int(getattr(cfg, "n_obs_steps", 1) or 1)
