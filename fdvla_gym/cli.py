@@ -14,7 +14,7 @@ import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures.process import BrokenProcessPool
 
-from fdvla_gym.spec import APPEARANCE_MODES, FORCE_SENSOR_PROFILES
+from fdvla_gym.spec import APPEARANCE_MODES, FORCE_SENSOR_PROFILES, JOINT_TORQUE_PROFILES
 
 
 def _cmd_envs(args: argparse.Namespace) -> int:
@@ -41,6 +41,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
     report = collect(
         force_sensor=args.force_sensor,
+        joint_torque=args.joint_torque,
         task=args.task,
         episodes=args.episodes,
         out=args.out,
@@ -131,6 +132,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         workers=args.workers,
         appearance=args.appearance,
         force_sensor=args.force_sensor,
+        joint_torque=args.joint_torque,
         image_size=args.image_size,
         videos=args.videos,
         out=args.out,
@@ -234,6 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--appearance", default="default", choices=APPEARANCE_MODES)
     p.add_argument("--force-sensor", default="ur5e", choices=FORCE_SENSOR_PROFILES,
                    help="none: a force-free dataset (no observation.force)")  # fmt: skip
+    p.add_argument("--joint-torque", default="ur5e", choices=JOINT_TORQUE_PROFILES,
+                   help="joint torques in the state: ur5e estimate, ideal, none (no entries)")  # fmt: skip
     p.add_argument("--image-size", type=POSITIVE, default=128)
     p.add_argument(
         "--obs-mode",
@@ -285,6 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=POSITIVE, default=1)
     p.add_argument("--appearance", default="default", choices=APPEARANCE_MODES)
     p.add_argument("--force-sensor", default="ur5e", choices=FORCE_SENSOR_PROFILES)
+    p.add_argument("--joint-torque", default=None, choices=JOINT_TORQUE_PROFILES,
+                   help="default: what the agent was trained on (none if its state has no torques)")  # fmt: skip
     p.add_argument("--image-size", type=POSITIVE, default=None,
                    help="camera size (default: the agent's); recorded in eval.json")  # fmt: skip
     p.add_argument(

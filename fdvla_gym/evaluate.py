@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from fdvla_gym.agents.base import check_state_layout
+
 EVAL_SEED_START = 100_000
 DEMO_SEED_LIMIT = EVAL_SEED_START  # collection refuses seeds at or above this
 
@@ -106,6 +108,14 @@ def _agent_image_size(agent: Any, default: int) -> int:
     return default
 
 
+def joint_torque_for(agent: Any) -> str:
+    """The joint-torque profile an agent's trained state layout implies (``"ur5e"`` default)."""
+    names = getattr(getattr(agent, "config", None), "state_names", None)
+    if names is not None and not any(str(n).endswith(".torque") for n in names):
+        return "none"
+    return "ur5e"
+
+
 def run_episodes(
     agent_spec: str,
     task: str,
@@ -114,6 +124,7 @@ def run_episodes(
     force_sensor: str = "ur5e",
     image_size: int | None = None,
     video_seeds: Sequence[int] = (),
+    joint_torque: str | None = None,
     video_dir: str | None = None,
     agent_overrides: dict | None = None,
     max_episode_steps: int | None = None,
@@ -156,6 +167,7 @@ def run_episodes(
                 image_size=size,
                 appearance=appearance,
                 force_sensor=force_sensor,
+                joint_torque=joint_torque or joint_torque_for(probe),
                 **limit,
             )
             agent = (
@@ -163,6 +175,9 @@ def run_episodes(
                 if probe is not None
                 else build_agent(agent_spec, env, **(agent_overrides or {}))
             )
+            trained = getattr(getattr(agent, "config", None), "state_names", None)
+            if trained is not None:
+                check_state_layout(agent_spec, trained, env.unwrapped.state_names)
         started = time.perf_counter()
         _seed_episode(int(seed))
         obs, info = env.reset(seed=int(seed))
@@ -266,6 +281,7 @@ def evaluate(
     force_sensor: str = "ur5e",
     image_size: int | None = None,
     videos: int = 0,
+    joint_torque: str | None = None,
     out: str | Path | None = None,
     agent_overrides: dict | None = None,
     max_episode_steps: int | None = None,
@@ -277,6 +293,8 @@ def evaluate(
     Wilson interval and one record per episode. ``videos`` = how many of the first episodes
     to record as MP4 (both cameras and the F/T trace) under ``out/videos``.
     ``max_episode_steps`` shortens episodes (default: the registered limit).
+    ``joint_torque``: the env's joint-torque profile (default: ``"none"`` for an agent trained
+    on a state without torques, else ``"ur5e"``); another layout than the agent's is refused.
     ``force_tracking_episodes``: for force-distilling agents, that many extra rollouts measure
     how well the predicted force token tracks the real one (see :mod:`fdvla_gym.force_tracking`);
     the summary goes into the report and the plot to ``out/force_tracking.png``.
@@ -292,6 +310,7 @@ def evaluate(
         appearance=appearance,
         force_sensor=force_sensor,
         image_size=image_size,
+        joint_torque=joint_torque,
         video_seeds=video_seeds,
         video_dir=video_dir,
         agent_overrides=agent_overrides,

@@ -780,6 +780,25 @@ def _check_dataset_has_force(agent: Any, dataset: Any, data_dir: str | Path) -> 
         )
 
 
+def dataset_state_names(data_dir: str | Path) -> tuple[str, ...] | None:
+    """Names of a dataset's ``observation.state`` (older datasets: the layout of that length);
+    ``None`` when ``data_dir`` has no ``meta/info.json`` (the dataset loader reports that)."""
+    from fdvla_gym import spec
+    from fdvla_gym.data.reader import LeRobotV3Dataset
+
+    if not (Path(data_dir) / "meta" / "info.json").is_file():
+        return None
+    feature = LeRobotV3Dataset(data_dir, load_data=False).info["features"][spec.STATE_FEATURE]
+    names = feature.get("names")
+    if names:
+        return tuple(names)
+    dim = int(feature["shape"][0])
+    for profile in spec.JOINT_TORQUE_PROFILES:
+        if len(spec.state_names(profile)) == dim:
+            return spec.state_names(profile)
+    raise ValueError(f"{data_dir}: observation.state has {dim} entries and no names")
+
+
 def train_agent(
     agent_name: str,
     data_dir: str | Path,
@@ -808,6 +827,10 @@ def train_agent(
     train_kw = {k: overrides.pop(k) for k in list(overrides) if k in _TRAIN_KEYS}
     check_run_dir(out_dir, resume=resume, overwrite=bool(train_kw.get("overwrite", False)))
     agent_kw = _agent_kwargs(agent_name, p, overrides, train_kw)
+    names = dataset_state_names(data_dir)
+    if names is not None:  # the agent learns the dataset's state layout
+        agent_kw.setdefault("state_dim", len(names))
+        agent_kw.setdefault("state_names", names)
     seed_everything(seed)  # before anything random is built
     agent = agents.make(agent_name, **agent_kw)
     check_trainable(agent_name, agent)

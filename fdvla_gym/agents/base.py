@@ -88,6 +88,36 @@ _LOADERS: dict[str, AgentLoader] = {}
 _DESCRIPTIONS: dict[str, str] = {}
 
 
+def describe_state_layout(names: Sequence[str]) -> str:
+    """A short human name for a state layout, e.g. ``"26 entries, with joint torques"``."""
+    torques = any(str(n).endswith(".torque") for n in names)
+    return f"{len(names)} entries, {'with' if torques else 'without'} joint torques"
+
+
+def check_state_layout(agent_name: str, trained: Sequence[str], given: Sequence[str]) -> None:
+    """Refuse an observation layout other than the one the agent was trained on (ValueError)."""
+    if tuple(trained) == tuple(given):
+        return
+    missing = [n for n in trained if n not in given]
+    extra = [n for n in given if n not in trained]
+    detail = (
+        "; ".join(
+            part
+            for part in (
+                f"missing {missing}" if missing else "",
+                f"unexpected {extra}" if extra else "",
+            )
+            if part
+        )
+        or "same names in another order"
+    )
+    raise ValueError(
+        f"{agent_name} was trained on the state layout ({describe_state_layout(trained)}) but "
+        f"the env gives another ({describe_state_layout(given)}): {detail}; evaluate with the "
+        "matching joint_torque profile (e.g. --joint-torque none) or retrain"
+    )
+
+
 def register_agent(
     name: str, factory: AgentFactory, loader: AgentLoader | None = None, description: str = ""
 ) -> None:

@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from fdvla_gym.spec import ACTION_DIM, STATE_DIM
+from fdvla_gym.spec import ACTION_DIM, STATE_DIM, STATE_NAMES
 
 # Beta schedules diffusers' DDIMScheduler accepts.
 _BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
@@ -46,6 +46,8 @@ class DP3Config:
     horizon: int = 16
     n_action_steps: int = 8
     state_dim: int = STATE_DIM
+    # the state layout trained on (names of obs["state"]); set from the dataset by train_agent
+    state_names: tuple[str, ...] = STATE_NAMES
     action_dim: int = ACTION_DIM
 
     # point cloud
@@ -107,6 +109,11 @@ class DP3Config:
 
     # ------------------------------------------------------------------ validation
     def __post_init__(self) -> None:
+        self.state_names = tuple(self.state_names)
+        if len(self.state_names) != self.state_dim:
+            raise ValueError(
+                f"state_names has {len(self.state_names)} entries but state_dim is {self.state_dim}"
+            )
         # JSON round trips turn tuples into lists; normalise first.
         for name in ("pointnet_dims", "state_mlp_dims", "down_dims", "betas"):
             value = getattr(self, name)

@@ -21,7 +21,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from fdvla_gym.spec import ACTION_DIM, CAMERA_NAMES, DEFAULT_FORCE_WINDOW, STATE_DIM
+from fdvla_gym.spec import ACTION_DIM, CAMERA_NAMES, DEFAULT_FORCE_WINDOW, STATE_DIM, STATE_NAMES
 
 FAMILIES = ("smolvla", "pi0")
 FORCE_MODES = ("none", "raw", "distilled", "force_query")
@@ -163,6 +163,8 @@ class VLAConfig:
     tokenizer_path: str | None = None
     cameras: tuple[str, ...] = CAMERA_NAMES
     state_dim: int = STATE_DIM
+    # the state layout trained on (names of obs["state"]); set from the dataset by train_agent
+    state_names: tuple[str, ...] = STATE_NAMES
     action_dim: int = ACTION_DIM
     force_window: int = DEFAULT_FORCE_WINDOW
     force_dim: int = 6
@@ -216,6 +218,11 @@ class VLAConfig:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        self.state_names = tuple(self.state_names)
+        if len(self.state_names) != self.state_dim:
+            raise ValueError(
+                f"state_names has {len(self.state_names)} entries but state_dim is {self.state_dim}"
+            )
         if self.family not in FAMILIES:
             raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
         if self.force_mode not in FORCE_MODES:

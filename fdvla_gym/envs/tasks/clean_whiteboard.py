@@ -44,6 +44,7 @@ ERASER_HALF = (0.04, 0.025)
 # the felt stalls (stick-slip: it grips the board and stops wiping)
 ERASE_FORCE_RANGE = (8.0, 13.0)  # N
 STALL_FRICTION = 1.5  # felt-board friction while stalled
+ERASE_MIN_SPEED = 0.01  # m/s: the felt must slide over the ink
 ERASE_FORCE_N = ERASE_FORCE_RANGE[0]
 ERASE_CHECK_EVERY = 3  # physics steps between erase checks (80 Hz)
 # erasing needs sustained pressure: the force is averaged over the last 100 ms (24 physics
@@ -52,11 +53,20 @@ FORCE_AVERAGE_STEPS = 24
 
 
 class CleanWhiteboardTask(Task):
-    """A whiteboard lying on the table with random marker scribbles.
+    """A whiteboard on a stand with compliant mounts, with random marker scribbles.
 
-    A mark is erased only while the eraser's felt face covers its centre and the felt presses on
-    the board with a total contact normal force of at least 5 N (averaged over 100 ms). Randomisation: board x/y,
-    board surface height (nominal 3 cm +- 2 cm, invisible at 128 px), 2-4 scribble strokes made
+    Physics: the board rides a vertical prismatic joint; the mounts push back with the local
+    stiffness under the eraser, ``1 / (c0 * exp(g . u))`` (``c0`` from 0.5-20 kN/m
+    log-uniform, gradient ``g`` uniform +-0.6 per half board, ``u`` the eraser position in half
+    board lengths), critically damped. A mark is erased only while the felt covers its centre
+    and slides (>= 1 cm/s) with the contact normal force (100 ms average) inside 8-13 N
+    (pressing without wiping erases nothing); above the band the felt
+    stalls (friction 1.5, stick-slip: nothing erased). Why force decides: at the stiff arm's
+    8 kN/m the force at a fixed press depth depends on the hidden mount compliance by a factor
+    of ~7 across boards and up to ~2 across one board, wider than the band's 1.6. Hidden from
+    the cameras: the mounts (the rendered scene does not depend on them; a test checks it).
+
+    Randomisation: board x/y, surface height (visible), mounts (hidden), 2-4 scribble strokes
     of 30 marks (shape, position, colour), initial TCP pose. Success: every mark erased.
     """
 
@@ -230,6 +240,9 @@ class CleanWhiteboardTask(Task):
         self._set_stalled(force > ERASE_FORCE_RANGE[1])
         if not ERASE_FORCE_RANGE[0] <= force <= ERASE_FORCE_RANGE[1]:
             return
+        _, _, velocity, _ = self.sim.link_pose(self.robot.body, self.robot.tcp_link, velocity=True)
+        if np.linalg.norm(velocity[:2]) < ERASE_MIN_SPEED:  # ink comes off by wiping, not dabbing
+            return
         newly = self.footprint_mask() & ~self.erased
         for i in np.flatnonzero(newly):
             self.sim.set_color(self.marks[i], -1, BOARD_RGBA)
@@ -311,7 +324,7 @@ class CleanWhiteboardExpert(Expert):
     hovering, descend until the averaged reading shows contact, then wipe back-and-forth lanes
     (strokes along world x, lanes 6 cm apart in y so the 8 cm felt overlaps) while an integral
     law moves the target height to hold the push force at a target inside the erase band
-    (10-11 N); remaining marks are then visited one by one. ``blind`` (strongest
+    (its middle +- 0.5 N); remaining marks are then visited one by one. ``blind`` (strongest
     force-blind): the same lanes at the constant press depth below the visible surface that
     erases every mark on most boards of the hidden-mount prior (:func:`best_blind_wipe_depth`).
     ``deep_wipe``: a press depth that reaches the band even on the softest mounts.
@@ -323,7 +336,8 @@ class CleanWhiteboardExpert(Expert):
         self.phase = "approach"
         self.speed = rng.uniform(0.010, 0.014)
         self.wipe_speed = rng.uniform(0.008, 0.0115)
-        self.force_target = rng.uniform(10.0, 11.0)
+        mid = sum(ERASE_FORCE_RANGE) / 2  # aim at the middle of the erase band
+        self.force_target = rng.uniform(mid - 0.5, mid + 0.5)
         self.gain = rng.uniform(0.00012, 0.00018)  # m of target height per newton of error
         self.feel_speed = rng.uniform(0.0008, 0.0012)
         self.hover_z = task.surface_z + rng.uniform(0.025, 0.035)
@@ -479,24 +493,32 @@ class CleanWhiteboardEnv(ContactRichEnv):
     """Wipe marker scribbles off a whiteboard (``fdvla_gym/CleanWhiteboard-v1``).
 
     **Description.** A UR5e with an 80 x 50 mm felt eraser must erase every mark of a few
-    random marker strokes on a whiteboard lying on the table. A mark is erased only where
-    the felt covers it while pressing on the board with at least 5 N of normal force. The
-    board's height is hidden and randomised (+- 2 cm), so only the F/T reading tells whether
-    the eraser presses hard enough.
+    random marker strokes on a whiteboard. A mark is erased only where the felt covers it
+    while pressing with a normal force inside the erase band (8-13 N, 100 ms average); above
+    it the felt stalls. The board rests on mounts whose stiffness (0.5-20 kN/m) and gradient
+    across the board are hidden, so the press depth that gives the band's force differs by
+    board and by place: a constant-depth wipe fails, the F/T reading tells how hard it
+    presses. Pressing over 50 N trips the protective stop. Visible cue: the board sinks
+    under the eraser (mount deflection). See :class:`CleanWhiteboardTask`.
 
     **Action space.** ``Box(-1, 1, (7,))``: TCP delta translation (x 1.5 cm), delta rotation
     axis-angle (x 0.05 rad), gripper (unused by the eraser, reported in the state).
 
-    **Observation space.** ``Dict``: ``images`` {main, wrist} (H, W, 3) uint8; ``state`` (26,);
-    ``force`` (window, 6) (absent with ``force_sensor="none"``); ``instruction``; plus
-    ``depth`` / ``point_cloud`` by ``obs_mode``. See :mod:`fdvla_gym.spec`.
+    **Observation space.** ``Dict``: ``images`` {main, wrist} (H, W, 3) uint8; ``state``
+    (26,) or (20,) with ``joint_torque="none"``; ``force`` (window, 6) (absent with
+    ``force_sensor="none"``); ``instruction``; plus ``depth`` / ``point_cloud`` by ``obs_mode``.
 
-    **Randomisation.** Board x/y and surface height (3 cm +- 2 cm), 2-4 strokes of 30 marks
-    in total (shape, position, colour), initial TCP pose.
+    **Cameras.** The board covers a median 981 pixels of the main camera at 64² and 3,929 at
+    128² (seeds 5000-5004 at reset); the wrist camera beside the eraser sees the marks ahead
+    of the felt and the felt on the board.
+
+    **Randomisation.** Board x/y and surface height (6.5 cm +- 2 cm, visible); hidden: mount
+    stiffness and gradient; 2-4 strokes of 30 marks (shape, position, colour); initial TCP pose.
 
     **Success.** Every mark erased. ``info`` metrics: ``erased_fraction``,
     ``marks_remaining``, ``normal_force_n`` (eraser-board contact force, privileged),
-    ``surface_z``. Episode ends (terminated) on success; 300 steps (15 s) limit.
+    ``surface_z``. The episode ends (terminated) on success or a protective stop (failure);
+    300 steps (15 s) limit.
 
     **Arguments.** As :class:`~fdvla_gym.envs.env.ContactRichEnv`.
     """

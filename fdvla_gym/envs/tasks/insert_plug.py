@@ -380,6 +380,9 @@ class InsertPlugEnv(ContactRichEnv):
     (26,) or (20,) with ``joint_torque="none"``; ``force`` (window, 6) (absent with
     ``force_sensor="none"``); ``instruction``; plus ``depth`` / ``point_cloud`` by ``obs_mode``.
 
+    **Cameras.** The socket covers a median 76 pixels of the main camera at 64² and 297 at
+    128² (seeds 5000-5004 at reset); the wrist camera beside the plug sees its seating depth.
+
     **Randomisation.** Socket x/y, socket height (top 35-60 mm above the table); hidden: seat
     force; initial TCP pose above the socket. Socket yaw is fixed (aligned with the square peg).
 

@@ -11,15 +11,15 @@ from fdvla_gym.envs.tasks.base import DOWN_QUAT, Expert, Task
 
 HOUSING_HALF = (0.04, 0.04, 0.025)
 CAP_RADIUS = 0.022
-CAP_HALF_HEIGHT = 0.02
-CAP_PROTRUSION = 0.04  # mushroom cap top above the housing top at rest (room for travel)
+CAP_HALF_HEIGHT = 0.025
+CAP_PROTRUSION = 0.05  # mushroom cap top above the housing top at rest (room for travel)
 CAP_MASS = 0.1
 CAP_DAMPING = 4.0  # N s/m
 # Hidden mechanics (per episode). The latch gives at LATCH_FORCE_RANGE, reached at the latch
 # depth; the button sits in a sheet-metal panel whose stiffness is in series with the spring.
 LATCH_FORCE_RANGE = (12.0, 45.0)  # N: below the 50 N protective stop, wide across buttons
 LATCH_DEPTH_RANGE = (0.003, 0.015)  # m of spring travel to the latch
-PANEL_STIFFNESS_RANGE = (2000.0, 20000.0)  # N/m, log-uniform (thin to rigid panels)
+PANEL_STIFFNESS_RANGE = (1500.0, 20000.0)  # N/m, log-uniform (thin to rigid panels)
 PRELOAD_RANGE = (2.0, 5.0)  # N
 DETENT_RANGE = (2.0, 5.0)  # N of extra resistance just before the latch gives
 OVERTRAVEL_M = 0.002  # spring travel from the latch to the hard stop
@@ -50,7 +50,7 @@ class PressButtonTask(Task):
 
     Physics: the cap rides a preloaded spring; its latch gives after the latch depth at the
     latch force (12-45 N), then the cap snaps 2 mm to a hard stop and stays latched. The housing
-    is mounted in a panel (2-20 kN/m) in series with the spring, so the press depth that reaches
+    is mounted in a panel (1.5-20 kN/m) in series with the spring, so the press depth that reaches
     a given force varies from button to button by a factor of about four. Why force decides: to
     latch, the arm must push with the latch force; once the cap is on its hard stop, every
     further millimetre of press depth adds the series stiffness to the force, and the UR5e's
@@ -266,7 +266,7 @@ class PressButtonExpert(Expert):
             margin = float(np.clip((46.0 - push) / 15.0, 0.15, 1.0))
             self.press_offset += self.press_rate * margin
             gave_way = self.peak_force > 8.0 and push < self.peak_force - max(
-                2.5, 0.08 * self.peak_force
+                1.5, 0.05 * self.peak_force
             )
             if gave_way or self.press_offset > 0.06:
                 self.phase = "release"
@@ -332,11 +332,12 @@ class PressButtonEnv(ContactRichEnv):
     (26,) or (20,) with ``joint_torque="none"``; ``force`` (window, 6) (absent with
     ``force_sensor="none"``); ``instruction``; plus ``depth`` / ``point_cloud`` by ``obs_mode``.
 
-    **Cameras.** The main camera frames the bench (not the whole arm); the wrist camera sits
-    beside the pusher and sees the cap and its travel. (Pixel coverage per size not yet measured.)
+    **Cameras.** The main camera frames the bench: the button (housing + cap) covers a median
+    88 pixels at 64² and 346 at 128² (seeds 5000-5004 at reset); the wrist camera sits beside
+    the pusher and sees the cap and its travel.
 
     **Randomisation.** Button x/y, housing height; hidden: latch force, latch depth 3-15 mm,
-    panel stiffness 2-20 kN/m, preload, detent; initial TCP pose.
+    panel stiffness 1.5-20 kN/m, preload, detent; initial TCP pose.
 
     **Success.** Cap latched, still down, tool >= 5 mm clear. The episode ends (terminated) on
     success or a protective stop (failure); 150 steps (7.5 s) limit.
