@@ -78,6 +78,46 @@ def check_required_keys(agent_name: str, requires: frozenset[str], obs: Mapping[
         )
 
 
+def _torch_modules(agent: Any) -> list[Any]:
+    """The torch networks an agent acts with, each counted once (not an EMA copy, not a DDP wrapper)."""
+    from torch import nn
+
+    for owner, attr in (
+        (agent, "core"),
+        (agent, "model"),
+        (getattr(agent, "model", None), "policy"),
+    ):
+        module = getattr(owner, attr, None) if owner is not None else None
+        if isinstance(module, nn.Module):
+            return [getattr(module, "module", module)]
+    return []
+
+
+def parameter_count(agent: Any) -> dict[str, int]:
+    """Parameter counts of ``agent``: ``{"total": int, "trainable": int}`` for every agent.
+
+    ``total`` counts each parameter of the acting network once (DP3's EMA copy and a DDP wrapper
+    are not counted twice); ``trainable`` those with ``requires_grad`` (a frozen VLM is not).
+    Agents with a Force Distillation Module (``fdvla``, ``fdvla_force_token``) add ``"fdm"``:
+    every parameter the FDM brings (attention module + force encoder + training-only decoder,
+    i.e. ``total(fdvla) - total(smolvla)`` at the same size) and ``"fdm_inference"``: the part
+    used when acting. Agents without a network (scripted, random) give zeros.
+    """
+    counts_of = getattr(agent, "parameter_counts", None)
+    if callable(counts_of):
+        counts = dict(counts_of())
+        out = {"total": int(counts["total"]), "trainable": int(counts["trainable"])}
+        if counts.get("fdm", 0) > 0:
+            out["fdm"] = int(counts["fdm"])
+            out["fdm_inference"] = int(counts.get("fdm_inference", counts["fdm"]))
+        return out
+    params = [p for m in _torch_modules(agent) for p in m.parameters()]
+    return {
+        "total": sum(p.numel() for p in params),
+        "trainable": sum(p.numel() for p in params if p.requires_grad),
+    }
+
+
 # ----------------------------------------------------------------------------- registry
 
 AgentFactory = Callable[..., Any]
