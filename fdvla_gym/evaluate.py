@@ -53,13 +53,15 @@ def obs_mode_for(agent: Any) -> str:
 
 
 def build_agent(agent_spec: str, env: Any, **overrides: Any) -> Any:
-    """An agent from a checkpoint directory or a registered name (``scripted`` gets the env)."""
+    """An agent from a checkpoint directory or a registered name (the scripted experts,
+    :data:`~fdvla_gym.agents.scripted.PRIVILEGED_AGENTS`, get the env)."""
     from fdvla_gym import agents
+    from fdvla_gym.agents.scripted import PRIVILEGED_AGENTS
 
     path = Path(agent_spec)
     if path.exists():
         return agents.load(path)
-    if agent_spec == "scripted":
+    if agent_spec in PRIVILEGED_AGENTS:
         return agents.make("scripted", env=env, **overrides)
     if agent_spec not in agents.available():
         raise ValueError(
@@ -134,6 +136,7 @@ def run_episodes(
     import torch
 
     import fdvla_gym  # noqa: F401  (registers the envs in spawned workers)
+    from fdvla_gym.agents.scripted import PRIVILEGED_AGENTS
     from fdvla_gym.envs.registration import env_id_for
 
     import_pybullet_quietly()
@@ -150,7 +153,7 @@ def run_episodes(
         if env is None:
             probe = (
                 build_agent(agent_spec, None, **(agent_overrides or {}))
-                if agent_spec != "scripted"
+                if agent_spec not in PRIVILEGED_AGENTS
                 else None
             )
             mode = obs_mode_for(probe) if probe is not None else "state"

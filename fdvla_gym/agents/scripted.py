@@ -16,37 +16,71 @@ PRIVILEGED_ENV = "privileged:env"
 
 
 class ScriptedAgent:
-    """The task's scripted expert. It reads privileged state (object poses, the sensor) from the
-    env it is given, so ``requires`` names ``privileged:env`` and it must be built with
+    """A scripted expert of the task. It reads privileged state (object poses, the sensor) from
+    the env it is given, so ``requires`` names ``privileged:env`` and it must be built with
     ``agents.make("scripted", env=env)``; call :meth:`reset` after every ``env.reset``.
+
+    Registered twice: ``scripted`` is the force expert (``strategy="force"``) and
+    ``scripted_blind`` the strongest force-blind expert (``strategy="blind"``): the benchmark's
+    reference rows, saying what a perfect user of force and a perfect blind one achieve.
 
     Args:
         env: the (possibly wrapped) fdvla_gym env to act in.
-        use_force: ``False`` gives the open-loop expert on nominal parameters.
+        strategy: one of ``env.unwrapped.task.expert_strategies`` (``"force"``, ``"blind"``,
+            then the task's simple blind strategies); ``ValueError`` for another.
+        use_force: the older switch: ``True`` = ``"force"``, ``False`` = ``"blind"``; when given
+            it overrides ``strategy``.
     """
 
     name = "scripted"
     requires = frozenset({PRIVILEGED_ENV})
 
-    def __init__(self, env: gym.Env | None = None, use_force: bool = True) -> None:
+    def __init__(
+        self, env: gym.Env | None = None, strategy: str = "force", use_force: bool | None = None
+    ) -> None:
         if env is None:
             raise ValueError(
-                "the 'scripted' agent reads privileged state from its env: "
-                "build it with agents.make('scripted', env=env)"
+                f"the {self.name!r} agent reads privileged state from its env: "
+                f"build it with agents.make({self.name!r}, env=env)"
             )
         if not hasattr(env.unwrapped, "make_expert"):
             raise ValueError(f"env {env!r} is not an fdvla_gym env (no make_expert)")
+        if use_force is not None:
+            strategy = "force" if use_force else "blind"
+        valid = tuple(getattr(env.unwrapped.task, "expert_strategies", ("force", "blind")))
+        if strategy not in valid:
+            raise ValueError(
+                f"unknown expert strategy {strategy!r} for {type(env.unwrapped.task).__name__}; "
+                f"valid: {', '.join(valid)}"
+            )
         self.env = env
-        self.use_force = use_force
+        self.strategy = strategy
+        self.use_force = strategy == "force"
         self._expert = None
 
     def reset(self, seed: int | None = None) -> None:
-        self._expert = self.env.unwrapped.make_expert(seed=seed, use_force=self.use_force)
+        self._expert = self.env.unwrapped.make_expert(seed=seed, strategy=self.strategy)
 
     def act(self, obs: Mapping[str, Any]) -> np.ndarray:
         if self._expert is None:
             self.reset()
         return np.asarray(self._expert.act(obs), dtype=np.float32)
+
+
+class BlindScriptedAgent(ScriptedAgent):
+    """:class:`ScriptedAgent` with ``strategy="blind"`` by default: the strongest force-blind
+    expert (true visible geometry and encoder positions, no force, torque or deformation)."""
+
+    name = "scripted_blind"
+
+    def __init__(
+        self, env: gym.Env | None = None, strategy: str = "blind", use_force: bool | None = None
+    ) -> None:
+        super().__init__(env, strategy=strategy, use_force=use_force)
+
+
+# the registered agents that must be built with the env they act in
+PRIVILEGED_AGENTS: tuple[str, ...] = ("scripted", "scripted_blind")
 
 
 class RandomAgent:
@@ -68,6 +102,11 @@ class RandomAgent:
 
 
 register_agent(
-    "scripted", ScriptedAgent, description="the task's scripted expert (privileged state)"
+    "scripted", ScriptedAgent, description="the task's scripted force expert (privileged state)"
+)
+register_agent(
+    "scripted_blind",
+    BlindScriptedAgent,
+    description="the task's strongest force-blind scripted expert (privileged state)",
 )
 register_agent("random", RandomAgent, description="uniform random actions")

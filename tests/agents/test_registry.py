@@ -6,7 +6,7 @@ import pytest
 
 from fdvla_gym import ENV_IDS, agents
 from fdvla_gym.agents.base import CheckpointError
-from fdvla_gym.agents.scripted import PRIVILEGED_ENV
+from fdvla_gym.agents.scripted import PRIVILEGED_AGENTS, PRIVILEGED_ENV
 from fdvla_gym.evaluate import obs_mode_for
 
 # tiny settings so every agent builds in seconds
@@ -17,7 +17,7 @@ OVERRIDES = {
 
 
 def _make(name, env):
-    if name == "scripted":
+    if name in PRIVILEGED_AGENTS:
         return agents.make(name, env=env)
     kwargs = dict(OVERRIDES.get(name, {}))
     if name not in ("random", "sac", "ppo"):
@@ -44,7 +44,7 @@ def test_agent_acts_on_env_observation(name, env_id):
         if mode == "state"
         else gym.make(env_id, obs_mode=mode, image_size=64, point_cloud_size=256)
     )
-    if name == "scripted":
+    if name in PRIVILEGED_AGENTS:
         agent = _make(name, env)
     obs, _ = env.reset(seed=0)
     agent.reset(seed=0)
