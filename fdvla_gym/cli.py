@@ -156,14 +156,20 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 def _cmd_benchmark(args: argparse.Namespace) -> int:
     from fdvla_gym.benchmark import run_benchmark
 
-    run_benchmark(
+    summary = run_benchmark(
         preset=args.preset,
         out=args.out,
         tasks=args.tasks,
         agents=args.agents,
         progress=not args.quiet,
         report_only=args.report_only,
+        jobs=args.jobs,
     )
+    if summary["failures"]:
+        print(f"{len(summary['failures'])} benchmark job(s) failed (the others' cells are kept; "
+              f"re-run to retry): {summary['failures'][0]['job']}: "
+              f"{summary['failures'][0]['error']}", file=sys.stderr)  # fmt: skip
+        return 1
     return 0
 
 
@@ -304,10 +310,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "benchmark", help="the paper's comparison: demos, training, evaluation, tables"
     )
-    p.add_argument("--preset", default="smoke", choices=("smoke", "cpu", "paper"))
+    p.add_argument("--preset", default=None, choices=("smoke", "cpu", "paper"),
+                   help="default: the cpu preset's reference rows only (minutes); "
+                   "--preset cpu runs every agent")  # fmt: skip
     p.add_argument("--out", default="results")
     p.add_argument("--tasks", nargs="*", default=None)
-    p.add_argument("--agents", nargs="*", default=None)
+    p.add_argument("--agents", nargs="*", default=None,
+                   help="agent names or groups: reference, learned, all (default: all; "
+                   "without --preset: reference)")  # fmt: skip
+    p.add_argument("--jobs", type=POSITIVE, default=1,
+                   help="cells in N processes (one torch thread each); 2 on a 2-core machine")  # fmt: skip
     p.add_argument(
         "--report-only",
         action="store_true",

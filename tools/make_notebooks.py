@@ -90,7 +90,8 @@ NOTEBOOKS = {
     "03_benchmark.ipynb": [
         new_markdown_cell(
             "# Benchmark results\n\nLoad `results/benchmark.json` (written by `fdvla-gym benchmark`) and plot "
-            "the main, ablation and generalisation tables."
+            "the reference, main, ablation and generalisation tables: each cell is the mean over training "
+            "seeds with its 95% interval, on evaluation seeds shared by every agent."
         ),
         new_code_cell(
             "import json\n"
@@ -98,24 +99,28 @@ NOTEBOOKS = {
             "from pathlib import Path\n\n"
             "import matplotlib.pyplot as plt\n"
             "import pandas as pd\n\n"
-            "from fdvla_gym.benchmark import ABLATION, MAIN_AGENTS\n\n"
             "path = Path(os.environ.get('FDVLA_BENCHMARK_JSON', 'results/benchmark.json'))\n"
             "summary = json.loads(path.read_text())\n"
-            "cells = pd.DataFrame(summary['cells'])\n"
-            "cells[['agent', 'task', 'mode', 'successes', 'episodes', 'success_rate']]"
+            "print(summary['preset'], summary['protocol'])\n\n"
+            "def table(name):\n"
+            "    rows = [{'model': r['label'], **{t: (c['rate'] if c else None) for t, c in r['cells'].items()},\n"
+            "             'mean': r['mean']['rate'] if r['mean'] else None} for r in summary['tables'][name]]\n"
+            "    return pd.DataFrame(rows).set_index('model')\n\n"
+            "reference = table('reference')\n"
+            "reference"
         ),
         new_code_cell(
-            "main = cells[cells['mode'] == 'default'].pivot(index='agent', columns='task', values='success_rate')\n"
-            "main = main.reindex([a for a in MAIN_AGENTS if a in main.index])\n"
-            "main.plot.bar(figsize=(7, 3), ylim=(0, 1), title='main results'); plt.show()\n"
+            "main = table('main')\n"
+            "pd.concat([reference, main]).drop(columns='mean').plot.bar(figsize=(8, 3), ylim=(0, 1), title='success rate'); plt.show()\n"
             "main"
         ),
         new_code_cell(
-            "ablation = main.reindex([a for _, a in ABLATION]).rename(index={a: label for label, a in ABLATION})\n"
-            "print(ablation)\n"
-            "gen = cells.pivot_table(index=['agent', 'mode'], columns='task', values='success_rate')\n"
-            "gen"
+            "print(table('ablation'))\n"
+            "diffs = [{'difference': c['label'], **{t: (d['diff'] if d else None) for t, d in c['per_task'].items()}}\n"
+            "         for group in summary['comparisons'].values() for c in group]\n"
+            "pd.DataFrame(diffs).set_index('difference')"
         ),
+        new_code_cell("table('generalisation')"),
     ],
 }
 

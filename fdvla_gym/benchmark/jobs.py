@@ -1,0 +1,277 @@
+"""The benchmark's units of work and running them, in this process or one process per job.
+
+A job is a JSON-able dict: ``{"kind": "collect", "task"}`` (the task's demos),
+``{"kind": "agent", "agent", "task", "seed"}`` (train one training seed of an agent on a task,
+then evaluate it in every mode) or ``{"kind": "reference", "agent", "task"}`` (evaluate a
+scripted expert or random). Every finished step is a file on disk (see
+:mod:`fdvla_gym.benchmark`), so a job that is run again skips what is done, and a job that
+fails or whose process dies loses only its own unfinished step.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from fdvla_gym.benchmark.protocol import (
+    DISTILLING_AGENTS,
+    GENERALISATION_MODES,
+    PRESETS,
+    SENSOR_FREE_AGENTS,
+    protocol_of,
+    read_json,
+    write_json,
+)
+
+
+def job_key(job: dict[str, Any]) -> str:
+    """A job's name, unique within a run (also its failure file's name)."""
+    parts = [job["kind"], job.get("agent"), job["task"]]
+    if job["kind"] == "agent":
+        parts.append(f"s{job['seed']}")
+    return "__".join(p for p in parts if p)
+
+
+def train_cell_path(out: Path, agent: str, task: str, seed: int) -> Path:
+    return out / "cells" / f"train__{agent}__{task}__s{seed}.json"
+
+
+def eval_cell_path(out: Path, agent: str, task: str, mode: str, seed: int) -> Path:
+    return out / "cells" / f"eval__{agent}__{task}__{mode}__s{seed}.json"
+
+
+def tracking_code_version() -> str:
+    """A hash of the force-token tracking code: a tracking result of other code is stale."""
+    import fdvla_gym.force_tracking as ft
+
+    return hashlib.sha256(Path(ft.__file__).read_bytes()).hexdigest()[:12]
+
+
+def tracking_is_stale(cell: dict[str, Any]) -> bool:
+    """True for a cell whose force-token tracking was computed by other tracking code."""
+    tracking = cell.get("force_tracking")
+    return bool(tracking) and tracking.get("code_version") != tracking_code_version()
+
+
+def run_job(job: dict[str, Any], ctx: dict[str, Any]) -> dict[str, list[str]]:
+    """Do one job (skipping its finished steps); returns what it did, by activity.
+
+    ``ctx``: ``{"preset", "out", "workers", "progress"}`` (``workers``: evaluation worker
+    processes). Raises whatever the step raises; the cells finished before stay on disk.
+    """
+    activity: dict[str, list[str]] = {"collected": [], "trained": [], "evaluated": [],
+                                      "retracked": [], "skipped": []}  # fmt: skip
+    if job["kind"] == "collect":
+        if _collect(job["task"], ctx):
+            activity["collected"].append(job["task"])
+        return activity
+    if job["kind"] == "reference":
+        train = {"checkpoint": job["agent"], "train_wall_time_s": 0.0, "seed": 0,
+                 "parameters": {"total": 0, "trainable": 0}}  # fmt: skip
+        modes = ["default"]
+    else:
+        train = _train(job, ctx, activity)
+        cfg = PRESETS[ctx["preset"]]
+        extra = list(GENERALISATION_MODES) if job["agent"] in cfg.generalisation_agents else []
+        modes = ["default", *extra]
+    for mode in modes:
+        _evaluate(job, mode, train, ctx, activity)
+    return activity
+
+
+def _collect(task: str, ctx: dict[str, Any]) -> bool:
+    from fdvla_gym.data import collect
+
+    cfg = PRESETS[ctx["preset"]]
+    report = collect(task, cfg.demos, Path(ctx["out"]) / "data" / task, seed_start=0,
+                     image_size=cfg.image_size, obs_mode="pointcloud",
+                     progress=ctx["progress"])  # fmt: skip
+    return bool(report["episodes_saved"])
+
+
+def _train(job: dict[str, Any], ctx: dict[str, Any], activity: dict) -> dict[str, Any]:
+    """The job's finished training cell, training first if there is none."""
+    from fdvla_gym.train import latest_checkpoint, train_agent
+
+    out, agent, task, seed = Path(ctx["out"]), job["agent"], job["task"], job["seed"]
+    path = train_cell_path(out, agent, task, seed)
+    trained = read_json(path)
+    if trained is not None:
+        activity["skipped"].append(f"train {agent}/{task}/s{seed}")
+        return trained
+    cfg = PRESETS[ctx["preset"]]
+    t0 = time.perf_counter()
+    run_dir = out / "checkpoints" / agent / task / f"seed{seed}"
+    resume = latest_checkpoint(run_dir) is not None
+    result = train_agent(agent, out / "data" / task, preset=cfg.train_preset,
+                         steps=cfg.train_steps, out_dir=run_dir, resume=resume,
+                         overwrite=not resume,  # a run stopped before its first checkpoint restarts
+                         seed=seed, progress=ctx["progress"])  # fmt: skip
+    # a resumed run counts the training time of the runs before it
+    wall_s = time.perf_counter() - t0 + result.get("resumed_elapsed_s", 0.0)
+    trained = {"agent": agent, "task": task, "seed": seed, "checkpoint": str(result["checkpoint"]),
+               "train_wall_time_s": wall_s, "parameters": _parameters(result["checkpoint"]),
+               "summary": {k: v for k, v in result.items() if k != "agent"},
+               "preset": ctx["preset"], "benchmark_protocol": protocol_of(ctx["preset"])}  # fmt: skip
+    write_json(path, trained)
+    activity["trained"].append(f"{agent}/{task}/s{seed}")
+    return trained
+
+
+def _parameters(checkpoint: str | Path) -> dict[str, int]:
+    from fdvla_gym import agents
+
+    agent = agents.load(Path(checkpoint))
+    try:
+        from fdvla_gym.agents.base import parameter_count
+    except ImportError:  # an fdvla-gym without it: the trainable parameters
+        params = agent.trainable_parameters()
+        return {"total": sum(p.numel() for p in params)}
+    return parameter_count(agent)
+
+
+def _evaluate(
+    job: dict[str, Any], mode: str, train: dict[str, Any], ctx: dict[str, Any], activity: dict
+) -> None:
+    """Evaluate one (agent, task, mode, seed) cell, or refresh its stale force tracking."""
+    from fdvla_gym.evaluate import evaluate
+
+    cfg, out = PRESETS[ctx["preset"]], Path(ctx["out"])
+    agent, task, seed = job["agent"], job["task"], train["seed"]
+    path = eval_cell_path(out, agent, task, mode, seed)
+    name = f"{agent}/{task}/{mode}/s{seed}"
+    cell = read_json(path)
+    if cell is not None:
+        if tracking_is_stale(cell):
+            cell["force_tracking"] = _tracking(train["checkpoint"], task, cfg)
+            write_json(path, cell)
+            activity["retracked"].append(name)
+        else:
+            activity["skipped"].append(f"eval {name}")
+        return
+    tracked = mode == "default" and agent in DISTILLING_AGENTS
+    result = evaluate(train["checkpoint"], task, episodes=cfg.episodes,
+                      seed_start=cfg.eval_seed_start, workers=ctx["workers"], appearance=mode,
+                      force_sensor="none" if agent in SENSOR_FREE_AGENTS else "ur5e",
+                      image_size=cfg.image_size, max_episode_steps=cfg.max_episode_steps,
+                      force_tracking_episodes=1 if tracked else 0)  # fmt: skip
+    if result.get("force_tracking"):
+        result["force_tracking"]["code_version"] = tracking_code_version()
+    result.update(agent=agent, mode=mode, seed=seed, trained=job["kind"] == "agent",
+                  train_wall_time_s=train["train_wall_time_s"], parameters=train.get("parameters"),
+                  preset=ctx["preset"], benchmark_protocol=protocol_of(ctx["preset"]))  # fmt: skip
+    write_json(path, result)
+    activity["evaluated"].append(name)
+
+
+def _tracking(checkpoint: str, task: str, cfg: Any) -> dict[str, Any]:
+    from fdvla_gym.force_tracking import force_token_tracking
+
+    tracking = force_token_tracking(checkpoint, task, episodes=1, seed_start=cfg.eval_seed_start,
+                                    image_size=cfg.image_size,
+                                    max_episode_steps=cfg.max_episode_steps)  # fmt: skip
+    summary = {k: v for k, v in tracking.items() if k != "trace"}
+    return {**summary, "code_version": tracking_code_version()}
+
+
+# ----------------------------------------------------------------------------- running jobs
+
+JobFn = Callable[[dict[str, Any], dict[str, Any]], Any]
+
+
+def _error_line(err: BaseException) -> str:
+    return f"{type(err).__name__}: {err}".splitlines()[0]
+
+
+def _child(fn: JobFn, job: dict[str, Any], ctx: dict[str, Any], conn: Any) -> None:
+    """A job's process: one torch thread, the outcome sent back as one JSON string."""
+    os.environ["OMP_NUM_THREADS"] = "1"
+    import torch
+
+    torch.set_num_threads(1)
+    try:
+        outcome = {"ok": True, "result": fn(job, ctx)}
+    except BaseException as err:  # noqa: BLE001 - every failure is reported as its cell's
+        outcome = {"ok": False, "error": _error_line(err), "traceback": traceback.format_exc()}
+    conn.send(json.dumps(outcome, default=str))
+    conn.close()
+
+
+def run_jobs(
+    fn: JobFn, jobs: list[dict[str, Any]], ctx: dict[str, Any], n_jobs: int = 1,
+    on_done: Callable[[dict[str, Any], dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:  # fmt: skip
+    """Run ``fn(job, ctx)`` for every job; one outcome per job, in the jobs' order.
+
+    An outcome is ``{"ok": True, "result": ...}`` or ``{"ok": False, "error": "<one line>"}``:
+    an exception (or, with ``n_jobs > 1``, a process that dies, e.g. killed or out of memory)
+    fails only its own job. ``n_jobs == 1`` runs in this process; more run each job in its own
+    spawned process (at most ``n_jobs`` at once, one torch thread each). ``on_done(job,
+    outcome)`` is called as each job ends. ``KeyboardInterrupt`` stops every process.
+    """
+    if n_jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {n_jobs}")
+    if n_jobs == 1:
+        outcomes = []
+        for job in jobs:
+            try:
+                outcome = {"ok": True, "result": fn(job, ctx)}
+            except Exception as err:  # noqa: BLE001 - reported per job; Ctrl-C still stops
+                outcome = {"ok": False, "error": _error_line(err),
+                           "traceback": traceback.format_exc()}  # fmt: skip
+            outcomes.append(outcome)
+            if on_done:
+                on_done(job, outcome)
+        return outcomes
+    return _run_in_processes(fn, jobs, ctx, n_jobs, on_done)
+
+
+def _run_in_processes(
+    fn: JobFn, jobs: list[dict[str, Any]], ctx: dict[str, Any], n_jobs: int,
+    on_done: Callable[[dict[str, Any], dict[str, Any]], None] | None,
+) -> list[dict[str, Any]]:  # fmt: skip
+    from multiprocessing import get_context
+    from multiprocessing.connection import wait
+
+    mp = get_context("spawn")
+    outcomes: list[dict[str, Any] | None] = [None] * len(jobs)
+    pending, running = list(range(len(jobs))), {}
+    try:
+        while pending or running:
+            while pending and len(running) < n_jobs:
+                i = pending.pop(0)
+                reader, writer = mp.Pipe(duplex=False)
+                proc = mp.Process(target=_child, args=(fn, jobs[i], ctx, writer), daemon=False)
+                proc.start()
+                writer.close()  # the child holds the only writer: EOF when it dies
+                running[reader] = (i, proc)
+            for reader in wait(list(running)):
+                i, proc = running.pop(reader)
+                outcomes[i] = _receive(reader, proc)
+                if on_done:
+                    on_done(jobs[i], outcomes[i])
+    except BaseException:
+        for _, proc in running.values():
+            proc.terminate()
+        for _, proc in running.values():
+            proc.join()
+        raise
+    return [o for o in outcomes if o is not None]
+
+
+def _receive(reader: Any, proc: Any) -> dict[str, Any]:
+    try:
+        outcome = json.loads(reader.recv())
+    except (EOFError, OSError, json.JSONDecodeError):
+        outcome = None
+    reader.close()
+    proc.join()
+    if outcome is None:
+        return {"ok": False, "error": f"the job's process died (exit code {proc.exitcode})"}
+    return outcome

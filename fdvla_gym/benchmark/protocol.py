@@ -1,0 +1,144 @@
+"""Benchmark presets and their protocol; finished cells on disk and the check that refuses
+cells of another preset or protocol."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from fdvla_gym.evaluate import EVAL_SEED_START
+
+MAIN_AGENTS: tuple[str, ...] = ("fdvla", "smolvla", "smolvla_force", "pi0", "pi0_force", "dp3")
+# the paper's ablation of the Force Distillation Module (each row is compared with the one above)
+ABLATION: tuple[tuple[str, str], ...] = (
+    ("w/o FDM", "smolvla_force"),
+    ("FDM w/ force token", "fdvla_force_token"),
+    ("FDM w/ learnable token", "fdvla"),
+)
+# what 100 % and 0 % mean on a task: nothing is trained, every agent's evaluation seeds
+REFERENCE_AGENTS: tuple[tuple[str, str], ...] = (
+    ("scripted force expert", "scripted"),
+    ("strongest force-blind expert", "scripted_blind"),
+    ("random", "random"),
+)
+GENERALISATION_MODES: tuple[str, ...] = ("novel_background", "visual_perturbation")
+SENSOR_FREE_AGENTS = frozenset({"fdvla", "smolvla", "pi0"})
+DISTILLING_AGENTS = frozenset({"fdvla", "fdvla_force_token"})
+
+
+class BenchmarkError(ValueError):
+    """The benchmark's output directory cannot be used as asked (foreign cells, no cells)."""
+
+
+@dataclass(frozen=True)
+class BenchmarkPreset:
+    """One benchmark preset: what is trained and how every cell is evaluated.
+
+    ``episodes`` evaluation episodes per cell on the seeds ``eval_seed_start ..
+    eval_seed_start + episodes - 1``, the same for every agent (paired comparisons).
+    ``headline_episodes``: the first that many episodes make the tables' cells (the paper's 30);
+    the tables add a column with the mean over all ``episodes``. ``train_seeds``: training seeds
+    per agent x task; ``family_seeds`` overrides them for agents too slow for several (the
+    tables give each row's seed count).
+    """
+
+    train_preset: str
+    demos: int
+    episodes: int
+    image_size: int
+    workers: int
+    generalisation_agents: tuple[str, ...]
+    max_episode_steps: int | None = None  # None: the registered limit
+    train_steps: int | None = None  # None: the training preset's
+    train_seeds: tuple[int, ...] = (0,)
+    family_seeds: tuple[tuple[str, tuple[int, ...]], ...] = ()
+    headline_episodes: int | None = None  # None: all ``episodes``
+    eval_seed_start: int = EVAL_SEED_START
+    bootstrap: int = 4000
+
+    def seeds_for(self, agent: str) -> tuple[int, ...]:
+        """The training seeds of ``agent`` (reference agents are not trained: ``(0,)``)."""
+        return dict(self.family_seeds).get(agent, self.train_seeds)
+
+    @property
+    def headline(self) -> int:
+        """Episodes per cell in the tables' cells."""
+        return self.headline_episodes or self.episodes
+
+
+PRESETS: dict[str, BenchmarkPreset] = {
+    # a pipeline check: tiny models, 2 demos, 2 short episodes per cell, one seed
+    "smoke": BenchmarkPreset("smoke", demos=2, episodes=2, image_size=32, workers=1,
+                             generalisation_agents=("fdvla",), max_episode_steps=40),
+    # sized for a 2-core machine (hours; resumable, --jobs 2): 100 episodes, 2 seeds, DP3 one
+    "cpu": BenchmarkPreset("cpu", demos=50, episodes=100, image_size=64, workers=2,
+                           generalisation_agents=("fdvla", "smolvla"), train_seeds=(0, 1),
+                           family_seeds=(("dp3", (0,)),)),
+    # the paper's protocol (50 demos, 30 episodes) at paper scale (GPU), 3 seeds, + 100 episodes
+    "paper": BenchmarkPreset("paper", demos=50, episodes=100, image_size=128, workers=8,
+                             generalisation_agents=("fdvla", "smolvla", "pi0"),
+                             train_seeds=(0, 1, 2), headline_episodes=30),
+}  # fmt: skip
+
+# what makes two cells comparable (the worker and job counts, the agent lists and the bootstrap
+# size do not change a cell)
+PROTOCOL_KEYS = ("train_preset", "demos", "episodes", "image_size", "max_episode_steps",
+                 "train_steps", "train_seeds", "family_seeds", "eval_seed_start")  # fmt: skip
+
+
+def protocol_of(preset: str) -> dict[str, Any]:
+    """The preset's name and the settings that determine its cells' results (JSON types)."""
+    cfg = asdict(PRESETS[preset])
+    return json.loads(json.dumps({"preset": preset, **{k: cfg[k] for k in PROTOCOL_KEYS}}))
+
+
+def _mismatch(cell: dict, protocol: dict[str, Any]) -> str | None:
+    recorded = cell.get("benchmark_protocol")
+    if not isinstance(recorded, dict):
+        return "records no preset (written by an older fdvla-gym)"
+    if recorded.get("preset") != protocol["preset"]:
+        return f"is of preset {recorded.get('preset')!r}"
+    diff = [
+        f"{k}={recorded.get(k)!r} (now {v!r})" for k, v in protocol.items() if recorded.get(k) != v
+    ]
+    return (
+        f"was made with preset {protocol['preset']!r} as it was then: {', '.join(diff)}"
+        if diff
+        else None
+    )
+
+
+def load_cells(cells_dir: Path, protocol: dict[str, Any], kind: str = "eval") -> list[dict]:
+    """The finished ``kind`` cells in ``cells_dir``; :class:`BenchmarkError` if any was made with
+    another preset or protocol (they are never reported as this preset's)."""
+    cells, foreign = [], []
+    for path in sorted(Path(cells_dir).glob(f"{kind}__*.json")):
+        cell = read_json(path)
+        if cell is None:
+            continue
+        why = _mismatch(cell, protocol)
+        (foreign.append(f"{path.name} {why}") if why else cells.append(cell))
+    if foreign:
+        raise BenchmarkError(
+            f"{cells_dir} holds {len(foreign)} cell(s) not made with preset {protocol['preset']!r} "
+            f"(e.g. {foreign[0]}); use that cell's --preset, or another --out"
+        )
+    return cells
+
+
+def write_json(path: Path, payload: Any) -> None:
+    """Write ``payload`` atomically (a temporary file renamed into place)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(payload, indent=2, default=str))
+    tmp.replace(path)
+
+
+def read_json(path: Path) -> Any | None:
+    """The JSON in ``path``; ``None`` when it is missing or half-written (the cell is redone)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None

@@ -1,0 +1,199 @@
+"""The benchmark's tables (``benchmark.md``) and bar chart (``benchmark.png``), made only from
+the summary that ``benchmark.json`` holds."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from fdvla_gym.benchmark.protocol import PRESETS
+
+
+def _pct(x: float) -> str:
+    return f"{x:.0%}"
+
+
+def fmt_cell(cell: dict[str, Any] | None) -> str:
+    """``successes/episodes (rate, low–high)`` for one seed; ``rate (low–high) [per-seed]``
+    for several; ``–`` for a cell not finished."""
+    if cell is None:
+        return "–"
+    low, high = cell["ci_95"]
+    if len(cell["seeds"]) == 1:
+        return f"{cell['successes']}/{cell['episodes']} ({_pct(cell['rate'])}, {_pct(low)}–{_pct(high)})"
+    seeds = ", ".join(_pct(r) for r in cell["per_seed_rates"])
+    return f"{_pct(cell['rate'])} ({_pct(low)}–{_pct(high)}) [{seeds}]"
+
+
+def fmt_mean(mean: dict[str, Any] | None) -> str:
+    if mean is None:
+        return "–"
+    low, high = mean["ci_95"]
+    return f"{mean['rate']:.1%} ({_pct(low)}–{_pct(high)})"
+
+
+def fmt_params(params: dict[str, int] | None) -> str:
+    """Total parameters in millions, with the Force Distillation Module's share where it has
+    one; ``–`` for agents without a network."""
+    if not params or not params.get("total"):
+        return "–"
+    text = f"{params['total'] / 1e6:.2f} M"
+    if params.get("fdm"):
+        text += f" (FDM {params['fdm'] / params['total']:.0%})"
+    return text
+
+
+def fmt_diff(diff: dict[str, Any] | None) -> str:
+    """``+12.0 (3.1 to 20.5) *`` in percentage points; ``*``: the 95% interval excludes 0."""
+    if diff is None:
+        return "–"
+    low, high = diff["ci_95"]
+    mark = " *" if diff["significant"] else ""
+    return f"{diff['diff'] * 100:+.1f} ({low * 100:+.1f} to {high * 100:+.1f}){mark}"
+
+
+def _rate_table(rows: list[dict[str, Any]], tasks: list[str], all_column: int | None) -> list[str]:
+    head = "| model | params | seeds | " + " | ".join(tasks) + " | mean |"
+    extra = f" mean, {all_column} episodes |" if all_column else ""
+    lines = [head + extra, "|---" * (len(tasks) + 4 + bool(all_column)) + "|"]
+    for row in rows:
+        seeds = "/".join(str(n) for n in row["seeds"]) or "–"
+        cells = " | ".join(fmt_cell(row["cells"][t]) for t in tasks)
+        line = f"| {row['label']} | {fmt_params(row['parameters'])} | {seeds} | {cells} | {fmt_mean(row['mean'])} |"
+        if all_column:
+            line += f" {fmt_mean(row.get('mean_all'))} |"
+        lines.append(line)
+    return lines
+
+
+def _diff_table(comparisons: list[dict[str, Any]], tasks: list[str]) -> list[str]:
+    lines = ["| difference | " + " | ".join(tasks) + " | mean |", "|---" * (len(tasks) + 2) + "|"]
+    for c in comparisons:
+        cells = " | ".join(fmt_diff(c["per_task"][t]) for t in tasks)
+        lines.append(f"| {c['label']} | {cells} | {fmt_diff(c['mean'])} |")
+    return lines
+
+
+def _section(title: str, summary: dict, table: str, how_to_run: str) -> list[str]:
+    rows = summary["tables"][table]
+    tasks = summary["tasks"]
+    if not any(c for r in rows for c in r["cells"].values()):
+        return [f"## {title}", "", f"Not run yet: `{how_to_run}`.", ""]
+    cfg = PRESETS[summary["preset"]]
+    all_column = cfg.episodes if cfg.headline < cfg.episodes else None
+    lines = [f"## {title}", "", *_rate_table(rows, tasks, all_column), ""]
+    diffs = [
+        c for c in summary["comparisons"].get(table, []) if c["mean"] or any(c["per_task"].values())
+    ]
+    if diffs:
+        lines += ["Paired differences (percentage points, 95% interval; * excludes 0):", "",
+                  *_diff_table(diffs, tasks), ""]  # fmt: skip
+    return lines
+
+
+def _header(summary: dict[str, Any]) -> list[str]:
+    cfg = PRESETS[summary["preset"]]
+    seeds = f"{len(cfg.train_seeds)} training seed(s) per agent x task" + "".join(
+        f" ({agent}: {len(s)})" for agent, s in cfg.family_seeds
+    )
+    return [
+        f"# fdvla-gym benchmark — preset `{summary['preset']}`",
+        "",
+        f"{cfg.demos} demos per task; {cfg.episodes} evaluation episodes per cell on the fixed "
+        f"evaluation seeds {cfg.eval_seed_start}–{cfg.eval_seed_start + cfg.episodes - 1}, the "
+        f"same for every agent (cells show the first {cfg.headline}); {seeds}; training preset "
+        f"`{cfg.train_preset}`. A cell of one seed: successes/episodes (rate, 95% Wilson "
+        "interval); of several: mean over seeds (95% bootstrap interval over seeds and "
+        'episodes) [per-seed rates]. FD-VLA, SmolVLA and pi0 run sensor-free (`force_sensor="none"`); '
+        "the force baselines read the simulated UR5e sensor.",
+        "",
+    ]
+
+
+def _failures(summary: dict[str, Any]) -> list[str]:
+    if not summary.get("failures"):
+        return []
+    lines = ["## Failed cells (re-run to retry; the other cells are kept)", ""]
+    lines += [f"- `{f['job']}`: {f['error']}" for f in summary["failures"]]
+    return lines + [""]
+
+
+def _tracking(summary: dict[str, Any]) -> list[str]:
+    rows = summary.get("force_tracking", [])
+    lines = ["## Force-token tracking (FDM agents, one rollout per task)", ""]
+    if not rows:
+        return lines + ["No FDM agent evaluated yet.", ""]
+    lines += ["| agent | task | seed | cos(f_pF, f_aF) | linear read-out R^2 (fx, fy, fz mean) | status |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        r2 = "–" if r["r2"] is None else f"{r['r2']:.3f}"
+        status = (
+            "current"
+            if not r["stale"]
+            else "STALE: older tracking code, recomputed on the next run"
+        )
+        lines.append(
+            f"| {r['agent']} | {r['task']} | {r['seed']} | {r['cosine']:.3f} | {r2} | {status} |"
+        )
+    return lines + [""]
+
+
+def _wall_times(summary: dict[str, Any]) -> list[str]:
+    lines = ["## Wall time per cell", "", "| agent | task | mode | seed | train s | eval s |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    for c in summary["cells"]:
+        lines.append(f"| {c['agent']} | {c['task']} | {c['mode']} | {c.get('seed', 0)} | "
+                     f"{c.get('train_wall_time_s', 0):.0f} | {c['wall_time_s']:.0f} |")  # fmt: skip
+    return lines + [""]
+
+
+def render_markdown(summary: dict[str, Any]) -> str:
+    """``benchmark.md``: reference rows, main, ablation and generalisation tables with paired
+    differences, force-token tracking (stale results marked), wall time per cell."""
+    full = f"fdvla-gym benchmark --preset {summary['preset']} --jobs 2"
+    lines = [
+        *_header(summary),
+        *_failures(summary),
+        *_section("Reference rows (scripted experts and random, same evaluation seeds)", summary,
+                  "reference", full),
+        *_section("Main results", summary, "main", full),
+        *_section("Ablation of the Force Distillation Module", summary, "ablation", full),
+        *_section("Generalisation", summary, "generalisation", full),
+        *_tracking(summary),
+        *_wall_times(summary),
+    ]  # fmt: skip
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def plot_results(summary: dict[str, Any], path: str | Path) -> Path:
+    """Grouped bar chart like the paper's results figure: tasks x agents (reference and main
+    rows that have cells), 95% interval error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    tasks = summary["tasks"]
+    rows = [r for t in ("reference", "main") for r in summary["tables"][t]
+            if any(r["cells"].values())]  # fmt: skip
+    fig, ax = plt.subplots(figsize=(2.2 + 1.6 * len(tasks), 3.6), dpi=120)
+    width = 0.8 / max(len(rows), 1)
+    x = np.arange(len(tasks))
+    for i, row in enumerate(rows):
+        cells = [row["cells"][t] for t in tasks]
+        rates = np.array([c["rate"] if c else 0.0 for c in cells]) * 100
+        lows = np.array([c["ci_95"][0] if c else 0.0 for c in cells]) * 100
+        highs = np.array([c["ci_95"][1] if c else 0.0 for c in cells]) * 100
+        ax.bar(x + (i - (len(rows) - 1) / 2) * width, rates, width,
+               yerr=[np.maximum(rates - lows, 0), np.maximum(highs - rates, 0)], capsize=2, label=row["label"])  # fmt: skip
+    ax.set_xticks(x, tasks)
+    ax.set_ylabel("success rate [%]")
+    ax.set_ylim(0, 105)
+    ax.set_title(f"fdvla-gym benchmark ({summary['preset']})")
+    ax.legend(fontsize=6, ncol=3, loc="upper right")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

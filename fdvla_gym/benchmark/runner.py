@@ -1,0 +1,233 @@
+"""``run_benchmark``: plan the jobs a preset needs, run them (``jobs`` processes), report."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from fdvla_gym.benchmark import render, report
+from fdvla_gym.benchmark.jobs import job_key, run_job, run_jobs
+from fdvla_gym.benchmark.protocol import (
+    ABLATION,
+    MAIN_AGENTS,
+    PRESETS,
+    REFERENCE_AGENTS,
+    BenchmarkError,
+    BenchmarkPreset,
+    load_cells,
+    protocol_of,
+    read_json,
+    write_json,
+)
+from fdvla_gym.spec import TASK_NAMES
+
+DEFAULT_PRESET = "cpu"
+# what ``fdvla-gym benchmark`` with no --preset and no --agents runs
+DEFAULT_AGENTS: tuple[str, ...] = ("reference",)
+AGENT_GROUPS: dict[str, tuple[str, ...]] = {
+    "reference": tuple(a for _, a in REFERENCE_AGENTS),
+    "learned": (*MAIN_AGENTS, *(a for _, a in ABLATION if a not in MAIN_AGENTS)),
+}
+AGENT_GROUPS["all"] = (*AGENT_GROUPS["reference"], *AGENT_GROUPS["learned"])
+
+# measured on this 2-core machine, one core per job (cpu preset): minutes per training, seconds
+# per evaluation episode. VLA training 7-12 min and DP3 ~40 min (fdvla_gym/train.py PRESETS);
+# an episode: tiny VLA 1.1-1.6 s for 150 steps, scripted experts 0.1-1 s.
+CPU_COST = {"train_min": {"dp3": 40.0}, "train_min_vla": 10.0,
+            "episode_s": {"dp3": 4.0, "scripted": 0.5, "scripted_blind": 0.5, "random": 0.8},
+            "episode_s_vla": 2.0, "collect_min": 2.0}  # fmt: skip
+
+
+def resolve_agents(agents: list[str] | None) -> list[str]:
+    """Agent names in the benchmark's order; group names (``reference``, ``learned``,
+    ``all``) expand. ``None``: every agent. ``ValueError`` for a name not in the comparison."""
+    names = list(AGENT_GROUPS["all"])
+    if not agents:
+        return names
+    wanted = {n for a in agents for n in AGENT_GROUPS.get(a, (a,))}
+    unknown = sorted(wanted - set(names))
+    if unknown:
+        raise ValueError(
+            f"benchmark agents {unknown} are not part of the comparison; choose from "
+            f"{names} or a group ({', '.join(AGENT_GROUPS)})"
+        )
+    return [n for n in names if n in wanted]
+
+
+def plan_jobs(cfg: BenchmarkPreset, tasks: list[str], agents: list[str]) -> list[dict[str, Any]]:
+    """The jobs of a run, reference rows first (they are quick), then every training seed."""
+    reference = [a for a in agents if a in AGENT_GROUPS["reference"]]
+    learned = [a for a in agents if a not in AGENT_GROUPS["reference"]]
+    jobs = [{"kind": "reference", "agent": a, "task": t} for t in tasks for a in reference]
+    jobs += [{"kind": "agent", "agent": a, "task": t, "seed": s}
+             for t in tasks for a in learned for s in cfg.seeds_for(a)]  # fmt: skip
+    return jobs
+
+
+def expected_minutes(cfg: BenchmarkPreset, tasks: list[str], agents: list[str]) -> float:
+    """Core-minutes a run of ``agents`` would take on this machine (cpu-preset costs, see
+    :data:`CPU_COST`); divide by the job count for the wall time."""
+    total = 0.0
+    for job in plan_jobs(cfg, tasks, agents):
+        agent = job["agent"]
+        episode_s = CPU_COST["episode_s"].get(agent, CPU_COST["episode_s_vla"])
+        modes = 1 + 2 * (agent in cfg.generalisation_agents and job["kind"] == "agent")
+        total += modes * cfg.episodes * episode_s / 60
+        if job["kind"] == "agent":
+            total += CPU_COST["train_min"].get(agent, CPU_COST["train_min_vla"])
+    if any(a not in AGENT_GROUPS["reference"] for a in agents):
+        total += len(tasks) * CPU_COST["collect_min"]
+    return total
+
+
+def _duration(minutes: float) -> str:
+    return f"~{minutes:.0f} min" if minutes < 90 else f"~{minutes / 60:.0f} h"
+
+
+def banner(preset: str, agents: list[str], tasks: list[str], jobs: int) -> str:
+    """The run's first line: what this preset and agent selection is, and which command gives
+    the full comparison with its expected duration on this machine."""
+    cfg = PRESETS[preset]
+    full_agents = list(AGENT_GROUPS["all"])
+    full = _duration(expected_minutes(PRESETS["cpu"], list(TASK_NAMES), full_agents) / 2)
+    full_cmd = f"the full comparison is 'fdvla-gym benchmark --preset cpu --jobs 2' ({full} on this 2-core machine, resumable)"
+    if preset == "smoke":
+        what = (f"preset smoke: a pipeline check ({cfg.episodes} short episodes per cell, "
+                "10 training steps): its rates say nothing about the methods")  # fmt: skip
+    elif set(agents) <= set(AGENT_GROUPS["reference"]):
+        minutes = expected_minutes(cfg, tasks, agents) / jobs
+        what = (f"preset {preset}, reference rows only (scripted force expert, strongest "
+                f"force-blind expert, random) on the {cfg.episodes} shared evaluation seeds per "
+                f"task, {_duration(max(minutes, 1))} with --jobs {jobs}")  # fmt: skip
+    elif preset == "cpu":
+        minutes = expected_minutes(cfg, tasks, agents) / jobs
+        what = f"preset cpu: {len(agents)} agents on {len(tasks)} task(s), {_duration(minutes)} with --jobs {jobs}"
+        return f"{what} (finished cells are kept; re-run to resume)"
+    else:
+        what = f"preset {preset}: paper-scale models, {len(cfg.train_seeds)} training seeds (GPU)"
+    return f"{what}; {full_cmd}"
+
+
+def run_benchmark(
+    preset: str | None = None,
+    out: str | Path = "results",
+    tasks: list[str] | None = None,
+    agents: list[str] | None = None,
+    progress: bool = True,
+    report_only: bool = False,
+    jobs: int = 1,
+) -> dict[str, Any]:
+    """Run (or resume) the benchmark; returns the summary that ``benchmark.json`` holds.
+
+    ``preset=None`` is :data:`DEFAULT_PRESET` and, unless ``agents`` are given, only the
+    reference rows (:data:`DEFAULT_AGENTS`): real numbers in minutes, and the first cells of a
+    full ``preset="cpu"`` run in the same ``out``. ``agents``: names or groups (``reference``,
+    ``learned``, ``all``; ``None``: all). ``jobs``: cells run in that many processes (one torch
+    thread each); a failing cell is reported in ``summary["failures"]`` (and the tables) and
+    does not stop the others. ``report_only`` writes the tables, JSON and chart from the cells
+    finished so far and runs nothing. :class:`BenchmarkError` for an ``out`` holding cells of
+    another preset or protocol, or (``report_only``) no finished cells.
+    """
+    if preset is None:
+        preset, agents = DEFAULT_PRESET, agents or list(DEFAULT_AGENTS)
+    if preset not in PRESETS:
+        raise ValueError(f"unknown benchmark preset {preset!r}; choose one of {sorted(PRESETS)}")
+    if jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {jobs}")
+    from fdvla_gym.envs.registration import task_name_for
+
+    cfg, out = PRESETS[preset], Path(out)
+    task_names = [task_name_for(t) for t in (tasks or TASK_NAMES)]
+    agent_names = resolve_agents(agents)
+    protocol = protocol_of(preset)
+    load_cells(out / "cells", protocol, "train")  # refuse foreign cells before any work
+    if not load_cells(out / "cells", protocol, "eval") and report_only:
+        raise BenchmarkError(
+            f"{out / 'cells'} holds no finished evaluation cells, nothing to report; run "
+            f"'fdvla-gym benchmark --preset {preset} --out {out}' first"
+        )
+    if progress:
+        print(banner(preset, agent_names, task_names, jobs), flush=True)
+    started = time.perf_counter()
+    activity = (
+        {} if report_only else _execute(cfg, preset, out, task_names, agent_names, jobs, progress)
+    )
+    summary = _summarise(preset, out, task_names, agent_names, activity)
+    summary["wall_time_s"] = time.perf_counter() - started
+    write_json(out / "benchmark.json", summary)
+    (out / "benchmark.md").write_text(render.render_markdown(summary))
+    render.plot_results(summary, out / "benchmark.png")
+    if progress:
+        print((out / "benchmark.md").read_text())
+    return summary
+
+
+ACTIVITIES = ("collected", "trained", "evaluated", "retracked", "skipped")
+
+
+def _execute(
+    cfg: BenchmarkPreset, preset: str, out: Path, tasks: list[str], agents: list[str],
+    jobs: int, progress: bool,
+) -> dict[str, list[str]]:  # fmt: skip
+    """Collect the demos the trained agents need, then run every other job; a job that needs
+    a task whose collection failed fails with that reason."""
+    ctx = {"preset": preset, "out": str(out), "workers": cfg.workers if jobs == 1 else 1,
+           "progress": progress and jobs == 1}  # fmt: skip
+    planned = plan_jobs(cfg, tasks, agents)
+    collect = [{"kind": "collect", "task": t} for t in tasks
+               if any(j["kind"] == "agent" and j["task"] == t for j in planned)]  # fmt: skip
+    activity: dict[str, list[str]] = {k: [] for k in ACTIVITIES}
+    done = _run_and_record(collect, ctx, jobs, out, activity, progress)
+    missing = {j["task"]: o["error"] for j, o in zip(collect, done) if not o["ok"]}
+    runnable = [j for j in planned if j["kind"] == "reference" or j["task"] not in missing]
+    for job in planned:
+        if job not in runnable:
+            _record_failure(out, job, f"no demos for {job['task']}: {missing[job['task']]}")
+    _run_and_record(runnable, ctx, jobs, out, activity, progress)
+    return activity
+
+
+def _run_and_record(
+    jobs_list: list[dict], ctx: dict, jobs: int, out: Path, activity: dict, progress: bool
+) -> list[dict[str, Any]]:
+    def on_done(job: dict[str, Any], outcome: dict[str, Any]) -> None:
+        if progress and jobs > 1:
+            state = "done" if outcome["ok"] else f"FAILED: {outcome['error']}"
+            print(f"[{job_key(job)}] {state}", flush=True)
+
+    outcomes = run_jobs(run_job, jobs_list, ctx, jobs, on_done)
+    for job, outcome in zip(jobs_list, outcomes):
+        if outcome["ok"]:
+            (out / "failures" / f"{job_key(job)}.json").unlink(missing_ok=True)
+            for kind, names in outcome["result"].items():
+                activity.setdefault(kind, []).extend(names)
+        else:
+            _record_failure(out, job, outcome["error"], outcome.get("traceback"))
+    return outcomes
+
+
+def _record_failure(out: Path, job: dict, error: str, trace: str | None = None) -> None:
+    write_json(out / "failures" / f"{job_key(job)}.json",
+               {"job": job_key(job), **job, "error": error, "traceback": trace})  # fmt: skip
+
+
+def _summarise(
+    preset: str, out: Path, tasks: list[str], agents: list[str], activity: dict
+) -> dict[str, Any]:
+    cfg = PRESETS[preset]
+    cells = load_cells(out / "cells", protocol_of(preset), "eval")
+    outcomes = report.Outcomes(cells)
+    failures = [read_json(p) for p in sorted((out / "failures").glob("*.json"))]
+    return {
+        "preset": preset, "protocol": protocol_of(preset), "config": protocol_of(preset) | {
+            "workers": cfg.workers, "generalisation_agents": list(cfg.generalisation_agents),
+            "headline_episodes": cfg.headline, "bootstrap": cfg.bootstrap},
+        "tasks": tasks, "agents": agents,
+        "cells": [{k: v for k, v in c.items() if k != "per_episode"} for c in cells],
+        "tables": report.build_tables(outcomes, tasks, cfg),
+        "comparisons": report.build_comparisons(outcomes, tasks, cfg),
+        "force_tracking": report.tracking_rows(cells),
+        "failures": [{k: f[k] for k in ("job", "error")} for f in failures if f],
+        "activity": activity,
+    }  # fmt: skip
