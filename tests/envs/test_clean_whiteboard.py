@@ -10,6 +10,7 @@ from fdvla_gym.envs.tasks.base import DOWN_QUAT
 from fdvla_gym.envs.tasks.clean_whiteboard import (
     BOARD_RGBA,
     ERASE_FORCE_N,
+    ERASE_FORCE_RANGE,
     N_MARKS,
     NOMINAL_SURFACE_Z,
     SURFACE_Z_RANGE,
@@ -79,13 +80,34 @@ def test_light_touch_erases_nothing(env):
     assert info["marks_remaining"] == N_MARKS
 
 
-def test_pressing_erases_under_the_felt(env):
-    task, info = _over_mark(env, seed=1, dz=-0.015, settle=70)
-    assert info["normal_force_n"] > ERASE_FORCE_N
-    assert task.erased[0]
-    assert info["marks_remaining"] < N_MARKS
-    # only marks under the felt are erased, and they take the board colour
-    assert not (task.erased & ~task.footprint_mask()).any() or info["marks_remaining"] > 0
+def _press_in_band(env, seed):
+    """Over mark 0, creep down until the 100 ms contact force is inside the erase band."""
+    task, info = _over_mark(env, seed=seed, dz=0.0, settle=5)
+    mark = task.mark_pos[0]
+    z = task.surface_z
+    while info["normal_force_n"] < sum(ERASE_FORCE_RANGE) / 2 and z > task.surface_z - 0.03:
+        z -= 0.0003
+        info = _drive(env, [mark[0], mark[1], z], 1, max_step=0.0003)
+    return task, info, z
+
+
+def test_pressing_without_wiping_erases_nothing(env):
+    task, info, z = _press_in_band(env, seed=1)
+    info = _drive(env, env.robot.target_pos, 10)  # hold still: a dab, not a wipe
+    assert ERASE_FORCE_RANGE[0] <= info["normal_force_n"] <= ERASE_FORCE_RANGE[1]
+    assert task.footprint_mask()[0] and info["marks_remaining"] == N_MARKS
+
+
+def test_wiping_in_the_band_erases_under_the_felt(env):
+    task, info, z = _press_in_band(env, seed=1)
+    start = env.robot.target_pos.copy()
+    for k in range(12):  # small strokes back and forth over the mark (2 cm/s)
+        target = start + np.array([0.003 * (1 if k % 2 == 0 else -1), 0.0, 0.0])
+        info = _drive(env, target, 3, max_step=0.001)
+    assert task.erased[0] and info["marks_remaining"] < N_MARKS
+    # only marks the felt passed over are erased, and they take the board colour
+    near = np.abs(task.mark_pos[:, :2] - start[:2]) <= np.array([0.025 + 0.004, 0.04 + 0.004])
+    assert not (task.erased & ~near.all(axis=1)).any()
     np.testing.assert_allclose(env.sim.visual_rgba(task.marks[0]), BOARD_RGBA, atol=1e-6)
 
 

@@ -117,6 +117,9 @@ class CleanWhiteboardTask(Task):
         self.max_normal_force = 0.0
         self._physics_count = 0
         self._force_history = np.zeros(FORCE_AVERAGE_STEPS)
+        self._force_sum = 0.0
+        self._mount_stiffness: float | None = None
+        self._mount_damping = 0.0
 
     # ------------------------------------------------------------------ randomisation
 
@@ -163,6 +166,8 @@ class CleanWhiteboardTask(Task):
         self.max_normal_force = 0.0
         self._physics_count = 0
         self._force_history = np.zeros(FORCE_AVERAGE_STEPS)
+        self._force_sum = 0.0
+        self._mount_stiffness = None
         self.params = {
             "board_x": x,
             "board_y": y,
@@ -259,21 +264,30 @@ class CleanWhiteboardTask(Task):
         instant = self.contact_normal_force()
         self.max_normal_force = max(self.max_normal_force, instant)
         history = self._force_history
-        history[self._physics_count % FORCE_AVERAGE_STEPS] = instant
-        self.normal_force = float(history.mean())
+        slot = self._physics_count % FORCE_AVERAGE_STEPS
+        self._force_sum += instant - history[slot]
+        history[slot] = instant
+        self.normal_force = self._force_sum / FORCE_AVERAGE_STEPS
         self._physics_count += 1
         if self._physics_count % ERASE_CHECK_EVERY == 0:
             self._erase_check()
         # the mounts: a spring of the local compliance under the eraser
+        if self._mount_stiffness is None:
+            self._update_mount()
         position, velocity = self.sim.joint_position(self.board, 0)
         self.board_deflection = -position
-        tcp, _ = self.robot.tcp_pose()
-        stiffness = 1.0 / self.compliance_at(tcp)
-        damping = 2.0 * np.sqrt(stiffness * BOARD_MASS)  # critically damped mounts
+        stiffness = self._mount_stiffness
         spring = max(-position, 0.0) * stiffness + BOARD_MASS * 9.81  # mounts carry the board
-        self.sim.set_joint_force(self.board, 0, spring - damping * velocity)
+        self.sim.set_joint_force(self.board, 0, spring - self._mount_damping * velocity)
+
+    def _update_mount(self) -> None:
+        """Mount stiffness under the eraser (per control step: the TCP moves <= 1.5 cm)."""
+        tcp, _ = self.robot.tcp_pose()
+        self._mount_stiffness = 1.0 / self.compliance_at(tcp)
+        self._mount_damping = 2.0 * np.sqrt(self._mount_stiffness * BOARD_MASS)  # critical
 
     def on_control_step(self) -> None:
+        self._update_mount()
         # the visual-only marks ride on the board surface
         if abs(self.board_deflection - self._shown_deflection) > 5e-4:
             self._shown_deflection = self.board_deflection

@@ -32,6 +32,8 @@ ESTIMATE_TOP_STD = 0.003
 SEAT_FORCE_RANGE = (10.0, 30.0)  # N
 SEAT_TRAVEL_M = 0.004
 JAM_FORCE_N = 25.0
+# the detent is checked every physics step once the peg is this deep (control-step depth)
+DETENT_WATCH_DEPTH_M = HOLE_DEPTH_M - SEAT_TOLERANCE_M - SEAT_TRAVEL_M - 0.02
 
 
 class InsertPlugTask(Task):
@@ -75,6 +77,10 @@ class InsertPlugTask(Task):
         self.socket = self.sim.create_compound(boxes, (0.45, 0.0, NOMINAL_SOCKET_TOP))
         self.sim.set_dynamics(self.socket, -1, lateralFriction=SOCKET_FRICTION)
         self.max_depth = 0.0
+        self._socket_pos = np.array([0.45, 0.0, NOMINAL_SOCKET_TOP])
+        self._control_depth = 0.0
+        self.clicked = self.jammed = False
+        self.seat_push = 0.0
 
     def reset(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         x = rng.uniform(0.38, 0.55)
@@ -91,6 +97,8 @@ class InsertPlugTask(Task):
         self.clicked = False
         self.jammed = False
         self.seat_push = 0.0
+        self._control_depth = 0.0
+        self._socket_pos = np.array([x, y, top])
         start = np.array(
             [
                 x + rng.uniform(-0.06, 0.06),
@@ -103,9 +111,8 @@ class InsertPlugTask(Task):
     # ------------------------------------------------------------------ state
 
     def socket_position(self) -> np.ndarray:
-        """World position of the hole mouth centre (socket top)."""
-        pos, _ = self.sim.body_pose(self.socket)
-        return pos
+        """World position of the hole mouth centre (socket top); the socket is static."""
+        return self._socket_pos.copy()
 
     def lateral_error(self) -> float:
         tcp, _ = self.robot.tcp_pose()
@@ -125,6 +132,9 @@ class InsertPlugTask(Task):
         return float(np.degrees(geo.rotation_angle_between(quat, DOWN_QUAT)))
 
     def on_physics_step(self) -> None:
+        # the detent is far below while the peg is well above it (at most 2 cm per control step)
+        if self.clicked or self._control_depth < DETENT_WATCH_DEPTH_M:
+            return
         depth = self.insertion_depth()
         self.seat_push = 0.0
         start = HOLE_DEPTH_M - SEAT_TOLERANCE_M - SEAT_TRAVEL_M
@@ -140,8 +150,9 @@ class InsertPlugTask(Task):
         self.sim.apply_force(self.robot.body, self.robot.tcp_link, (0, 0, self.seat_push), tcp)
 
     def on_control_step(self) -> None:
-        self.max_depth = max(self.max_depth, self.insertion_depth())
-        if self.insertion_depth() > 0.003 and not self.jammed:
+        self._control_depth = self.insertion_depth()
+        self.max_depth = max(self.max_depth, self._control_depth)
+        if self._control_depth > 0.003 and not self.jammed:
             lateral = np.linalg.norm(self.sensor.true_window()[-12:, :2], axis=1)
             self.jammed = bool(np.median(lateral) > JAM_FORCE_N)
 
@@ -318,7 +329,7 @@ class InsertPlugExpert(Expert):
             return self.move_toward(np.array([tcp[0], tcp[1], self.push_z]), 0.01)
         if self.use_force:  # a rim edge pushes the peg sideways: yield to it, don't advance
             lateral = self.lateral_force()
-            if np.linalg.norm(lateral) > 6.0:
+            if drop > 0.0015 or np.linalg.norm(lateral) > 6.0:  # sinking in: centre, no spiral
                 self.center = self.center + lateral * 1.5e-4
                 xy = self.task.robot.target_pos[:2] + lateral * 1.5e-4
                 return self.move_toward(np.array([xy[0], xy[1], self.search_z]), 0.006)
