@@ -62,7 +62,7 @@ def build_agent(agent_spec: str, env: Any, **overrides: Any) -> Any:
     if path.exists():
         return agents.load(path)
     if agent_spec in PRIVILEGED_AGENTS:
-        return agents.make("scripted", env=env, **overrides)
+        return agents.make(agent_spec, env=env, **overrides)
     if agent_spec not in agents.available():
         raise ValueError(
             f"--agent {agent_spec!r} is neither a checkpoint directory nor a registered agent; "

@@ -171,3 +171,14 @@ def test_scripted_agent_takes_a_strategy_and_the_blind_one_reads_no_force():
             actions[sensor].append(agent.act(obs))
         env.close()
     np.testing.assert_array_equal(actions["ur5e"], actions["none"])
+
+
+def test_evaluation_runs_the_named_expert():
+    from fdvla_gym.evaluate import evaluate
+
+    def episodes(name, **overrides):
+        report = evaluate(name, "PressButton", episodes=3, agent_overrides=overrides or None)
+        return [(e["steps"], e["success"]) for e in report["per_episode"]]
+
+    blind = episodes("scripted_blind")
+    assert blind == episodes("scripted", strategy="blind") != episodes("scripted")

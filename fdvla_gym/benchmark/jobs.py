@@ -209,7 +209,8 @@ def run_jobs(
 ) -> list[dict[str, Any]]:  # fmt: skip
     """Run ``fn(job, ctx)`` for every job; one outcome per job, in the jobs' order.
 
-    An outcome is ``{"ok": True, "result": ...}`` or ``{"ok": False, "error": "<one line>"}``:
+    An outcome is ``{"ok": True, "result": ...}`` or ``{"ok": False, "error": "<one line>"}``,
+    with ``"wall_s"``:
     an exception (or, with ``n_jobs > 1``, a process that dies, e.g. killed or out of memory)
     fails only its own job. ``n_jobs == 1`` runs in this process; more run each job in its own
     spawned process (at most ``n_jobs`` at once, one torch thread each). ``on_done(job,
@@ -220,11 +221,13 @@ def run_jobs(
     if n_jobs == 1:
         outcomes = []
         for job in jobs:
+            t0 = time.perf_counter()
             try:
                 outcome = {"ok": True, "result": fn(job, ctx)}
             except Exception as err:  # noqa: BLE001 - reported per job; Ctrl-C still stops
                 outcome = {"ok": False, "error": _error_line(err),
                            "traceback": traceback.format_exc()}  # fmt: skip
+            outcome["wall_s"] = time.perf_counter() - t0
             outcomes.append(outcome)
             if on_done:
                 on_done(job, outcome)
@@ -250,16 +253,16 @@ def _run_in_processes(
                 proc = mp.Process(target=_child, args=(fn, jobs[i], ctx, writer), daemon=False)
                 proc.start()
                 writer.close()  # the child holds the only writer: EOF when it dies
-                running[reader] = (i, proc)
+                running[reader] = (i, proc, time.perf_counter())
             for reader in wait(list(running)):
-                i, proc = running.pop(reader)
-                outcomes[i] = _receive(reader, proc)
+                i, proc, t0 = running.pop(reader)
+                outcomes[i] = {**_receive(reader, proc), "wall_s": time.perf_counter() - t0}
                 if on_done:
                     on_done(jobs[i], outcomes[i])
     except BaseException:
-        for _, proc in running.values():
+        for _, proc, _ in running.values():
             proc.terminate()
-        for _, proc in running.values():
+        for _, proc, _ in running.values():
             proc.join()
         raise
     return [o for o in outcomes if o is not None]

@@ -65,20 +65,23 @@ def plan_jobs(cfg: BenchmarkPreset, tasks: list[str], agents: list[str]) -> list
     return jobs
 
 
-def expected_minutes(cfg: BenchmarkPreset, tasks: list[str], agents: list[str]) -> float:
-    """Core-minutes a run of ``agents`` would take on this machine (cpu-preset costs, see
-    :data:`CPU_COST`); divide by the job count for the wall time."""
-    total = 0.0
+def expected_minutes(
+    cfg: BenchmarkPreset, tasks: list[str], agents: list[str], jobs: int = 1
+) -> float:
+    """Wall minutes a run of ``agents`` would take on this 2-core machine with ``jobs`` (cpu-preset
+    costs, :data:`CPU_COST`): training and collection on one core per job; evaluation on one
+    core per job, or on the preset's ``workers`` processes when ``jobs`` is 1."""
+    train = evaluation = 0.0
     for job in plan_jobs(cfg, tasks, agents):
         agent = job["agent"]
         episode_s = CPU_COST["episode_s"].get(agent, CPU_COST["episode_s_vla"])
         modes = 1 + 2 * (agent in cfg.generalisation_agents and job["kind"] == "agent")
-        total += modes * cfg.episodes * episode_s / 60
+        evaluation += modes * cfg.episodes * episode_s / 60
         if job["kind"] == "agent":
-            total += CPU_COST["train_min"].get(agent, CPU_COST["train_min_vla"])
+            train += CPU_COST["train_min"].get(agent, CPU_COST["train_min_vla"])
     if any(a not in AGENT_GROUPS["reference"] for a in agents):
-        total += len(tasks) * CPU_COST["collect_min"]
-    return total
+        train += len(tasks) * CPU_COST["collect_min"]
+    return train / jobs + evaluation / (jobs if jobs > 1 else min(cfg.workers, 2))
 
 
 def _duration(minutes: float) -> str:
@@ -90,22 +93,26 @@ def banner(preset: str, agents: list[str], tasks: list[str], jobs: int) -> str:
     the full comparison with its expected duration on this machine."""
     cfg = PRESETS[preset]
     full_agents = list(AGENT_GROUPS["all"])
-    full = _duration(expected_minutes(PRESETS["cpu"], list(TASK_NAMES), full_agents) / 2)
+    full = _duration(expected_minutes(PRESETS["cpu"], list(TASK_NAMES), full_agents, 2))
     full_cmd = f"the full comparison is 'fdvla-gym benchmark --preset cpu --jobs 2' ({full} on this 2-core machine, resumable)"
     if preset == "smoke":
         what = (f"preset smoke: a pipeline check ({cfg.episodes} short episodes per cell, "
                 "10 training steps): its rates say nothing about the methods")  # fmt: skip
     elif set(agents) <= set(AGENT_GROUPS["reference"]):
-        minutes = expected_minutes(cfg, tasks, agents) / jobs
+        minutes = expected_minutes(cfg, tasks, agents, jobs)
         what = (f"preset {preset}, reference rows only (scripted force expert, strongest "
                 f"force-blind expert, random) on the {cfg.episodes} shared evaluation seeds per "
                 f"task, {_duration(max(minutes, 1))} with --jobs {jobs}")  # fmt: skip
     elif preset == "cpu":
-        minutes = expected_minutes(cfg, tasks, agents) / jobs
-        what = f"preset cpu: {len(agents)} agents on {len(tasks)} task(s), {_duration(minutes)} with --jobs {jobs}"
-        return f"{what} (finished cells are kept; re-run to resume)"
+        minutes = expected_minutes(cfg, tasks, agents, jobs)
+        n_ref = sum(a in AGENT_GROUPS["reference"] for a in agents)
+        what = (f"preset cpu: {len(agents) - n_ref} learned agent(s) and {n_ref} reference row(s) "
+                f"on {len(tasks)} task(s), {_duration(minutes)} with --jobs {jobs}")  # fmt: skip
+        return f"{what} on this 2-core machine (finished cells are kept; re-run to resume)"
     else:
-        what = f"preset {preset}: paper-scale models, {len(cfg.train_seeds)} training seeds (GPU)"
+        return (f"preset {preset}: the paper's protocol at paper scale ({len(cfg.train_seeds)} "
+                f"training seeds, {cfg.headline} + {cfg.episodes} episodes per cell; GPU); "
+                "finished cells are kept, re-run to resume")  # fmt: skip
     return f"{what}; {full_cmd}"
 
 
@@ -192,9 +199,9 @@ def _run_and_record(
     jobs_list: list[dict], ctx: dict, jobs: int, out: Path, activity: dict, progress: bool
 ) -> list[dict[str, Any]]:
     def on_done(job: dict[str, Any], outcome: dict[str, Any]) -> None:
-        if progress and jobs > 1:
+        if progress:
             state = "done" if outcome["ok"] else f"FAILED: {outcome['error']}"
-            print(f"[{job_key(job)}] {state}", flush=True)
+            print(f"[{job_key(job)}] {state} ({outcome['wall_s']:.0f} s)", flush=True)
 
     outcomes = run_jobs(run_job, jobs_list, ctx, jobs, on_done)
     for job, outcome in zip(jobs_list, outcomes):
