@@ -86,11 +86,15 @@ PRESETS: dict[str, dict[str, Any]] = {
     # DP3 at its "cpu" size: DESIGN's small U-Net (128/256/384) and 512 points; measured (50
     # demos, 30 eval episodes, ~40 min per task on a core): PressButton 30%, InsertPlug 3%,
     # CleanWhiteboard 40%
-    "cpu": dict(agent_preset="tiny", dp3_preset="cpu", image_size=64, chunk_size=16,
-                batch_size=16, steps=6000, save_every=1000, log_every=10, vla_lr=3e-4,
-                vla_overrides={"scale_factor": 1}, keep_last=2, keep_every=2000),
+    # VLA replanning: execute 5 actions (0.25 s at 20 Hz) of each chunk, then query again.
+    # pi0 at its "cpu" size: 6.8x SmolVLA's parameters (paper: 8.0x), 1.23 M vs 0.18 M
+    "cpu": dict(agent_preset="tiny", dp3_preset="cpu", pi0_preset="cpu", pi0_force_preset="cpu",
+                image_size=64, chunk_size=16, batch_size=16, steps=6000, save_every=1000,
+                log_every=10, vla_lr=3e-4, vla_overrides={"scale_factor": 1, "n_action_steps": 5},
+                keep_last=2, keep_every=2000),
     "paper": dict(agent_preset="paper", image_size=None, chunk_size=50, batch_size=64, steps=30000,
-                  save_every=5000, log_every=100, keep_last=2, keep_every=10000),
+                  save_every=5000, log_every=100, vla_overrides={"n_action_steps": 5},
+                  keep_last=2, keep_every=10000),
 }  # fmt: skip
 
 _DEFAULT_OPTIM = dict(

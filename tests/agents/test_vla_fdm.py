@@ -92,7 +92,8 @@ def test_distillation_trains_and_target_keeps_variance():
     first = agent.compute_loss(batch)
     var0 = float(first["target_var"])
     hist = []
-    for _ in range(60):
+    # 150 steps: the tiny FDM and force MLPs are 6 wide (one unit per wrench axis)
+    for _ in range(150):
         losses = agent.compute_loss(batch)
         opt.zero_grad()
         losses["loss"].backward()
@@ -104,7 +105,9 @@ def test_distillation_trains_and_target_keeps_variance():
     assert float(last["target_var"]) > 0.5 * var0
     # ... it still encodes the force (reconstruction improves) and the FDM learns to predict it
     assert float(last["loss_recon"].detach()) < 0.5 * float(first["loss_recon"].detach())
-    assert float(last["loss_dist"]) < 0.5 * hist[0]["loss_dist"]
+    # (relative to the target's spread: the target itself moves while its encoder learns)
+    rel_first = hist[0]["loss_dist"] / hist[0]["target_var"]
+    assert float(last["loss_dist"].detach()) / float(last["target_var"]) < 0.5 * rel_first
     # relative error of the prediction is small compared with the target's spread
     assert float(last["loss_dist"]) < float(last["target_var"])
 

@@ -4,7 +4,12 @@ One dataclass, :class:`VLAConfig`, describes every agent of the family. ``preset
 architecture fields that are left ``None``:
 
 ``"tiny"``  the same architecture, small and random (hidden 64, 2 kept layers, a SigLIP tower on
-            32x32 images): builds offline in well under a second, used by the tests.
+            32x32 images): builds offline in well under a second, used by the tests. Its FDM is
+            6 wide (``fdm_dim``) with 6-wide force MLPs (``force_hidden``: one unit per wrench
+            axis), so that fdvla adds 3.5 % to SmolVLA's parameters, 2.0 % of them used when
+            acting (paper scale: 1.97 % / 1.83 %), not 76 %.
+``"cpu"``   the sizes of the training preset "cpu": SmolVLA family = tiny; pi0 family 6.8x
+            SmolVLA's parameters (paper: 8.0x) with a VLM 192 wide, trainable on one core.
 ``"paper"`` paper scale. SmolVLA family: SmolVLM2-500M (text hidden 960, first 16 of 32 layers
             kept, SigLIP at 512x512, 64 tokens per image after the connector's pixel shuffle by 4),
             expert width 0.75 x 960 = 720, 16 layers. pi0 family: PaliGemma-3B (Gemma-2B, 18
@@ -25,7 +30,7 @@ from fdvla_gym.spec import ACTION_DIM, CAMERA_NAMES, DEFAULT_FORCE_WINDOW, STATE
 
 FAMILIES = ("smolvla", "pi0")
 FORCE_MODES = ("none", "raw", "distilled", "force_query")
-PRESETS = ("tiny", "paper")
+PRESETS = ("tiny", "cpu", "paper")
 NORM_MODES = ("mean_std", "min_max", "identity")
 
 # Architecture tables. Keys are VLAConfig field names.
@@ -52,7 +57,9 @@ _ARCH: dict[tuple[str, str], dict[str, Any]] = {
         expert_layers=2,
         chunk_size=10,
         max_language_tokens=24,
-        fdm_heads=4,
+        fdm_heads=2,
+        fdm_dim=6,
+        force_hidden=6,
     ),
     ("smolvla", "paper"): dict(
         vlm_hidden=960,
@@ -77,6 +84,7 @@ _ARCH: dict[tuple[str, str], dict[str, Any]] = {
         chunk_size=50,
         max_language_tokens=48,
         fdm_heads=8,
+        force_hidden=256,
     ),
     ("pi0", "tiny"): dict(
         vlm_hidden=64,
@@ -100,7 +108,9 @@ _ARCH: dict[tuple[str, str], dict[str, Any]] = {
         expert_layers=2,
         chunk_size=10,
         max_language_tokens=24,
-        fdm_heads=4,
+        fdm_heads=2,
+        fdm_dim=6,
+        force_hidden=6,
     ),
     ("pi0", "paper"): dict(
         vlm_hidden=2048,
@@ -125,7 +135,19 @@ _ARCH: dict[tuple[str, str], dict[str, Any]] = {
         chunk_size=50,
         max_language_tokens=48,
         fdm_heads=8,
+        force_hidden=256,
     ),
+}
+
+# "cpu": the training preset "cpu"'s sizes. SmolVLA family: the tiny model. pi0 family: close to
+# the paper's size ratio (PaliGemma-3B + expert: 8.0x SmolVLA's 0.40 B in these tables) within
+# a CPU budget (6000 steps well under 30 min on one core): a 3x wider VLM (192, Gemma's MQA:
+# 1 KV head, MLP 4x), the tiny SigLIP and expert; at the "cpu" training preset 1.23 M
+# parameters, 6.8x SmolVLA's 0.18 M, for ~2.2x SmolVLA's training time per step.
+_ARCH[("smolvla", "cpu")] = dict(_ARCH[("smolvla", "tiny")])
+_ARCH[("pi0", "cpu")] = {
+    **_ARCH[("pi0", "tiny")],
+    **dict(vlm_hidden=192, vlm_heads=12, vlm_intermediate=768),
 }
 
 # Optimiser defaults (LeRobot's SmolVLA and PI0).
@@ -190,12 +212,23 @@ class VLAConfig:
     expert_layers: int | None = None
     self_attn_every_n_layers: int = 2  # SmolVLA: every 2nd expert layer is self-attention
     fdm_heads: int | None = None
+    # FDM attention / FFN width (None: vlm_hidden, the paper's module); tiny: 6, so that the FDM
+    # adds about the paper's share (~2 %) to SmolVLA's parameters. A config dict without it (a checkpoint
+    # written before it existed) means vlm_hidden
+    fdm_dim: int | None = None
     fdm_ffn_mult: int = 2
-    force_hidden: int = 256
+    # hidden width of the force-window MLPs (raw force token, FDM target encoder and decoder)
+    force_hidden: int | None = None
     max_language_tokens: int | None = None
     # policy
     chunk_size: int | None = None
+    # replanning (see fdvla_gym.agents.vla.replan): execute the first n_action_steps actions of
+    # each chunk, then query again. None: the whole chunk (the behaviour of every checkpoint
+    # written before the training presets set it), or 1 with temporal ensembling
     n_action_steps: int | None = None
+    # ACT temporal ensembling: query every step, average all chunks predicting the step with
+    # weights exp(-m * i), i = 0 the oldest (ACT: m = 0.01). None: off. Needs n_action_steps 1
+    temporal_ensemble_coeff: float | None = None
     num_steps: int = 10
     # None: freeze a pretrained (or paper-scale) VLM as the paper does; a randomly initialised
     # tiny VLM has nothing to preserve and must learn, so it trains
@@ -263,13 +296,14 @@ class VLAConfig:
             if getattr(self, name) is None:
                 setattr(self, name, value)
         self.betas = tuple(float(b) for b in self.betas)  # type: ignore[assignment]
-        if self.n_action_steps is None:
-            self.n_action_steps = self.chunk_size
+        if self.fdm_dim is None:
+            self.fdm_dim = self.vlm_hidden  # the paper's FDM: attention and FFN D wide
+        self._resolve_replanning()
         positive = (
             "state_dim action_dim force_window force_dim vlm_hidden vlm_total_layers vlm_layers "
             "vlm_heads vlm_kv_heads vlm_head_dim vlm_intermediate vocab_size vision_hidden "
             "vision_layers vision_heads vision_intermediate patch_size image_size scale_factor "
-            "expert_width expert_intermediate expert_layers fdm_heads fdm_ffn_mult force_hidden "
+            "expert_width expert_intermediate expert_layers fdm_heads fdm_dim fdm_ffn_mult force_hidden "
             "max_language_tokens chunk_size n_action_steps num_steps"
         ).split()
         for name in positive:
@@ -294,10 +328,8 @@ class VLAConfig:
                 f"image_size ({self.image_size}) must be a multiple of patch_size*scale_factor "
                 f"({self.patch_size}*{self.scale_factor})"
             )
-        if self.vlm_hidden % self.fdm_heads:
-            raise ValueError(
-                f"fdm_heads ({self.fdm_heads}) must divide vlm_hidden ({self.vlm_hidden})"
-            )
+        if self.fdm_dim % self.fdm_heads:
+            raise ValueError(f"fdm_heads ({self.fdm_heads}) must divide fdm_dim ({self.fdm_dim})")
         if self.vision_hidden % self.vision_heads:
             raise ValueError(
                 f"vision_heads ({self.vision_heads}) must divide vision_hidden ({self.vision_hidden})"
@@ -323,6 +355,35 @@ class VLAConfig:
             raise ValueError(f"betas must be two numbers in [0, 1), got {self.betas!r}")
         if self.warmup_steps < 0 or self.decay_steps <= 0:
             raise ValueError("warmup_steps must be >= 0 and decay_steps > 0")
+
+    def _resolve_replanning(self) -> None:
+        """Fill ``n_action_steps`` (whole chunk, or 1 when ensembling) and check the pair."""
+        coeff = self.temporal_ensemble_coeff
+        if coeff is None:
+            if self.n_action_steps is None:
+                self.n_action_steps = self.chunk_size
+            return
+        if (
+            isinstance(coeff, bool)
+            or not isinstance(coeff, (int, float))
+            or not math.isfinite(coeff)
+        ):
+            raise ValueError(
+                f"temporal_ensemble_coeff must be a finite number or None, got {coeff!r}"
+            )
+        self.temporal_ensemble_coeff = float(coeff)
+        if self.n_action_steps is None:
+            self.n_action_steps = 1
+        if self.n_action_steps != 1:
+            raise ValueError(
+                f"temporal ensembling queries the policy every step: n_action_steps must be 1, "
+                f"got {self.n_action_steps!r} (pass n_action_steps=1 with temporal_ensemble_coeff)"
+            )
+
+    @property
+    def queries_every(self) -> int:
+        """Control steps between two policy queries (1 with temporal ensembling)."""
+        return 1 if self.temporal_ensemble_coeff is not None else int(self.n_action_steps)
 
     # --------------------------------------------------------------- derived
     @property
@@ -358,6 +419,9 @@ class VLAConfig:
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown VLAConfig field(s) {unknown}")
+        d = dict(d)
+        if "fdm_dim" not in d and d.get("vlm_hidden") is not None:
+            d["fdm_dim"] = d["vlm_hidden"]  # written before fdm_dim: the FDM was vlm_hidden wide
         return cls(**d)
 
 

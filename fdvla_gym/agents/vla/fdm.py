@@ -51,22 +51,32 @@ class ForceDistillationModule(nn.Module):
 
     ``forward(f_v (B, N_v, D), f_s (B, N_s, D), query=None) -> f_pF (B, 1, D)``. With ``query``
     (B, 1, D) given (ablation "FDM w/ force token") it replaces the learnable p.
+
+    ``inner_dim`` (default D, the paper's module) is the width of the attention (W_Q, W_K, W_V:
+    D -> inner, W_O: inner -> D, ``n_heads`` heads of inner / n_heads) and of the FFN's hidden
+    layer (``ffn_mult * inner``); a small model uses inner < D so that the module's share of
+    the parameters stays near the paper's (see ``VLAConfig.fdm_dim``).
     """
 
-    def __init__(self, dim: int, n_heads: int, ffn_mult: int = 2) -> None:
+    def __init__(
+        self, dim: int, n_heads: int, ffn_mult: int = 2, inner_dim: int | None = None
+    ) -> None:
         super().__init__()
-        self.dim, self.n_heads = dim, n_heads
-        self.head_dim = dim // n_heads
+        inner = dim if inner_dim is None else inner_dim
+        if inner <= 0 or inner % n_heads:
+            raise ValueError(f"FDM width {inner} must be a positive multiple of n_heads {n_heads}")
+        self.dim, self.inner_dim, self.n_heads = dim, inner, n_heads
+        self.head_dim = inner // n_heads
         self.query = nn.Parameter(torch.randn(1, 1, dim) * 0.02)  # p
         # The prefix tokens are scaled by sqrt(D) for the VLM; normalise the context before W_K/W_V.
         self.ctx_norm = nn.LayerNorm(dim)
-        self.w_q = nn.Linear(dim, dim)
-        self.w_k = nn.Linear(dim, dim)
-        self.w_v = nn.Linear(dim, dim)
-        self.w_o = nn.Linear(dim, dim)
+        self.w_q = nn.Linear(dim, inner)
+        self.w_k = nn.Linear(dim, inner)
+        self.w_v = nn.Linear(dim, inner)
+        self.w_o = nn.Linear(inner, dim)
         self.norm = nn.LayerNorm(dim)
         self.ffn = nn.Sequential(
-            nn.Linear(dim, ffn_mult * dim), nn.GELU(), nn.Linear(ffn_mult * dim, dim)
+            nn.Linear(dim, ffn_mult * inner), nn.GELU(), nn.Linear(ffn_mult * inner, dim)
         )
 
     def forward(
@@ -79,7 +89,7 @@ class ForceDistillationModule(nn.Module):
         k = self.w_k(ctx).view(b, -1, self.n_heads, self.head_dim).transpose(1, 2)
         v = self.w_v(ctx).view(b, -1, self.n_heads, self.head_dim).transpose(1, 2)
         alpha = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(self.head_dim), dim=-1)
-        z = (alpha @ v).transpose(1, 2).reshape(b, 1, self.dim)  # concat heads
+        z = (alpha @ v).transpose(1, 2).reshape(b, 1, self.inner_dim)  # concat heads
         return self.ffn(self.norm(self.w_o(z) + p))
 
 

@@ -58,6 +58,7 @@ from fdvla_gym.agents.vla.flow import (
     sinusoidal_time_embedding,
 )
 from fdvla_gym.agents.vla.masks import directional_mask, positions, suffix_mask
+from fdvla_gym.agents.vla.replan import TemporalEnsembler
 from fdvla_gym.agents.vla.tokenizer import InstructionEncoder, make_tokenizer
 from fdvla_gym.spec import ACTION_FEATURE, FORCE_FEATURE, STATE_FEATURE
 
@@ -92,7 +93,7 @@ class VLAModel(nn.Module):
         if cfg.has_force_token:
             self.force_encoder = ForceEncoder(cfg.force_window, cfg.force_dim, cfg.force_hidden, d)
         if cfg.force_mode in ("distilled", "force_query"):
-            self.fdm = ForceDistillationModule(d, cfg.fdm_heads, cfg.fdm_ffn_mult)
+            self.fdm = ForceDistillationModule(d, cfg.fdm_heads, cfg.fdm_ffn_mult, cfg.fdm_dim)
             self.force_decoder = ForceDecoder(cfg.force_window, cfg.force_dim, cfg.force_hidden, d)
         self.action_in_proj = nn.Linear(cfg.action_dim, w)
         self.action_time_mlp_in = nn.Linear(2 * w, w)
@@ -359,6 +360,9 @@ class VLAAgent:
         self.device = torch.device(device)
         self.model.to(self.device)
         self._queue: deque[np.ndarray] = deque()
+        self._ensembler: TemporalEnsembler | None = None
+        if config.temporal_ensemble_coeff is not None:
+            self._ensembler = TemporalEnsembler(config.temporal_ensemble_coeff, config.chunk_size)
         self._generator = torch.Generator(device=self.device)
         self._generator.manual_seed(0)
 
@@ -454,8 +458,11 @@ class VLAAgent:
 
     # ------------------------------------------------------------------ acting
     def reset(self, seed: int | None = None) -> None:
-        """Clear the action queue; reseed the sampling noise when ``seed`` is given."""
+        """Clear the action queue and the temporal ensemble; reseed the sampling noise when
+        ``seed`` is given."""
         self._queue.clear()
+        if self._ensembler is not None:
+            self._ensembler.reset()
         if seed is not None:
             self._generator.manual_seed(int(seed))
 
@@ -497,8 +504,18 @@ class VLAAgent:
         return self.normalizer.unnormalize(ACTION_FEATURE, chunk)[0].float().cpu().numpy()
 
     def act(self, obs: Mapping[str, Any]) -> np.ndarray:
-        """One action (7,) float32 in [-1, 1]; replans a chunk when the queue is empty."""
+        """One action (7,) float32 in [-1, 1].
+
+        Receding horizon: a chunk (T, 7) is predicted when the queue is empty and its first
+        ``n_action_steps`` actions are queued, so the policy is queried every ``n_action_steps``
+        calls. With ``temporal_ensemble_coeff`` set, a chunk is predicted on every call and the
+        action is the :class:`~fdvla_gym.agents.vla.replan.TemporalEnsembler` mean of all chunks
+        predicting this step. Clipping to [-1, 1] comes after the averaging.
+        """
         check_required_keys(self.name, self.requires, obs)
+        if self._ensembler is not None:
+            action = self._ensembler.update(self.predict_chunk(obs))
+            return np.clip(action, -1.0, 1.0).astype(np.float32)
         if not self._queue:
             chunk = self.predict_chunk(obs)
             self._queue.extend(chunk[: self.config.n_action_steps])
