@@ -19,6 +19,14 @@ from fdvla_gym import spec
 from fdvla_gym.data._io import INFO_PATH
 from fdvla_gym.data.errors import DatasetError
 from fdvla_gym.data.writer import LeRobotV3Writer
+from fdvla_gym.rollout import (
+    EpisodeResult,
+    EpisodeStart,
+    ExpertPolicy,
+    Subscriber,
+    Transition,
+    run_episode,
+)
 
 ROBOT_TYPE = "ur5e"
 # Steps an episode may take when the env has no TimeLimit of its own.
@@ -147,6 +155,49 @@ def frame_from_observation(
         elif key == spec.ACTION_FEATURE:
             frame[key] = action
     return frame
+
+
+class DatasetRecorder(Subscriber):
+    """Records each rollout's frames (observation before action ``t``, its info, action ``t``)
+    into a LeRobot v3 dataset; :meth:`keep_if_success` saves or drops the episode."""
+
+    def __init__(self, out: Path, record_depth: bool = False) -> None:
+        self.out = out
+        self.record_depth = record_depth
+        self.writer: LeRobotV3Writer | None = None
+        self.state_names: list[str] | None = None
+
+    def on_episode_start(self, start: EpisodeStart) -> None:
+        if self.writer is None:  # the first observation decides the features
+            features = features_from_observation(
+                start.obs, start.info, record_depth=self.record_depth
+            )
+            if self.state_names is not None:
+                features[spec.STATE_FEATURE]["names"] = list(self.state_names)
+            self.writer = LeRobotV3Writer.open_or_create(
+                self.out, spec.CONTROL_HZ, ROBOT_TYPE, features
+            )
+        self.writer.discard_episode()
+
+    def on_step(self, step: Transition) -> None:
+        action = np.asarray(step.action, dtype=np.float32)
+        self.writer.add_frame(
+            frame_from_observation(step.obs, step.info, action, self.writer.user_features)
+        )
+
+    def keep_if_success(self, result: EpisodeResult) -> bool:
+        """Save the buffered episode (with its seed) if it succeeded, else drop it."""
+        if result.success:
+            self.writer.save_episode(extra={"seed": result.seed})
+        else:
+            self.writer.discard_episode()
+            self.writer.update_extra_info()
+        return result.success
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.discard_episode()
+            self.writer.close()
 
 
 def _check_writable(out: Path) -> None:
@@ -293,34 +344,19 @@ def collect(
 
     t0 = time.perf_counter()
     frames_stepped = 0
-    writer: LeRobotV3Writer | None = None
     env = factory(env_id, **make_kwargs)
+    recorder = DatasetRecorder(out, record_depth=record_depth)
+    recorder.state_names = getattr(env.unwrapped, "state_names", None)
+    policy = ExpertPolicy(env)
     bar = tqdm(total=needed, unit="ep", desc=f"collect {name}", disable=not progress)
     try:
         limit = getattr(getattr(env, "spec", None), "max_episode_steps", None) or FALLBACK_MAX_STEPS
         seed = next_seed
         while report["episodes_saved"] < needed and report["attempts"] < max_attempts:
             report["attempts"] += 1
-            obs, info = env.reset(seed=seed)
-            if writer is None:
-                features = features_from_observation(obs, info, record_depth=record_depth)
-                state_names = getattr(env.unwrapped, "state_names", None)
-                if state_names is not None:
-                    features[spec.STATE_FEATURE]["names"] = list(state_names)
-                writer = LeRobotV3Writer.open_or_create(out, spec.CONTROL_HZ, ROBOT_TYPE, features)
-            expert = env.unwrapped.make_expert(seed=seed)
-            expert.reset()
-            writer.discard_episode()
-            success = False
-            for _ in range(int(limit)):
-                action = np.asarray(expert.act(obs), dtype=np.float32)
-                writer.add_frame(frame_from_observation(obs, info, action, writer.user_features))
-                obs, _r, terminated, truncated, info = env.step(action)
-                frames_stepped += 1
-                success = bool(info.get("is_success", False))
-                if terminated or truncated:
-                    break
-            writer.extra_info.update(
+            result = run_episode(env, policy, seed, [recorder], max_steps=int(limit))
+            frames_stepped += result.steps
+            recorder.writer.extra_info.update(
                 env_id=env_id,
                 task=name,
                 appearance=appearance,
@@ -330,18 +366,11 @@ def collect(
                 state_names=list(getattr(env.unwrapped, "state_names", spec.STATE_NAMES)),
                 next_seed=seed + 1,
             )
-            if success:
-                n = writer.buffered_frames
-                writer.save_episode(extra={"seed": seed})
-                report["episodes_saved"] += 1
-                report["saved_seeds"].append(seed)
-                report["frames_saved"] += n
-                bar.update(1)
-            else:
-                writer.discard_episode()
-                writer.update_extra_info()
-                report["rejected"] += 1
-                report["rejected_seeds"].append(seed)
+            saved = recorder.keep_if_success(result)
+            report["episodes_saved" if saved else "rejected"] += 1
+            report["saved_seeds" if saved else "rejected_seeds"].append(seed)
+            report["frames_saved"] += result.steps if saved else 0
+            bar.update(int(saved))
             seed += 1
             elapsed = time.perf_counter() - t0
             bar.set_postfix(
@@ -350,9 +379,7 @@ def collect(
             )
     finally:
         bar.close()
-        if writer is not None:
-            writer.discard_episode()
-            writer.close()
+        recorder.close()
         with contextlib.suppress(Exception):
             env.close()
     elapsed = time.perf_counter() - t0

@@ -134,7 +134,7 @@ class FakeContactEnv(gym.Env):
         info["is_success"] = bool(done and self._seed % 3 != 2)
         return obs, 0.0, done, False, info
 
-    def make_expert(self, seed: int | None = None) -> FakeExpert:
+    def make_expert(self, seed: int | None = None, strategy: str = "force") -> FakeExpert:
         return FakeExpert(self, int(seed or 0))
 
 
