@@ -1,4 +1,7 @@
-"""Latency, parameter counts and peak memory of every VLA agent at tiny and paper scale.
+"""Latency, parameter counts and peak memory of every VLA agent at tiny, cpu and paper scale.
+
+``cpu`` is the agent as the training preset "cpu" builds it (its image size, chunk length,
+replanning and the pi0 family's "cpu" size).
 
 Random weights (no download). Each (agent, scale) runs in its own subprocess so that peak memory
 (ru_maxrss on CPU, ``torch.cuda.max_memory_allocated`` on GPU) is per agent. Measured:
@@ -10,12 +13,13 @@ Random weights (no download). Each (agent, scale) runs in its own subprocess so 
 - ``prefix_ms`` / ``flow_ms``: the prefix (computed once per chunk) and the 10 expert steps;
 - ``act_chunk_no_cache_ms`` (``--compare-cache``): the same chunk recomputing the prefix in every
   flow step, i.e. what the percept K/V cache saves;
-- parameter counts (total / trainable / FDM / FDM at inference) and ``peak_mem_mb``.
+- parameter counts (total / trainable / FDM / FDM at inference) and ``peak_mem_mb``;
+  ``parameter_count``: :func:`fdvla_gym.agents.base.parameter_count`, what the benchmark tables show.
 
 Writes ``outputs/benchmarks/policy_latency.json`` and prints a table, plus the FD-VLA / SmolVLA
-act ratio and the FDM parameter overhead at each scale.
+act ratio, the FDM parameter overhead and the pi0 / SmolVLA size ratio at each scale.
 
-    python benchmarks/policy_latency.py                      # tiny + paper (pi0 paper skipped on CPU)
+    python benchmarks/policy_latency.py                      # tiny + cpu + paper (pi0 paper skipped on CPU)
     python benchmarks/policy_latency.py --scales tiny --repeats 20
 """
 
@@ -72,6 +76,15 @@ def _flow(core, inp: dict, box: dict, noise, num_steps: int):
         )
 
 
+def agent_kwargs(agent_name: str, scale: str) -> dict:
+    """Config overrides of ``agent_name`` at ``scale``: an agent preset, or "cpu" (training preset)."""
+    if scale != "cpu":
+        return {"preset": scale}
+    from fdvla_gym.train import PRESETS, _agent_kwargs
+
+    return _agent_kwargs(agent_name, PRESETS["cpu"], {}, {})
+
+
 def worker(
     agent_name: str,
     scale: str,
@@ -86,13 +99,14 @@ def worker(
     import torch
 
     from fdvla_gym import agents
+    from fdvla_gym.agents.base import parameter_count
 
     if threads:
         torch.set_num_threads(threads)
     dev = device if device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(0)
     t0 = time.perf_counter()
-    agent = agents.make(agent_name, preset=scale, device=dev)
+    agent = agents.make(agent_name, device=dev, **agent_kwargs(agent_name, scale))
     build_s = time.perf_counter() - t0
     agent.core.eval()
     obs = _obs(obs_size)
@@ -136,6 +150,7 @@ def worker(
         "prefix_ms": statistics.median(prefix_ms),
         "flow_ms": statistics.median(flow_ms),
         "params": agent.parameter_counts(),
+        "parameter_count": parameter_count(agent),
     }
     if compare_cache:
         from fdvla_gym.agents.vla.flow import euler_sample
@@ -168,9 +183,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--scales", nargs="+", default=["tiny", "paper"], choices=["tiny", "paper"])
+    ap.add_argument(
+        "--scales", nargs="+", default=["tiny", "cpu", "paper"], choices=["tiny", "cpu", "paper"]
+    )
     ap.add_argument("--agents", nargs="+", default=AGENTS, choices=AGENTS)
-    ap.add_argument("--repeats", type=int, default=None, help="default: 20 (tiny), 3 (paper)")
+    ap.add_argument("--repeats", type=int, default=None, help="default: 20 (tiny, cpu), 3 (paper)")
     ap.add_argument("--obs-size", type=int, default=128, help="env image size fed to act")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
@@ -184,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.worker:
         name, scale = args.worker
-        reps = args.repeats or (20 if scale == "tiny" else 3)
+        reps = args.repeats or (3 if scale == "paper" else 20)
         compare = args.compare_cache and name in ("smolvla", "fdvla")
         print(
             "RESULT "
@@ -242,6 +259,10 @@ def main(argv: list[str] | None = None) -> int:
                 * f["params"]["fdm_inference"]
                 / s["params"]["total"],
             }
+            if "pi0" in by:
+                summary[scale]["pi0_over_smolvla_params"] = (
+                    by["pi0"]["params"]["total"] / s["params"]["total"]
+                )
             if "act_chunk_no_cache_ms" in f:
                 summary[scale]["fdvla_percept_cache_speedup"] = (
                     f["act_chunk_no_cache_ms"] / f["act_chunk_ms"]
@@ -268,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
         nc = r.get("act_chunk_no_cache_ms")
         print(f"{r['scale']:6} {r['agent']:18} {r['act_chunk_ms']:10.1f} {r['act_step_ms']:9.2f} "
               f"{r['prefix_ms']:10.1f} {r['flow_ms']:9.1f} {f'{nc:.1f}' if nc else '-':>11} "
-              f"{p['total'] / 1e6:9.2f} {p['trainable'] / 1e6:8.2f} {p['fdm'] / 1e6:7.2f} {r['peak_mem_mb']:8.0f}")  # fmt: skip
+              f"{p['total'] / 1e6:9.2f} {p['trainable'] / 1e6:8.2f} {p['fdm'] / 1e6:7.4f} {r['peak_mem_mb']:8.0f}")  # fmt: skip
     for s in skipped:
         print(f"skipped {s['scale']} {s['agent']}: {s['reason']}")
     for scale, s in summary.items():
@@ -276,7 +297,9 @@ def main(argv: list[str] | None = None) -> int:
               f"FDM params = {s['fdm_params'] / 1e6:.2f}M = {s['fdm_overhead_pct']:.2f}% of SmolVLA "
               f"({s['fdm_inference_overhead_pct']:.2f}% used at inference)"
               + (f", percept-KV cache speed-up {s['fdvla_percept_cache_speedup']:.2f}x"
-                 if "fdvla_percept_cache_speedup" in s else ""))  # fmt: skip
+                 if "fdvla_percept_cache_speedup" in s else "")
+              + (f", pi0 / SmolVLA params {s['pi0_over_smolvla_params']:.2f}x"
+                 if "pi0_over_smolvla_params" in s else ""))  # fmt: skip
     print(f"wrote {out}")
     return 0
 
