@@ -170,11 +170,12 @@ def test_old_checkpoint_without_the_new_fields_loads_as_before(tmp_path):
     old.save(tmp_path / "ckpt")
     path = tmp_path / "ckpt" / "config.json"
     payload = json.loads(path.read_text())
-    for key in ("temporal_ensemble_coeff", "fdm_dim", "n_action_steps"):
+    for key in ("temporal_ensemble_coeff", "fdm_dim", "force_hidden", "n_action_steps"):
         del payload["config"][key]
     path.write_text(json.dumps(payload))
     loaded = agents.load(tmp_path / "ckpt")
-    assert loaded.config.fdm_dim == 64 and loaded.config.temporal_ensemble_coeff is None
+    assert loaded.config.fdm_dim == 64 and loaded.config.force_hidden == 256
+    assert loaded.config.temporal_ensemble_coeff is None
     assert loaded.config.n_action_steps == loaded.config.chunk_size  # the whole chunk, as before
     calls = count_model_calls(loaded)
     loaded.reset(seed=0)

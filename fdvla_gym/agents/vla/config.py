@@ -420,8 +420,10 @@ class VLAConfig:
         if unknown:
             raise ValueError(f"unknown VLAConfig field(s) {unknown}")
         d = dict(d)
-        if "fdm_dim" not in d and d.get("vlm_hidden") is not None:
-            d["fdm_dim"] = d["vlm_hidden"]  # written before fdm_dim: the FDM was vlm_hidden wide
+        if "fdm_dim" not in d:  # written before fdm_dim: FDM vlm_hidden wide, force MLPs 256
+            if d.get("vlm_hidden") is not None:
+                d["fdm_dim"] = d["vlm_hidden"]
+            d.setdefault("force_hidden", 256)
         return cls(**d)
 
 
