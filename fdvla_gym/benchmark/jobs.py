@@ -39,10 +39,12 @@ def job_key(job: dict[str, Any]) -> str:
 
 
 def train_cell_path(out: Path, agent: str, task: str, seed: int) -> Path:
+    """Where the finished training of (agent, task, training seed) is recorded."""
     return out / "cells" / f"train__{agent}__{task}__s{seed}.json"
 
 
 def eval_cell_path(out: Path, agent: str, task: str, mode: str, seed: int) -> Path:
+    """Where the finished evaluation of (agent, task, mode, training seed) is recorded."""
     return out / "cells" / f"eval__{agent}__{task}__{mode}__s{seed}.json"
 
 

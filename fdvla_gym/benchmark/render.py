@@ -26,6 +26,7 @@ def fmt_cell(cell: dict[str, Any] | None) -> str:
 
 
 def fmt_mean(mean: dict[str, Any] | None) -> str:
+    """A row's mean over tasks: ``rate (low–high)``; ``–`` unless every task has its cell."""
     if mean is None:
         return "–"
     low, high = mean["ci_95"]
