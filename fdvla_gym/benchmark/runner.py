@@ -32,11 +32,13 @@ AGENT_GROUPS: dict[str, tuple[str, ...]] = {
 AGENT_GROUPS["all"] = (*AGENT_GROUPS["reference"], *AGENT_GROUPS["learned"])
 
 # measured on this 2-core machine, one core per job (cpu preset): minutes per training, seconds
-# per evaluation episode. VLA training 7-12 min and DP3 ~40 min (fdvla_gym/train.py PRESETS);
-# an episode: tiny VLA 1.1-1.6 s for 150 steps, scripted experts 0.1-1 s.
-CPU_COST = {"train_min": {"dp3": 40.0}, "train_min_vla": 10.0,
+# per evaluation episode. Training: SmolVLA-size VLAs ~10 min (0.10 s per step), pi0 ~22 min
+# (0.23 s per step; README "Agent sizes"), DP3 ~40 min (fdvla_gym/train.py PRESETS). An episode
+# with replanning every 5 actions: 2-3 s for a VLA that runs to the 150-step limit, scripted
+# experts 0.1-1 s (measured with other jobs on the machine).
+CPU_COST = {"train_min": {"dp3": 40.0, "pi0": 22.0, "pi0_force": 22.0}, "train_min_vla": 10.0,
             "episode_s": {"dp3": 4.0, "scripted": 0.5, "scripted_blind": 0.5, "random": 0.8},
-            "episode_s_vla": 2.0, "collect_min": 2.0}  # fmt: skip
+            "episode_s_vla": 3.0, "collect_min": 2.0}  # fmt: skip
 
 
 def resolve_agents(agents: list[str] | None) -> list[str]:
