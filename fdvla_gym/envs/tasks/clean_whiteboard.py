@@ -488,8 +488,21 @@ def _wipe_compliance_prior(samples: int = 2000, seed: int = 12345):
     return fixed + centre * np.exp(-spread), fixed + centre * np.exp(spread)
 
 
+# The strongest blind wipe depth, calibrated in the simulation: a grid of 1.5-3.5 mm on the
+# training seeds 0-39 succeeded 20 / 42.5 / 47.5 / 32.5 / 32.5 % at 1.5 / 2 / 2.5 / 3 / 3.5 mm
+# (45 % at 2.25, 42.5 % at 2.75). The quasi-static prior (prior_blind_wipe_depth) says
+# 2.9 mm: the real contact forces run about twice the quasi-static estimate.
+BLIND_WIPE_DEPTH_M = 0.0025
+
+
 def best_blind_wipe_depth() -> float:
-    """Constant press depth below the visible surface that erases all marks on most boards [m]."""
+    """Constant press depth below the visible surface of the strongest blind wipe [m]."""
+    return BLIND_WIPE_DEPTH_M
+
+
+def prior_blind_wipe_depth() -> float:
+    """Constant press depth below the visible surface that erases all marks on most boards of
+    the hidden-mount prior in the quasi-static model [m] (see BLIND_WIPE_DEPTH_M)."""
     c_min, c_max = _wipe_compliance_prior()
     lo, hi = ERASE_FORCE_RANGE
     grid = np.linspace(0.0, 0.03, 601)
