@@ -193,52 +193,37 @@ class Sim:
         cap_rgba=(0.85, 0.05, 0.05, 1),
         cap_shape: str = "cylinder",
     ) -> int:
-        """A static housing with a cap on a vertical prismatic joint (joint 0), e.g. a push button.
+        """A static box housing with a cap on a vertical prismatic joint (joint 0), e.g. a push
+        button or a board on mounts.
 
-        The cap rests at joint position 0 and can be pushed down by ``travel`` metres.
-        ``cap_shape``: ``"cylinder"`` (radius ``cap_half_extents[0]``) or ``"box"``.
+        The cap rests at joint position 0 and can be pushed down by ``travel`` metres; only the
+        forces the task applies move it (no default motor). ``cap_shape``: ``"cylinder"``
+        (radius ``cap_half_extents[0]``, height ``2 * cap_half_extents[2]``) or ``"box"``.
         """
+        if cap_shape not in ("cylinder", "box"):
+            raise ValueError(f"cap_shape must be 'cylinder' or 'box', got {cap_shape!r}")
+        base = self._box_shapes(base_half_extents, base_rgba)
         if cap_shape == "box":
-            return self._create_slider(
-                base_half_extents,
-                base_position,
-                cap_half_extents,
-                cap_offset,
-                cap_mass,
-                travel,
-                base_rgba,
-                cap_rgba,
-            )
-        base_col = p.createCollisionShape(
-            p.GEOM_BOX, halfExtents=base_half_extents, physicsClientId=self.client
-        )
-        base_vis = p.createVisualShape(
-            p.GEOM_BOX,
-            halfExtents=base_half_extents,
-            rgbaColor=base_rgba,
-            physicsClientId=self.client,
-        )
-        cap_col = p.createCollisionShape(
-            p.GEOM_CYLINDER,
-            radius=cap_half_extents[0],
-            height=2 * cap_half_extents[2],
-            physicsClientId=self.client,
-        )
-        cap_vis = p.createVisualShape(
-            p.GEOM_CYLINDER,
-            radius=cap_half_extents[0],
-            length=2 * cap_half_extents[2],
-            rgbaColor=cap_rgba,
-            physicsClientId=self.client,
-        )
+            cap = self._box_shapes(cap_half_extents, cap_rgba)
+        else:
+            radius, height = cap_half_extents[0], 2 * cap_half_extents[2]
+            cap = (
+                p.createCollisionShape(
+                    p.GEOM_CYLINDER, radius=radius, height=height, physicsClientId=self.client
+                ),
+                p.createVisualShape(
+                    p.GEOM_CYLINDER, radius=radius, length=height, rgbaColor=cap_rgba,
+                    physicsClientId=self.client,
+                ),
+            )  # fmt: skip
         body = p.createMultiBody(
             baseMass=0.0,
-            baseCollisionShapeIndex=base_col,
-            baseVisualShapeIndex=base_vis,
+            baseCollisionShapeIndex=base[0],
+            baseVisualShapeIndex=base[1],
             basePosition=base_position,
             linkMasses=[cap_mass],
-            linkCollisionShapeIndices=[cap_col],
-            linkVisualShapeIndices=[cap_vis],
+            linkCollisionShapeIndices=[cap[0]],
+            linkVisualShapeIndices=[cap[1]],
             linkPositions=[(0, 0, cap_offset)],
             linkOrientations=[(0, 0, 0, 1)],
             linkInertialFramePositions=[(0, 0, 0)],
@@ -251,43 +236,18 @@ class Sim:
         p.changeDynamics(
             body, 0, jointLowerLimit=-travel, jointUpperLimit=0.0, physicsClientId=self.client
         )
-        # the cap is moved only by the spring/latch forces the task applies (no default motor)
         p.setJointMotorControl2(body, 0, p.VELOCITY_CONTROL, force=0.0, physicsClientId=self.client)
         return body
 
-    def _create_slider(
-        self, base_half, base_position, cap_half, cap_offset, cap_mass, travel, base_rgba, cap_rgba
-    ) -> int:
-        """Box housing with a box cap on a vertical prismatic joint (see create_slider_body)."""
-        shapes = []
-        for half, rgba in ((base_half, base_rgba), (cap_half, cap_rgba)):
-            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=self.client)
-            vis = p.createVisualShape(
-                p.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=self.client
-            )
-            shapes.append((col, vis))
-        body = p.createMultiBody(
-            baseMass=0.0,
-            baseCollisionShapeIndex=shapes[0][0],
-            baseVisualShapeIndex=shapes[0][1],
-            basePosition=base_position,
-            linkMasses=[cap_mass],
-            linkCollisionShapeIndices=[shapes[1][0]],
-            linkVisualShapeIndices=[shapes[1][1]],
-            linkPositions=[(0, 0, cap_offset)],
-            linkOrientations=[(0, 0, 0, 1)],
-            linkInertialFramePositions=[(0, 0, 0)],
-            linkInertialFrameOrientations=[(0, 0, 0, 1)],
-            linkParentIndices=[0],
-            linkJointTypes=[p.JOINT_PRISMATIC],
-            linkJointAxis=[(0, 0, 1)],
-            physicsClientId=self.client,
+    def _box_shapes(self, half_extents, rgba) -> tuple[int, int]:
+        """(collision, visual) shape ids of a box."""
+        col = p.createCollisionShape(
+            p.GEOM_BOX, halfExtents=half_extents, physicsClientId=self.client
         )
-        p.changeDynamics(
-            body, 0, jointLowerLimit=-travel, jointUpperLimit=0.0, physicsClientId=self.client
+        vis = p.createVisualShape(
+            p.GEOM_BOX, halfExtents=half_extents, rgbaColor=rgba, physicsClientId=self.client
         )
-        p.setJointMotorControl2(body, 0, p.VELOCITY_CONTROL, force=0.0, physicsClientId=self.client)
-        return body
+        return col, vis
 
     def set_dynamics(self, body: int, link: int = -1, **kwargs) -> None:
         """Forward to ``changeDynamics`` (lateralFriction, restitution, contactStiffness, ...)."""
