@@ -39,21 +39,11 @@ from pathlib import Path
 
 import numpy as np
 
+from fdvla_gym import spec
+
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 PERIOD = 1 / 20
-
-
-def _obs(size: int = 128, seed: int = 0) -> dict:
-    rng = np.random.default_rng(seed)
-    return {
-        "images": {
-            c: rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for c in ("main", "wrist")
-        },
-        "state": rng.standard_normal(26).astype(np.float32),
-        "force": rng.standard_normal((24, 6)).astype(np.float32),
-        "instruction": "press the emergency stop button",
-    }
 
 
 def _pct(xs: list[float]) -> dict:
@@ -112,7 +102,7 @@ def bench_act(agent_name: str, preset: str | None, repeats: int) -> dict:
     from fdvla_gym.deploy.policy import agent_chunk, agent_factory
 
     torch.set_num_threads(1)
-    obs = _obs()
+    obs = spec.example_observation(128)
     local = agent_factory(agent_name, **({"preset": preset} if preset else {}))()
     local.reset(seed=0)
     local_ms = _timed(lambda: local.act(obs), repeats)
@@ -141,7 +131,7 @@ def bench_act(agent_name: str, preset: str | None, repeats: int) -> dict:
 def bench_encoding(repeats: int) -> dict:
     from fdvla_gym.deploy import codec
 
-    obs = _obs()
+    obs = spec.example_observation(128)
     data = codec.packb(obs)
     return {
         "bytes": len(data),
@@ -153,7 +143,7 @@ def bench_encoding(repeats: int) -> dict:
 def _client(url: str, seconds: float, out: list, phase_s: float = 0.0) -> None:
     from fdvla_gym.deploy.client import RemoteAgent
 
-    obs = _obs()
+    obs = spec.example_observation(128)
     remote = RemoteAgent(url, timeout_s=5)
     remote.reset(seed=0)
     lat, on_time, ticks = [], 0, 0

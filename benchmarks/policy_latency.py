@@ -37,20 +37,6 @@ from pathlib import Path
 AGENTS = ["smolvla", "smolvla_force", "fdvla", "fdvla_force_token", "pi0", "pi0_force"]
 
 
-def _obs(size: int, seed: int = 0) -> dict:
-    import numpy as np
-
-    rng = np.random.default_rng(seed)
-    return {
-        "images": {
-            c: rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for c in ("main", "wrist")
-        },
-        "state": rng.standard_normal(26).astype(np.float32),
-        "force": rng.standard_normal((24, 6)).astype(np.float32),
-        "instruction": "insert the plug into the socket",
-    }
-
-
 def _prefix(core, inp: dict) -> dict:
     """Percept pass + control pass: the prefix K/V computed once per chunk."""
     import torch
@@ -98,7 +84,7 @@ def worker(
 
     import torch
 
-    from fdvla_gym import agents
+    from fdvla_gym import agents, spec
     from fdvla_gym.agents.base import parameter_count
 
     if threads:
@@ -109,7 +95,7 @@ def worker(
     agent = agents.make(agent_name, device=dev, **agent_kwargs(agent_name, scale))
     build_s = time.perf_counter() - t0
     agent.core.eval()
-    obs = _obs(obs_size)
+    obs = spec.example_observation(obs_size, instruction="insert the plug into the socket")
     sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
 
     def timed(fn) -> float:

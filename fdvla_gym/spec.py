@@ -31,6 +31,8 @@ agents normalise with the dataset stats themselves)::
 
 from __future__ import annotations
 
+import numpy as np
+
 CAMERA_NAMES: tuple[str, ...] = ("main", "wrist")
 
 JOINT_NAMES: tuple[str, ...] = (
@@ -97,3 +99,41 @@ ACTION_FEATURE = "action"
 
 # Short task names used by the CLIs -> registered env ids.
 TASK_NAMES: tuple[str, ...] = ("InsertPlug", "CleanWhiteboard", "PressButton")
+
+
+def validate_action(action) -> np.ndarray:
+    """(ACTION_DIM,) finite numeric action -> float64 clipped to [-1, 1].
+
+    Raises ``ValueError`` naming the problem (not numeric, wrong shape, NaN / inf entries).
+    The env and every deploy robot check actions through this one function.
+    """
+    try:
+        arr = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"action must be a numeric array of shape ({ACTION_DIM},): {err}") from err
+    if arr.shape != (ACTION_DIM,):
+        raise ValueError(
+            f"action must have shape ({ACTION_DIM},) ({', '.join(ACTION_NAMES)}), "
+            f"got shape {arr.shape}"
+        )
+    bad = np.flatnonzero(~np.isfinite(arr)).tolist()
+    if bad:
+        raise ValueError(f"action contains non-finite values (NaN or inf) at indices {bad}")
+    return np.clip(arr, -1.0, 1.0)
+
+
+def example_observation(
+    image_size: int = DEFAULT_IMAGE_SIZE,
+    seed: int = 0,
+    instruction: str = "press the emergency stop button",
+) -> dict:
+    """A random observation with the env's layout (both cameras, 26-d state, force window):
+    for latency benchmarks and agent tests that need no simulator."""
+    rng = np.random.default_rng(seed)
+    size = (image_size, image_size, 3)
+    return {
+        "images": {c: rng.integers(0, 256, size, dtype=np.uint8) for c in CAMERA_NAMES},
+        "state": rng.standard_normal(STATE_DIM).astype(np.float32),
+        "force": rng.standard_normal((DEFAULT_FORCE_WINDOW, 6)).astype(np.float32),
+        "instruction": instruction,
+    }

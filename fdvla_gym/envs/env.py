@@ -31,6 +31,7 @@ from fdvla_gym.spec import (
     OBS_MODES,
     PHYSICS_HZ,
     state_names,
+    validate_action,
 )
 
 if TYPE_CHECKING:  # tasks import this module to subclass the env
@@ -221,7 +222,7 @@ class ContactRichEnv(gym.Env):
         return obs, self._info()
 
     def step(self, action):
-        action = self._validate_action(action)
+        action = validate_action(action)
         if self._done:
             gym.logger.warn(
                 "step() called after the episode ended (terminated); call reset() first"
@@ -282,12 +283,16 @@ class ContactRichEnv(gym.Env):
 
     def _read_torques(self) -> None:
         """Sample the joint-torque estimate once per control step (the state's torques)."""
-        robot = self.robot
-        q, qd = robot.joint_state()
-        if not self.torque_sensor.enabled:
+        sensor, robot = self.torque_sensor, self.robot
+        if not sensor.enabled:
             return
-        gravity = self.sim.inverse_dynamics(robot.body, q, [0.0] * robot.n_dof, [0.0] * robot.n_dof)
-        self._torque_reading = self.torque_sensor.measure(q, qd, robot.last_torques, gravity)
+        if sensor.model is None:  # "ideal": the transmitted torques, no model to evaluate
+            self._torque_reading = robot.last_torques.copy()
+            return
+        q, qd = robot.joint_state()
+        zeros = [0.0] * robot.n_dof
+        gravity = self.sim.inverse_dynamics(robot.body, q, zeros, zeros)
+        self._torque_reading = sensor.measure(q, qd, robot.last_torques, gravity)
 
     def render(self):
         if self.render_mode != "rgb_array":
@@ -316,24 +321,6 @@ class ContactRichEnv(gym.Env):
         return expert
 
     # ------------------------------------------------------------------ internals
-
-    def _validate_action(self, action) -> np.ndarray:
-        try:
-            arr = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError) as err:
-            raise ValueError(
-                f"action must be a numeric array of shape ({ACTION_DIM},): {err}"
-            ) from err
-        if arr.shape != (ACTION_DIM,):
-            raise ValueError(
-                f"action must have shape ({ACTION_DIM},) (dx, dy, dz, drx, dry, drz, gripper), got shape {arr.shape}"
-            )
-        if not np.all(np.isfinite(arr)):
-            bad = [i for i in range(ACTION_DIM) if not np.isfinite(arr[i])]
-            raise ValueError(
-                f"action contains non-finite values (NaN or inf) at indices {bad}: {arr.tolist()}"
-            )
-        return np.clip(arr, -1.0, 1.0)
 
     def _state_vector(self) -> np.ndarray:
         robot = self.robot

@@ -6,22 +6,14 @@ import math
 import numpy as np
 import pytest
 
-from fdvla_gym import agents
+from fdvla_gym import agents, spec
 from fdvla_gym.agents.vla import AGENT_VARIANTS, make_config
 from fdvla_gym.agents.vla.replan import TemporalEnsembler
 from fdvla_gym.train import PRESETS, _agent_kwargs
 
 
 def make_obs(seed=0, size=32):
-    rng = np.random.default_rng(seed)
-    return {
-        "images": {
-            c: rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for c in ("main", "wrist")
-        },
-        "state": rng.standard_normal(26).astype(np.float32),
-        "force": rng.standard_normal((24, 6)).astype(np.float32),
-        "instruction": "press the button",
-    }
+    return spec.example_observation(size, seed, instruction="press the button")
 
 
 def count_model_calls(agent):

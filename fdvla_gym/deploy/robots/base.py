@@ -97,20 +97,9 @@ class Robot(abc.ABC):
 
 
 def validate_action(action: Any) -> np.ndarray:
-    """(7,) finite numeric -> float32 clipped to [-1, 1]; ``ValueError`` naming the problem."""
-    try:
-        arr = np.asarray(action, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise ValueError(
-            f"action must be a numeric array of shape ({spec.ACTION_DIM},): {err}"
-        ) from err
-    if arr.shape != (spec.ACTION_DIM,):
-        raise ValueError(f"action must have shape ({spec.ACTION_DIM},), got {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ValueError(
-            f"action has non-finite values at {np.flatnonzero(~np.isfinite(arr)).tolist()}"
-        )
-    return np.clip(arr, -1.0, 1.0).astype(np.float32)
+    """(7,) finite numeric -> float32 clipped to [-1, 1]; ``ValueError`` naming the problem
+    (:func:`fdvla_gym.spec.validate_action`, the env's own check)."""
+    return spec.validate_action(action).astype(np.float32)
 
 
 def check_observation(obs: Mapping[str, Any], space: Any) -> None:
