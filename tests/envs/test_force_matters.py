@@ -161,7 +161,7 @@ HIDDEN = {
     "CleanWhiteboard": (
         clean_whiteboard,
         "MOUNT_STIFFNESS_RANGE",
-        (19000.0, 20000.0),
+        (9500.0, 10000.0),
         "mount_stiffness",
     ),
     "InsertPlug": (insert_plug, "SEAT_FORCE_RANGE", (29.0, 30.0), "seat_force"),
@@ -187,6 +187,39 @@ def test_hidden_parameters_vary_and_do_not_render(task, monkeypatch):
             np.testing.assert_array_equal(obs["images"][cam], obs2["images"][cam])
         images[size] = obs
         env.close()
+
+
+def test_board_tilt_is_below_what_the_cameras_resolve(monkeypatch):
+    """The hidden tilt moves the surface ~1-2 mm: a faint shading change, a few edge pixels."""
+    env = gym.make(env_id_for("CleanWhiteboard"), image_size=64)
+    task = env.unwrapped.task
+    for seed in range(4):
+        obs, _ = env.reset(seed=seed)
+        slope = task.surface_slope.copy()
+        marks_z = task.mark_pos[:, 2] - task.surface_z
+        monkeypatch.setattr(clean_whiteboard, "SURFACE_SLOPE_RANGE", 1e-12)
+        flat, _ = env.reset(seed=seed)  # same draws, the slope ~0
+        monkeypatch.undo()
+        assert np.abs(slope).max() > 1e-3 and np.abs(task.surface_slope).max() < 1e-9
+        # the marks ride the tilted surface: their heights spread by up to a few millimetres
+        assert 1e-4 < np.ptp(marks_z) < 0.005
+        for cam in spec.CAMERA_NAMES:
+            diff = np.abs(obs["images"][cam].astype(int) - flat["images"][cam]).max(axis=2)
+            assert (diff > 20).sum() <= 20, (seed, cam)  # a few mark-edge pixels
+            assert np.percentile(diff, 99) <= 3, (seed, cam)  # shading: a few grey levels
+    env.close()
+
+
+def test_board_tilt_changes_the_force_of_a_constant_depth_wipe():
+    """Across one lane the tilt alone shifts a constant-depth press by about a millimetre."""
+    env = gym.make(env_id_for("CleanWhiteboard"), obs_mode="state")
+    env.reset(seed=1)
+    task = env.unwrapped.task
+    ends = task.board_xy + np.array([[-0.08, 0.0], [0.08, 0.0]])
+    heights = task.surface_height_at(ends)
+    assert abs(heights[1] - heights[0]) == pytest.approx(0.16 * abs(task.surface_slope[0]))
+    assert abs(heights[1] - heights[0]) > 5e-4
+    env.close()
 
 
 def _press_down(env, steps, rate_m):
@@ -253,15 +286,8 @@ def test_force_expert_succeeds_on_held_out_seeds(task):
     assert _success_rate(task, "force", range(5000, 5004)) == 1.0
 
 
-BLIND_TOO_STRONG = pytest.mark.xfail(
-    strict=True, reason="open (issue 10): the strongest blind wipe succeeds ~52 %, target <= 40 %"
-)
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "task", ["PressButton", pytest.param("CleanWhiteboard", marks=BLIND_TOO_STRONG), "InsertPlug"]
-)
+@pytest.mark.parametrize("task", ["PressButton", "CleanWhiteboard", "InsertPlug"])
 def test_force_decides_success(task):
     seeds = range(5000, 5060)
     assert _success_rate(task, "force", seeds) >= 0.95

@@ -9,6 +9,7 @@ import numpy as np
 from fdvla_gym.envs import geometry as geo
 from fdvla_gym.envs.env import ContactRichEnv
 from fdvla_gym.envs.tasks.base import DOWN_QUAT, Expert, Task
+from fdvla_gym.spec import PHYSICS_HZ
 
 BOARD_HALF_XY = (0.15, 0.20)  # 30 x 40 cm
 BOARD_HALF_THICKNESS = 0.008  # a 16 mm board on a stand (its mounts below it)
@@ -18,9 +19,15 @@ NOMINAL_SURFACE_Z = 0.065  # board surface height (world z), visible
 SURFACE_Z_RANGE = 0.02  # +- around the nominal (visible to the cameras)
 # The board rests on foam mounts: hidden per-episode stiffness (log-uniform) with a hidden
 # gradient across the board, so the press depth for a given force varies by episode and place.
-MOUNT_STIFFNESS_RANGE = (500.0, 20000.0)  # N/m at the board centre
+MOUNT_STIFFNESS_RANGE = (400.0, 10000.0)  # N/m at the board centre
 MOUNT_GRADIENT_RANGE = 0.6  # log-compliance slope per half board length, uniform +-
 MOUNT_TRAVEL_M = 0.02  # the mounts bottom out after this
+# The board sits slightly askew on its mounts: a hidden tilt (surface slope dz/dx, dz/dy, each
+# uniform +-) moves the surface under the marks by up to ~2 mm from the visible plane, below
+# what the cameras resolve (a pixel spans 3-9 mm of the board at 64², 1.5-4.5 mm at 128²) but
+# several newtons at the stiff arm: a constant-depth wipe presses too hard on one side of the
+# board and too lightly on the other.
+SURFACE_SLOPE_RANGE = 0.012
 BOARD_RGBA = (0.96, 0.96, 0.95, 1.0)
 BOARD_FRICTION = 0.6  # combined with the felt's default 0.5 -> mu ~ 0.3
 # the felt is compliant: a soft, damped contact instead of PyBullet's rigid default
@@ -46,6 +53,10 @@ ERASE_FORCE_RANGE = (8.0, 13.0)  # N
 STALL_FRICTION = 1.5  # felt-board friction while stalled
 ERASE_MIN_SPEED = 0.01  # m/s: the felt must slide over the ink
 ERASE_FORCE_N = ERASE_FORCE_RANGE[0]
+# ink comes off by rubbing (wear grows with sliding distance under pressure, Archard): a mark
+# is erased once the felt has slid this far over it inside the force band, in one or more
+# passes (the 50 mm felt slides 50 mm over a mark it crosses)
+ERASE_WIPE_DISTANCE_M = 0.025
 ERASE_CHECK_EVERY = 3  # physics steps between erase checks (80 Hz)
 # erasing needs sustained pressure: the force is averaged over the last 100 ms (24 physics
 # steps), so the brief force transient of a light touch does not erase
@@ -56,18 +67,24 @@ class CleanWhiteboardTask(Task):
     """A whiteboard on a stand with compliant mounts, with random marker scribbles.
 
     Physics: the board rides a vertical prismatic joint; the mounts push back with the local
-    stiffness under the eraser, ``1 / (c0 * exp(g . u))`` (``c0`` from 0.5-20 kN/m
+    stiffness under the eraser, ``1 / (c0 * exp(g . u))`` (``c0`` from 0.4-10 kN/m
     log-uniform, gradient ``g`` uniform +-0.6 per half board, ``u`` the eraser position in half
-    board lengths), critically damped. A mark is erased only while the felt covers its centre
-    and slides (>= 1 cm/s) with the contact normal force (100 ms average) inside 8-13 N
-    (pressing without wiping erases nothing); above the band the felt
-    stalls (friction 1.5, stick-slip: nothing erased). Why force decides: at the stiff arm's
-    8 kN/m the force at a fixed press depth depends on the hidden mount compliance by a factor
-    of ~7 across boards and up to ~2 across one board, wider than the band's 1.6. Hidden from
-    the cameras: the mounts (the rendered scene does not depend on them; a test checks it).
+    board lengths), critically damped; the board sits askew by a hidden slope of up to 1.2 %
+    per axis (<= ~2 mm under the marks). Ink comes off by rubbing: a mark is erased once the
+    felt, covering its centre and sliding (>= 1 cm/s) with the contact normal force (100 ms
+    average) inside 8-13 N, has slid 25 mm over it (one pass of the 50 mm felt suffices;
+    pressing without wiping erases nothing). Above the band the felt stalls (friction 1.5) and
+    judders, streaking the ink back: the rubbing progress of the marks under it goes down
+    at the rate it would have gone up. Why force decides: at a fixed press depth the force
+    depends on the hidden mount compliance (a factor of ~4 across boards, up to ~2 across one
+    board) and on the hidden tilt (~1 mm of depth is several newtons), wider than the band's
+    1.6. Hidden from the cameras: the mounts (the rendered scene does not depend on them; a
+    test checks it) and the tilt (it changes the
+    board's shading by a few grey levels and a few mark-edge pixels; a test checks).
 
-    Randomisation: board x/y, surface height (visible), mounts (hidden), 2-4 scribble strokes
-    of 30 marks (shape, position, colour), initial TCP pose. Success: every mark erased.
+    Randomisation: board x/y, surface height (visible), mounts and tilt (hidden), 2-4 scribble
+    strokes of 30 marks (shape, position, colour), initial TCP pose. Success: every mark
+    erased.
     """
 
     name = "CleanWhiteboard"
@@ -111,8 +128,11 @@ class CleanWhiteboardTask(Task):
         self.mark_pos = np.zeros((N_MARKS, 3))
         self.mark_rgba = [MARKER_COLOURS[0]] * N_MARKS
         self.erased = np.zeros(N_MARKS, dtype=bool)
+        self.wiped_m = np.zeros(N_MARKS)
         self.surface_z = NOMINAL_SURFACE_Z
         self.board_xy = np.array([0.45, 0.0])
+        self.surface_slope = np.zeros(2)
+        self.tilt_quat = np.array([0.0, 0.0, 0.0, 1.0])
         self.normal_force = 0.0
         self.max_normal_force = 0.0
         self._physics_count = 0
@@ -129,17 +149,23 @@ class CleanWhiteboardTask(Task):
         surface = NOMINAL_SURFACE_Z + rng.uniform(-SURFACE_Z_RANGE, SURFACE_Z_RANGE)
         self.board_xy = np.array([x, y])
         self.surface_z = float(surface)
-        self.sim.reset_body_pose(self.board, (x, y, surface - self._board_offset()))
-        self.sim.reset_joints(self.board, [0], [0.0])
-        self.sim.release_joint(self.board, 0)
         lo, hi = np.log(MOUNT_STIFFNESS_RANGE)
         self.mount_compliance = 1.0 / float(np.exp(rng.uniform(lo, hi)))
         self.mount_gradient = rng.uniform(-MOUNT_GRADIENT_RANGE, MOUNT_GRADIENT_RANGE, 2)
+        self.surface_slope = rng.uniform(-SURFACE_SLOPE_RANGE, SURFACE_SLOPE_RANGE, 2)
+        slope_x, slope_y = self.surface_slope
+        # a small rotation that turns the board normal to (-slope_x, -slope_y, 1)
+        self.tilt_quat = geo.quat_from_axis_angle(np.array([slope_y, -slope_x, 0.0]))
+        down = self.sim.quat_to_matrix(self.tilt_quat) @ np.array([0.0, 0.0, self._board_offset()])
+        self.sim.reset_body_pose(self.board, np.array([x, y, surface]) - down, self.tilt_quat)
+        self.sim.reset_joints(self.board, [0], [0.0])
+        self.sim.release_joint(self.board, 0)
         self._set_stalled(False)
         self.board_deflection = 0.0
         n_strokes = int(rng.integers(2, 5))
         self.mark_pos = self._scribble(rng, n_strokes)
         self.erased = np.zeros(N_MARKS, dtype=bool)
+        self.wiped_m = np.zeros(N_MARKS)
         strokes = np.array_split(np.arange(N_MARKS), n_strokes)
         self.mark_rgba = [MARKER_COLOURS[0]] * N_MARKS
         self.mark_quat = [np.array([0.0, 0.0, 0.0, 1.0])] * N_MARKS
@@ -156,7 +182,9 @@ class CleanWhiteboardTask(Task):
                 )
                 d = b - a
                 heading = float(np.arctan2(d[1], d[0]))
-                quat = geo.quat_from_axis_angle(np.array([0.0, 0.0, heading]))
+                quat = geo.quat_multiply(
+                    self.tilt_quat, geo.quat_from_axis_angle(np.array([0.0, 0.0, heading]))
+                )
                 self.mark_quat[i] = quat
                 self.sim.reset_body_pose(self.marks[i], self.mark_pos[i], quat)
         for i, body in enumerate(self.marks):
@@ -177,6 +205,8 @@ class CleanWhiteboardTask(Task):
             "mount_stiffness": 1.0 / self.mount_compliance,
             "mount_gradient_x": float(self.mount_gradient[0]),
             "mount_gradient_y": float(self.mount_gradient[1]),
+            "surface_slope_x": float(self.surface_slope[0]),
+            "surface_slope_y": float(self.surface_slope[1]),
         }
         start = np.array(
             [x + rng.uniform(-0.08, 0.08), y + rng.uniform(-0.1, 0.1), rng.uniform(0.17, 0.24)]
@@ -207,9 +237,13 @@ class CleanWhiteboardTask(Task):
                         [hx, hy],
                     )
                 p = nxt
-        local = np.asarray(points)
-        z = np.full((N_MARKS, 1), self.surface_z + MARK_LIFT)
-        return np.hstack([local + self.board_xy, z])
+        xy = np.asarray(points) + self.board_xy
+        z = self.surface_height_at(xy) + MARK_LIFT
+        return np.hstack([xy, z[:, None]])
+
+    def surface_height_at(self, xy: np.ndarray) -> np.ndarray:
+        """Unloaded board surface height [m] at world points ``xy`` (..., 2), tilt included."""
+        return self.surface_z + (np.asarray(xy)[..., :2] - self.board_xy) @ self.surface_slope
 
     # ------------------------------------------------------------------ physics
 
@@ -243,12 +277,17 @@ class CleanWhiteboardTask(Task):
     def _erase_check(self) -> None:
         force = self.normal_force
         self._set_stalled(force > ERASE_FORCE_RANGE[1])
-        if not ERASE_FORCE_RANGE[0] <= force <= ERASE_FORCE_RANGE[1]:
+        if force < ERASE_FORCE_RANGE[0]:
             return
         _, _, velocity, _ = self.sim.link_pose(self.robot.body, self.robot.tcp_link, velocity=True)
-        if np.linalg.norm(velocity[:2]) < ERASE_MIN_SPEED:  # ink comes off by wiping, not dabbing
+        speed = float(np.linalg.norm(velocity[:2]))
+        if speed < ERASE_MIN_SPEED:  # ink comes off by wiping, not dabbing
             return
-        newly = self.footprint_mask() & ~self.erased
+        # in the band the felt rubs the ink off; above it the juddering felt streaks it back
+        rubbed = speed * ERASE_CHECK_EVERY / PHYSICS_HZ * (-1.0 if self.stalled else 1.0)
+        under = self.footprint_mask() & ~self.erased
+        self.wiped_m[under] = np.maximum(self.wiped_m[under] + rubbed, 0.0)
+        newly = (self.wiped_m >= ERASE_WIPE_DISTANCE_M) & ~self.erased
         for i in np.flatnonzero(newly):
             self.sim.set_color(self.marks[i], -1, BOARD_RGBA)
         self.erased |= newly
@@ -331,14 +370,19 @@ class CleanWhiteboardTask(Task):
         return CleanWhiteboardExpert(self, rng, strategy)
 
 
+REVISIT_STROKE_HALF_M = 0.035  # a revisit stroke slides the 50 mm felt fully over the mark
+
+
 class CleanWhiteboardExpert(Expert):
     """Approach, find the board by touch, wipe lanes over the marks at a regulated force, lift.
 
     Privileged: mark positions and the visible board pose. ``force``: tare the sensor while
     hovering, descend until the averaged reading shows contact, then wipe back-and-forth lanes
     (strokes along world x, lanes 6 cm apart in y so the 8 cm felt overlaps) while an integral
-    law moves the target height to hold the push force at a target inside the erase band
-    (its middle +- 0.5 N); remaining marks are then visited one by one. ``blind`` (strongest
+    law (its gain scaled by the compliance felt on touch-down) moves the target height to hold
+    the push force at a target in the lower part of the erase band (8 + 1.5 +- 0.5 N: an
+    excursion above the band streaks ink back); remaining marks are then crossed one by one
+    with short strokes. ``blind`` (strongest
     force-blind): the same lanes at the constant press depth below the visible surface that
     erases every mark on most boards of the hidden-mount prior (:func:`best_blind_wipe_depth`).
     ``deep_wipe``: a press depth that reaches the band even on the softest mounts.
@@ -350,9 +394,14 @@ class CleanWhiteboardExpert(Expert):
         self.phase = "approach"
         self.speed = rng.uniform(0.010, 0.014)
         self.wipe_speed = rng.uniform(0.008, 0.0115)
-        mid = sum(ERASE_FORCE_RANGE) / 2  # aim at the middle of the erase band
-        self.force_target = rng.uniform(mid - 0.5, mid + 0.5)
-        self.gain = rng.uniform(0.00012, 0.00018)  # m of target height per newton of error
+        # aim below the band's middle: an excursion above the band streaks the ink back
+        aim = ERASE_FORCE_RANGE[0] + 0.3 * (ERASE_FORCE_RANGE[1] - ERASE_FORCE_RANGE[0])
+        self.force_target = rng.uniform(aim - 0.5, aim + 0.5)
+        # integral gain as a fraction of the contact compliance felt on touch-down (a fixed
+        # gain that suits a soft board oscillates on a stiff one)
+        self.gain_fraction = rng.uniform(0.3, 0.45)
+        self.gain = 0.00015  # m of target height per newton of error, until touch-down
+        self._touch: tuple[float, float] | None = None  # (target z, push) at first contact
         self.feel_speed = rng.uniform(0.0008, 0.0012)
         self.hover_z = task.surface_z + rng.uniform(0.025, 0.035)
         self.tare = np.zeros(6)
@@ -427,7 +476,11 @@ class CleanWhiteboardExpert(Expert):
                 near = task.surface_z + 0.005
                 goal[2] -= 0.006 if goal[2] > near else self.feel_speed
                 action = self.move_toward(goal, 0.006)
-                if self.push_force() > 3.0:
+                push = self.push_force()
+                if self._touch is None and push > 1.0:
+                    self._touch = (float(robot.target_pos[2]), push)
+                if push > 3.0:
+                    self._set_gain(float(robot.target_pos[2]), push)
                     self.z_cmd = robot.target_pos[2]
                     self.phase = "wipe"
             else:
@@ -459,6 +512,12 @@ class CleanWhiteboardExpert(Expert):
             action = self.move_toward(above, self.speed)
         return self.orientation_hold(np.clip(action, -1.0, 1.0))
 
+    def _set_gain(self, z: float, push: float) -> None:
+        """Gain from the compliance between first contact and now (``dz / dF``)."""
+        if self._touch is not None and push - self._touch[1] > 1.0:
+            compliance = (self._touch[0] - z) / (push - self._touch[1])
+            self.gain = float(np.clip(self.gain_fraction * compliance, 2e-5, 3e-4))
+
     def _current_waypoint(self) -> np.ndarray | None:
         task: CleanWhiteboardTask = self.task
         if self.wp_index < len(self.waypoints):
@@ -470,7 +529,11 @@ class CleanWhiteboardExpert(Expert):
             return None
         pos = task.robot.target_pos[:2]
         nearest = remaining[np.argmin(np.linalg.norm(remaining[:, :2] - pos, axis=1)), :2]
-        self.waypoints.append(nearest.copy())
+        # a short stroke across it (rubbing erases, standing on it does not), nearer end first
+        offset = np.array([REVISIT_STROKE_HALF_M, 0.0])
+        if pos[0] > nearest[0]:
+            offset = -offset
+        self.waypoints += [nearest - offset, nearest + offset]
         return self.waypoints[self.wp_index]
 
 
@@ -488,10 +551,11 @@ def _wipe_compliance_prior(samples: int = 2000, seed: int = 12345):
     return fixed + centre * np.exp(-spread), fixed + centre * np.exp(spread)
 
 
-# The strongest blind wipe depth, calibrated in the simulation: a grid of 1.5-3.5 mm on the
-# training seeds 0-39 succeeded 20 / 42.5 / 47.5 / 32.5 / 32.5 % at 1.5 / 2 / 2.5 / 3 / 3.5 mm
-# (45 % at 2.25, 42.5 % at 2.75). The quasi-static prior (prior_blind_wipe_depth) says
-# 2.9 mm: the real contact forces run about twice the quasi-static estimate.
+# The strongest blind wipe depth, calibrated in the simulation: a grid of 1.5-4 mm on the
+# training seeds 0-39 succeeded 22.5 / 27.5 / 37.5 / 30 / 32.5 / 32.5 % at
+# 1.5 / 2 / 2.5 / 3 / 3.5 / 4 mm. The quasi-static prior (prior_blind_wipe_depth) differs: the
+# contact force fluctuates while wiping (the felt tips at each stroke reversal), more than
+# the quasi-static model says.
 BLIND_WIPE_DEPTH_M = 0.0025
 
 
@@ -522,9 +586,10 @@ class CleanWhiteboardEnv(ContactRichEnv):
     **Description.** A UR5e with an 80 x 50 mm felt eraser must erase every mark of a few
     random marker strokes on a whiteboard. A mark is erased only where the felt covers it
     while pressing with a normal force inside the erase band (8-13 N, 100 ms average); above
-    it the felt stalls. The board rests on mounts whose stiffness (0.5-20 kN/m) and gradient
-    across the board are hidden, so the press depth that gives the band's force differs by
-    board and by place: a constant-depth wipe fails, the F/T reading tells how hard it
+    it the felt stalls and streaks ink back. The board rests on mounts whose stiffness
+    (0.4-10 kN/m), gradient across the board and tilt are hidden, so the press depth that
+    gives the band's force differs by board and by place: a constant-depth wipe fails, the F/T
+    reading tells how hard it
     presses. Pressing over 50 N trips the protective stop. Visible cue: the board sinks
     under the eraser (mount deflection). See :class:`CleanWhiteboardTask`.
 
@@ -540,7 +605,7 @@ class CleanWhiteboardEnv(ContactRichEnv):
     of the felt and the felt on the board.
 
     **Randomisation.** Board x/y and surface height (6.5 cm +- 2 cm, visible); hidden: mount
-    stiffness and gradient; 2-4 strokes of 30 marks (shape, position, colour); initial TCP pose.
+    stiffness, gradient and tilt; 2-4 strokes of 30 marks (shape, position, colour); initial TCP pose.
 
     **Success.** Every mark erased. ``info`` metrics: ``erased_fraction``,
     ``marks_remaining``, ``normal_force_n`` (eraser-board contact force, privileged),

@@ -17,8 +17,8 @@ CAP_MASS = 0.1
 CAP_DAMPING = 4.0  # N s/m
 # Hidden mechanics (per episode). The latch gives at LATCH_FORCE_RANGE, reached at the latch
 # depth; the button sits in a sheet-metal panel whose stiffness is in series with the spring.
-LATCH_FORCE_RANGE = (12.0, 45.0)  # N: below the 50 N protective stop, wide across buttons
-LATCH_DEPTH_RANGE = (0.003, 0.015)  # m of spring travel to the latch
+LATCH_FORCE_RANGE = (20.0, 45.0)  # N: e-stop actuating forces, below the 50 N protective stop
+LATCH_DEPTH_RANGE = (0.003, 0.020)  # m of spring travel to the latch
 PANEL_STIFFNESS_RANGE = (1500.0, 20000.0)  # N/m, log-uniform (thin to rigid panels)
 PRELOAD_RANGE = (2.0, 5.0)  # N
 DETENT_RANGE = (2.0, 5.0)  # N of extra resistance just before the latch gives
@@ -26,8 +26,8 @@ OVERTRAVEL_M = 0.002  # spring travel from the latch to the hard stop
 HARD_STOP_N_PER_M = 2.0e5
 LATCHED_SPRING_N_PER_M = 150.0  # weak spring below the latch
 MAX_CAP_TRAVEL_M = 0.06  # joint limit (the hard stop is the stiff spring above)
-NOMINAL_LATCH_FORCE = 28.5
-NOMINAL_LATCH_DEPTH = 0.009
+NOMINAL_LATCH_FORCE = 32.5
+NOMINAL_LATCH_DEPTH = 0.0115
 NOMINAL_PANEL_STIFFNESS = 6300.0
 
 
@@ -49,7 +49,7 @@ class PressButtonTask(Task):
     """Emergency-stop button whose latch force is hidden, in a panel whose compliance is hidden.
 
     Physics: the cap rides a preloaded spring; its latch gives after the latch depth at the
-    latch force (12-45 N), then the cap snaps 2 mm to a hard stop and stays latched. The housing
+    latch force (20-45 N), then the cap snaps 2 mm to a hard stop and stays latched. The housing
     is mounted in a panel (1.5-20 kN/m) in series with the spring, so the press depth that reaches
     a given force varies from button to button by a factor of about four. Why force decides: to
     latch, the arm must push with the latch force; once the cap is on its hard stop, every
@@ -305,8 +305,9 @@ def _press_depth_window(samples: int = 4000, seed: int = 12345):
 def best_blind_press_depth() -> float:
     """The press depth below the visible cap top that succeeds on most of the prior [m].
 
-    Checked in the simulation on the training seeds 0-39: 16 / 19 / 20 / 21.1 / 22 / 23 / 26 mm
-    succeed 27.5 / 35 / 47.5 / 55 / 52.5 / 47.5 / 42.5 %, so the prior's optimum is the sim's.
+    The prior's optimum is 26.7 mm (36 % of the prior). Checked in the simulation on the
+    training seeds 0-39: 22 / 24.5 / 26.7 / 29 / 32 mm succeed 32.5 / 32.5 / 37.5 / 37.5 / 27.5 %
+    (deeper presses trip the protective stop more often), so the prior's optimum is the sim's.
     """
     latches, trips = _press_depth_window()
     grid = np.linspace(0.0, 0.08, 801)
@@ -324,7 +325,7 @@ class PressButtonEnv(ContactRichEnv):
     """Press an emergency-stop button until it latches (``fdvla_gym/PressButton-v1``).
 
     **Description.** A UR5e with a rod-shaped pusher must press an e-stop button until it
-    latches, then let go. The latch force (12-45 N) and the panel's compliance are hidden, so
+    latches, then let go. The latch force (20-45 N) and the panel's compliance are hidden, so
     the depth that latches the button without tripping the 50 N protective stop differs from
     button to button; the latch giving shows in the F/T reading as a sudden drop of the push
     force. See :class:`PressButtonTask` for the physics.
@@ -340,7 +341,7 @@ class PressButtonEnv(ContactRichEnv):
     88 pixels at 64² and 346 at 128² (seeds 5000-5004 at reset); the wrist camera sits beside
     the pusher and sees the cap and its travel.
 
-    **Randomisation.** Button x/y, housing height; hidden: latch force, latch depth 3-15 mm,
+    **Randomisation.** Button x/y, housing height; hidden: latch force, latch depth 3-20 mm,
     panel stiffness 1.5-20 kN/m, preload, detent; initial TCP pose.
 
     **Success.** Cap latched, still down, tool >= 5 mm clear. The episode ends (terminated) on
