@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -123,9 +124,43 @@ def parameter_count(agent: Any) -> dict[str, int]:
 AgentFactory = Callable[..., Any]
 AgentLoader = Callable[[Path, dict], Any]
 
+# what an agent is, as the trainer, evaluation, the benchmark and deploy need to know it:
+# learned from demonstrations (the trainer's kind), by RL, a scripted expert, or random actions
+AGENT_KINDS: tuple[str, ...] = ("imitation", "rl", "scripted", "random")
+
+
+@dataclass(frozen=True)
+class AgentInfo:
+    """The facts callers need about a registered agent, recorded with it in the registry.
+
+    ``kind``: one of :data:`AGENT_KINDS`. ``requires``: observation keys ``act`` reads (at the
+    agent's defaults). ``privileged``: reads simulator state, so it is built with the env it
+    acts in (``agents.make(name, env=env)``) and cannot be served to a robot.
+    ``sensor_free``: acts without the F/T sensor (``"force"`` not in ``requires`` unless
+    given). ``distills_force``: predicts a force token from vision and state (FD-VLA's FDM).
+    """
+
+    name: str
+    kind: str
+    requires: frozenset[str] = frozenset()
+    privileged: bool = False
+    sensor_free: bool | None = None
+    distills_force: bool = False
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        if self.kind not in AGENT_KINDS:
+            raise ValueError(
+                f"agent kind {self.kind!r} of {self.name!r}; choose one of {AGENT_KINDS}"
+            )
+        object.__setattr__(self, "requires", frozenset(self.requires))
+        if self.sensor_free is None:
+            object.__setattr__(self, "sensor_free", "force" not in self.requires)
+
+
 _FACTORIES: dict[str, AgentFactory] = {}
 _LOADERS: dict[str, AgentLoader] = {}
-_DESCRIPTIONS: dict[str, str] = {}
+_INFOS: dict[str, AgentInfo] = {}
 
 
 def describe_state_layout(names: Sequence[str]) -> str:
@@ -159,26 +194,46 @@ def check_state_layout(agent_name: str, trained: Sequence[str], given: Sequence[
 
 
 def register_agent(
-    name: str, factory: AgentFactory, loader: AgentLoader | None = None, description: str = ""
+    name: str,
+    factory: AgentFactory,
+    loader: AgentLoader | None = None,
+    description: str = "",
+    *,
+    kind: str,
+    requires: frozenset[str] | set[str] = frozenset(),
+    privileged: bool = False,
+    sensor_free: bool | None = None,
+    distills_force: bool = False,
 ) -> None:
-    """Register ``factory(**overrides) -> Agent`` and ``loader(dir, config_json) -> Agent``."""
+    """Register ``factory(**overrides) -> Agent`` and ``loader(dir, config_json) -> Agent``
+    with the agent's :class:`AgentInfo` (``kind`` etc.; see there)."""
     if name in _FACTORIES and _FACTORIES[name] is not factory:
         raise ValueError(f"agent name {name!r} is already registered")
+    info = AgentInfo(name, kind, frozenset(requires), privileged, sensor_free, distills_force,
+                     description)  # fmt: skip
     _FACTORIES[name] = factory
     if loader is not None:
         _LOADERS[name] = loader
-    _DESCRIPTIONS[name] = description
+    _INFOS[name] = info
 
 
-def available() -> list[str]:
-    """Names accepted by :func:`make`, sorted."""
+def available(kind: str | None = None) -> list[str]:
+    """Names accepted by :func:`make` (only those of ``kind`` when given), sorted."""
     _ensure_builtin_agents()
-    return sorted(_FACTORIES)
+    return sorted(n for n, i in _INFOS.items() if kind is None or i.kind == kind)
+
+
+def info(name: str) -> AgentInfo:
+    """The registry's :class:`AgentInfo` of ``name`` (``ValueError`` for an unknown name)."""
+    _ensure_builtin_agents()
+    if name not in _INFOS:
+        raise ValueError(f"unknown agent {name!r}; available agents: {', '.join(available())}")
+    return _INFOS[name]
 
 
 def describe() -> dict[str, str]:
     _ensure_builtin_agents()
-    return {k: _DESCRIPTIONS[k] for k in sorted(_FACTORIES)}
+    return {k: _INFOS[k].description for k in sorted(_INFOS)}
 
 
 def make(name: str, **overrides: Any) -> Any:

@@ -243,4 +243,6 @@ for _algorithm in ALGORITHMS:
         _factory(_algorithm),
         load,
         description=f"stable-baselines3 {_algorithm.upper()} on state + force",
+        kind="rl",
+        requires={"state", "force"},  # the default force_sensor="ur5e"
     )

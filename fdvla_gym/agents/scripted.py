@@ -102,11 +102,21 @@ class RandomAgent:
 
 
 register_agent(
-    "scripted", ScriptedAgent, description="the task's scripted force expert (privileged state)"
+    "scripted",
+    ScriptedAgent,
+    description="the task's scripted force expert (privileged state)",
+    kind="scripted",
+    requires=ScriptedAgent.requires,
+    privileged=True,
+    sensor_free=False,  # it reads the F/T sensor through the env
 )
 register_agent(
     "scripted_blind",
     BlindScriptedAgent,
     description="the task's strongest force-blind scripted expert (privileged state)",
+    kind="scripted",
+    requires=BlindScriptedAgent.requires,
+    privileged=True,
+    sensor_free=True,
 )
-register_agent("random", RandomAgent, description="uniform random actions")
+register_agent("random", RandomAgent, description="uniform random actions", kind="random")

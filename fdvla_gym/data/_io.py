@@ -2,13 +2,8 @@
 
 from __future__ import annotations
 
-import contextlib
-import os
-import tempfile
-from collections.abc import Callable
-from pathlib import Path
-
-from fdvla_gym._fs import honour_umask
+# the atomic writes live in fdvla_gym._fs (one helper for the whole package)
+from fdvla_gym._fs import TMP_SUFFIX, atomic_write, atomic_write_bytes, fsync_dir  # noqa: F401
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -19,7 +14,6 @@ EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.par
 INFO_PATH = "meta/info.json"
 STATS_PATH = "meta/stats.json"
 TASKS_PATH = "meta/tasks.parquet"
-TMP_SUFFIX = ".tmp-fdvla"
 
 # Columns the writer adds to every frame, in LeRobot's order (after the user features).
 INDEX_FEATURES: dict[str, dict] = {
@@ -29,42 +23,3 @@ INDEX_FEATURES: dict[str, dict] = {
     "index": {"dtype": "int64", "shape": [1], "names": None},
     "task_index": {"dtype": "int64", "shape": [1], "names": None},
 }
-
-
-def fsync_dir(path: Path) -> None:
-    """fsync a directory so that a rename inside it survives a power cut (best effort)."""
-    with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Call ``write(tmp_path)``, fsync the result and ``os.replace`` it onto ``path``.
-
-    Readers see either the old file or the complete new one, never a partial file; a crash
-    leaves at most a ``*.tmp-fdvla`` file that :class:`LeRobotV3Writer` removes on reopen.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=path.name + ".", suffix=TMP_SUFFIX, dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        write(tmp)
-        honour_umask(tmp)  # mkstemp makes it 0600; the dataset gets the umask's mode
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
-    fsync_dir(path.parent)
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Atomically replace ``path`` with ``data``."""
-    atomic_write(path, lambda tmp: tmp.write_bytes(data))

@@ -37,6 +37,8 @@ register_agent(
     load_dp3,
     "DP3-style diffusion policy on the point cloud + state (PointNet encoder, FiLM 1-D U-Net, "
     "diffusers DDIM); requires obs_mode='pointcloud'",
+    kind="imitation",
+    requires=DP3Agent.requires,
 )
 
 __all__ = [

@@ -21,7 +21,13 @@ from pathlib import Path
 from typing import Any
 
 from fdvla_gym.agents.base import register_agent
-from fdvla_gym.agents.vla.config import AGENT_VARIANTS, VLAConfig, make_config
+from fdvla_gym.agents.vla.config import (
+    AGENT_VARIANTS,
+    DISTILLING_FORCE_MODES,
+    VLAConfig,
+    make_config,
+    vla_requires,
+)
 from fdvla_gym.agents.vla.policy import VLAAgent, VLAModel
 
 _DESCRIPTIONS = {
@@ -43,7 +49,15 @@ def load_vla_agent(directory: Path, payload: dict) -> VLAAgent:
     return VLAAgent.from_checkpoint(directory, payload)
 
 
-for _name in AGENT_VARIANTS:
-    register_agent(_name, partial(make_vla_agent, _name), load_vla_agent, _DESCRIPTIONS[_name])
+for _name, (_family, _force_mode) in AGENT_VARIANTS.items():
+    register_agent(
+        _name,
+        partial(make_vla_agent, _name),
+        load_vla_agent,
+        _DESCRIPTIONS[_name],
+        kind="imitation",
+        requires=vla_requires(_force_mode),
+        distills_force=_force_mode in DISTILLING_FORCE_MODES,
+    )
 
 __all__ = ["AGENT_VARIANTS", "VLAAgent", "VLAConfig", "VLAModel", "make_config", "make_vla_agent"]

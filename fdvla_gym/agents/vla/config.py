@@ -30,6 +30,16 @@ from fdvla_gym.spec import ACTION_DIM, CAMERA_NAMES, DEFAULT_FORCE_WINDOW, STATE
 
 FAMILIES = ("smolvla", "pi0")
 FORCE_MODES = ("none", "raw", "distilled", "force_query")
+# the modes whose FDM predicts the force token from vision and state (trained to match the force)
+DISTILLING_FORCE_MODES = ("distilled", "force_query")
+# the modes whose act() reads obs["force"]
+FORCE_INPUT_MODES = ("raw", "force_query")
+
+
+def vla_requires(force_mode: str) -> frozenset[str]:
+    """Observation keys a VLA agent of ``force_mode`` reads when acting."""
+    force = {"force"} if force_mode in FORCE_INPUT_MODES else set()
+    return frozenset({"images", "state", "instruction", *force})
 PRESETS = ("tiny", "cpu", "paper")
 NORM_MODES = ("mean_std", "min_max", "identity")
 
@@ -389,7 +399,7 @@ class VLAConfig:
     @property
     def uses_force_input(self) -> bool:
         """True when ``act`` reads ``obs["force"]`` (raw and force_query modes)."""
-        return self.force_mode in ("raw", "force_query")
+        return self.force_mode in FORCE_INPUT_MODES
 
     @property
     def has_force_token(self) -> bool:

@@ -42,7 +42,7 @@ from fdvla_gym.agents.base import (
 )
 from fdvla_gym.agents.normalize import Normalizer, stats_to_plain
 from fdvla_gym.agents.vla.backbone import VLMBackbone
-from fdvla_gym.agents.vla.config import VLAConfig
+from fdvla_gym.agents.vla.config import VLAConfig, vla_requires
 from fdvla_gym.agents.vla.expert import ActionExpert
 from fdvla_gym.agents.vla.fdm import (
     ForceDecoder,
@@ -349,10 +349,7 @@ class VLAAgent:
     ) -> None:
         self.config = config
         self.name = config.agent
-        req = {"images", "state", "instruction"}
-        if config.uses_force_input:
-            req.add("force")
-        self.requires: frozenset[str] = frozenset(req)
+        self.requires: frozenset[str] = vla_requires(config.force_mode)
         self.model = VLAModel(config, load_pretrained=load_pretrained)
         self.tokenizer = make_tokenizer(config)
         self.instructions = InstructionEncoder(self.tokenizer, config.max_language_tokens)
