@@ -5,13 +5,14 @@
 Evaluation seeds start at :data:`EVAL_SEED_START`; demonstrations use seeds from 0, so the
 two never overlap. Episodes can run in parallel worker processes (``workers``); each worker
 builds its own env and agent, so results do not depend on the number of workers.
+
+Every episode runs through :func:`fdvla_gym.rollout.run_episode`; :class:`EpisodeLog` (the
+per-episode record) and :class:`~fdvla_gym.video.VideoRecorder` subscribe to it.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -19,12 +20,34 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from fdvla_gym._fs import atomic_write_json, jsonable
+from fdvla_gym.agent_env import (
+    agent_image_size,
+    build_agent,
+    import_pybullet_quietly,
+    is_privileged,
+    joint_torque_for,
+    make_env,
+    obs_mode_for,
+)
 from fdvla_gym.agents.base import check_state_layout
+from fdvla_gym.rollout import (
+    DEMO_SEED_LIMIT,
+    EVAL_SEED_START,
+    EpisodeResult,
+    Subscriber,
+    run_episode,
+    seed_episode,
+)
 
-EVAL_SEED_START = 100_000
-DEMO_SEED_LIMIT = EVAL_SEED_START  # collection refuses seeds at or above this
+__all__ = [  # build_agent, obs_mode_for, joint_torque_for: re-exported for existing callers
+    "DEMO_SEED_LIMIT", "EVAL_SEED_START", "EpisodeLog", "build_agent", "episode_record",
+    "evaluate", "import_pybullet_quietly", "joint_torque_for", "obs_mode_for", "run_episodes",
+    "wilson_interval",
+]  # fmt: skip
+
+# info keys that are not an episode's metrics (the force trace is long; success is its own key)
+NOT_METRICS = ("force_true", "is_success")
 
 
 def wilson_interval(
@@ -42,80 +65,69 @@ def wilson_interval(
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def obs_mode_for(agent: Any) -> str:
-    """The cheapest observation mode that has every key the agent requires."""
-    requires = getattr(agent, "requires", frozenset())
-    if "point_cloud" in requires:
-        return "pointcloud"
-    if "images" in requires:
-        return "rgb"
-    return "state"
+def episode_record(result: EpisodeResult, image_size: int) -> dict[str, Any]:
+    """One episode's evaluation record (JSON types): seed, success, steps, return, wall time,
+    the camera size and the env's final ``info`` entries as ``metrics``."""
+    info = result.final_info
+    return {
+        "seed": int(result.seed),
+        "success": bool(info["is_success"]),
+        "steps": result.steps,
+        "return": result.total_reward,
+        "wall_time_s": result.wall_time_s,
+        "image_size": int(image_size),
+        "metrics": {k: jsonable(v, strict=False) for k, v in info.items() if k not in NOT_METRICS},
+    }
 
 
-def build_agent(agent_spec: str, env: Any, **overrides: Any) -> Any:
-    """An agent from a checkpoint directory or a registered name (the scripted experts,
-    :data:`~fdvla_gym.agents.scripted.PRIVILEGED_AGENTS`, get the env)."""
-    from fdvla_gym import agents
-    from fdvla_gym.agents.scripted import PRIVILEGED_AGENTS
+class EpisodeLog(Subscriber):
+    """Subscriber keeping :func:`episode_record` of every episode it sees, in order."""
 
-    path = Path(agent_spec)
-    if path.exists():
-        return agents.load(path)
-    if agent_spec in PRIVILEGED_AGENTS:
-        return agents.make(agent_spec, env=env, **overrides)
-    if agent_spec not in agents.available():
-        raise ValueError(
-            f"--agent {agent_spec!r} is neither a checkpoint directory nor a registered agent; "
-            f"agents: {', '.join(agents.available())}"
-        )
-    return agents.make(agent_spec, **overrides)
+    def __init__(self, image_size: int) -> None:
+        self.image_size = int(image_size)
+        self.records: list[dict[str, Any]] = []
+
+    def on_episode_end(self, result: EpisodeResult) -> None:
+        self.records.append(episode_record(result, self.image_size))
 
 
-def import_pybullet_quietly() -> None:
-    """Import pybullet with its build-time banner (printed to stderr) silenced."""
-    import sys
+def agent_and_env(
+    agent_spec: str,
+    task: str,
+    *,
+    appearance: str = "default",
+    force_sensor: str = "ur5e",
+    image_size: int | None = None,
+    joint_torque: str | None = None,
+    cameras: bool = False,
+    agent_overrides: dict | None = None,
+    max_episode_steps: int | None = None,
+) -> tuple[Any, Any, int]:
+    """``(agent, env, camera size)`` for evaluating ``agent_spec`` on ``task``.
 
-    if "pybullet" in sys.modules:
-        return
-    sys.stderr.flush()
-    saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 2)
+    The env has the cheapest observation mode with every key the agent requires (``cameras``:
+    at least rgb, e.g. for videos), the agent's image size unless ``image_size`` is given and
+    the joint-torque profile of its trained state layout unless ``joint_torque`` is given.
+    A privileged agent is built with the env; another layout than the agent's is refused.
+    """
+    overrides = agent_overrides or {}
+    probe = None if is_privileged(agent_spec) else build_agent(agent_spec, None, **overrides)
+    mode = obs_mode_for(probe)
+    size = image_size if image_size is not None else agent_image_size(probe)
+    if cameras and mode == "state":
+        mode = "rgb"
+    env = make_env(task, max_episode_steps, obs_mode=mode, image_size=size, appearance=appearance,
+                   force_sensor=force_sensor,
+                   joint_torque=joint_torque or joint_torque_for(probe))  # fmt: skip
     try:
-        import pybullet  # noqa: F401
-    except ImportError:  # pragma: no cover - the env layer reports it when it is needed
-        pass
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-        os.close(devnull)
-
-
-def _seed_episode(seed: int) -> None:
-    """Seed the global RNGs per episode: results depend on the seed, not on the worker split."""
-    import random
-
-    import torch
-
-    torch.manual_seed(seed)
-    np.random.seed(seed % 2**32)
-    random.seed(seed)
-
-
-def _agent_image_size(agent: Any, default: int) -> int:
-    config = getattr(agent, "config", None)
-    for name in ("env_image_size", "image_size"):
-        size = getattr(config, name, None)
-        if isinstance(size, int) and size >= 16:
-            return size
-    return default
-
-
-def joint_torque_for(agent: Any) -> str:
-    """The joint-torque profile an agent's trained state layout implies (``"ur5e"`` default)."""
-    names = getattr(getattr(agent, "config", None), "state_names", None)
-    if names is not None and not any(str(n).endswith(".torque") for n in names):
-        return "none"
-    return "ur5e"
+        agent = probe if probe is not None else build_agent(agent_spec, env, **overrides)
+        trained = getattr(getattr(agent, "config", None), "state_names", None)
+        if trained is not None:
+            check_state_layout(agent_spec, trained, env.unwrapped.state_names)
+    except BaseException:
+        env.close()
+        raise
+    return agent, env, size
 
 
 def run_episodes(
@@ -131,104 +143,43 @@ def run_episodes(
     agent_overrides: dict | None = None,
     max_episode_steps: int | None = None,
 ) -> list[dict[str, Any]]:
-    """Run one episode per seed in this process; returns one record per episode."""
-    import gymnasium as gym
+    """Run one episode per seed in this process; returns one record per episode
+    (:func:`episode_record`, plus ``"video"``: its path for the ``video_seeds`` when
+    ``video_dir`` is given). The global RNGs are seeded per episode (:func:`seed_episode`)."""
     import torch
 
-    import fdvla_gym  # noqa: F401  (registers the envs in spawned workers)
-    from fdvla_gym.agents.scripted import PRIVILEGED_AGENTS
-    from fdvla_gym.envs.registration import env_id_for
-
     import_pybullet_quietly()
-
     # one intra-op thread per worker: policies here are small, and an OpenMP pool that waits on
     # a busy second core makes each tiny op ~100x slower (measured: conv1d 0.17 ms vs 32 ms)
     torch.set_num_threads(1)
-    env_id = env_id_for(task)
-    # a probe env lets privileged agents bind to the env they act in
-    env = None
-    agent = None
-    records = []
-    for seed in seeds:
-        if env is None:
-            probe = (
-                build_agent(agent_spec, None, **(agent_overrides or {}))
-                if agent_spec not in PRIVILEGED_AGENTS
-                else None
-            )
-            mode = obs_mode_for(probe) if probe is not None else "state"
-            if image_size is not None:
-                size = image_size
-            else:
-                size = _agent_image_size(probe, 128) if probe is not None else 128
-            if video_seeds and mode == "state":
-                mode = "rgb"  # videos need the cameras
-            limit = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
-            env = gym.make(
-                env_id,
-                obs_mode=mode,
-                image_size=size,
-                appearance=appearance,
-                force_sensor=force_sensor,
-                joint_torque=joint_torque or joint_torque_for(probe),
-                **limit,
-            )
-            agent = (
-                probe
-                if probe is not None
-                else build_agent(agent_spec, env, **(agent_overrides or {}))
-            )
-            trained = getattr(getattr(agent, "config", None), "state_names", None)
-            if trained is not None:
-                check_state_layout(agent_spec, trained, env.unwrapped.state_names)
-        started = time.perf_counter()
-        _seed_episode(int(seed))
-        obs, info = env.reset(seed=int(seed))
-        agent.reset(seed=int(seed))
-        frames = [] if seed in video_seeds else None
-        steps, total_reward = 0, 0.0
-        force_trace = []
-        while True:
-            action = agent.act(obs)
-            obs, reward, terminated, truncated, info = env.step(action)
-            steps += 1
-            total_reward += float(reward)
-            if frames is not None:
-                frames.append((obs["images"]["main"], obs["images"]["wrist"]))
-                force_trace.append(np.asarray(info["force_true"][-1], dtype=float))
-            if terminated or truncated:
-                break
-        record = {
-            "seed": int(seed),
-            "success": bool(info["is_success"]),
-            "steps": steps,
-            "return": total_reward,
-            "wall_time_s": time.perf_counter() - started,
-            "image_size": int(size),
-            "metrics": {
-                k: _jsonable(v) for k, v in info.items() if k not in ("force_true", "is_success")
-            },
-        }
-        if frames is not None and video_dir is not None:
-            from fdvla_gym.video import write_episode_video
-
-            path = Path(video_dir) / f"{Path(task).name}_seed{seed}.mp4"
-            write_episode_video(path, frames, np.asarray(force_trace))
-            record["video"] = str(path)
-        records.append(record)
-    if env is not None:
+    if not seeds:
+        return []
+    agent, env, size = agent_and_env(
+        agent_spec, task, appearance=appearance, force_sensor=force_sensor,
+        image_size=image_size, joint_torque=joint_torque, cameras=bool(video_seeds),
+        agent_overrides=agent_overrides, max_episode_steps=max_episode_steps,
+    )  # fmt: skip
+    log = EpisodeLog(size)
+    try:
+        for seed in seeds:
+            video = _video_recorder(task, int(seed), video_seeds, video_dir)
+            seed_episode(int(seed))
+            run_episode(env, agent, int(seed), [s for s in (video, log) if s is not None])
+            if video is not None:
+                log.records[-1]["video"] = str(video.path)
+    finally:
         env.close()
-    return records
+    return log.records
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    return value
+def _video_recorder(
+    task: str, seed: int, video_seeds: Sequence[int], video_dir: str | None
+) -> Any | None:
+    if video_dir is None or seed not in video_seeds:
+        return None
+    from fdvla_gym.video import VideoRecorder
+
+    return VideoRecorder(Path(video_dir) / f"{Path(task).name}_seed{seed}.mp4")
 
 
 def _check_counts(
@@ -307,69 +258,69 @@ def evaluate(
     env_id_for(task)  # clear error for an unknown task before any work
     _check_counts(episodes, workers, image_size, videos, force_tracking_episodes, seed_start)
     seeds = list(range(seed_start, seed_start + episodes))
-    video_seeds = seeds[:videos]
-    video_dir = str(Path(out) / "videos") if (out is not None and videos) else None
     kwargs = dict(
         appearance=appearance,
         force_sensor=force_sensor,
         image_size=image_size,
         joint_torque=joint_torque,
-        video_seeds=video_seeds,
-        video_dir=video_dir,
+        video_seeds=seeds[:videos],
+        video_dir=str(Path(out) / "videos") if (out is not None and videos) else None,
         agent_overrides=agent_overrides,
         max_episode_steps=max_episode_steps,
     )
     started = time.perf_counter()
     records = _run_sharded(agent, task, seeds, workers, kwargs)
+    protocol = {"episodes": episodes, "seed_start": seed_start, "appearance": appearance,
+                "force_sensor": force_sensor, "image_size": records[0]["image_size"],
+                "max_episode_steps": max_episode_steps}  # fmt: skip
+    report = _report(str(agent), task, records, protocol, workers)
+    report["wall_time_s"] = time.perf_counter() - started
+    report["per_episode"] = records
+    if force_tracking_episodes > 0:
+        tracking = _force_tracking(agent, task, force_tracking_episodes, seed_start, image_size,
+                                   max_episode_steps, out)  # fmt: skip
+        if tracking is not None:
+            report["force_tracking"] = tracking
+    if out is not None:
+        atomic_write_json(Path(out) / "eval.json", report, indent=2)
+    return report
+
+
+def _report(
+    agent: str, task: str, records: list[dict[str, Any]], protocol: dict[str, Any], workers: int
+) -> dict[str, Any]:
+    """The report's summary (in ``eval.json``'s key order, before its wall time and episodes)."""
     successes = sum(r["success"] for r in records)
     low, high = wilson_interval(successes, len(records))
-    report = {
-        "agent": str(agent),
-        "task": task,
-        "appearance": appearance,
-        "force_sensor": force_sensor,
-        "episodes": len(records),
-        "successes": successes,
-        "success_rate": successes / len(records),
-        "wilson_95": [low, high],
-        "seed_start": seed_start,
-        "image_size": records[0]["image_size"],
-        "max_episode_steps": max_episode_steps,
-        "protocol": {
-            "episodes": episodes,
-            "seed_start": seed_start,
-            "appearance": appearance,
-            "force_sensor": force_sensor,
-            "image_size": records[0]["image_size"],
-            "max_episode_steps": max_episode_steps,
-        },  # fmt: skip
-        "workers": workers,
-        "wall_time_s": time.perf_counter() - started,
-        "per_episode": records,
-    }
-    if force_tracking_episodes > 0:
-        from fdvla_gym.force_tracking import force_token_tracking, plot_force_tracking
+    return {
+        "agent": agent, "task": task, "appearance": protocol["appearance"],
+        "force_sensor": protocol["force_sensor"], "episodes": len(records),
+        "successes": successes, "success_rate": successes / len(records),
+        "wilson_95": [low, high], "seed_start": protocol["seed_start"],
+        "image_size": protocol["image_size"], "max_episode_steps": protocol["max_episode_steps"],
+        "protocol": protocol, "workers": workers,
+    }  # fmt: skip
 
-        try:
-            tracking = force_token_tracking(
-                agent,
-                task,
-                episodes=force_tracking_episodes,
-                seed_start=seed_start,
-                image_size=image_size,
-                max_episode_steps=max_episode_steps,
-            )
-        except ValueError:
-            tracking = None  # not a force-distilling agent
-        if tracking is not None:
-            if out is not None:
-                Path(out).mkdir(parents=True, exist_ok=True)
-                plot_force_tracking(tracking, Path(out) / "force_tracking.png")
-            report["force_tracking"] = {k: v for k, v in tracking.items() if k != "trace"}
+
+def _force_tracking(
+    agent: str, task: str, episodes: int, seed_start: int, image_size: int | None,
+    max_episode_steps: int | None, out: str | Path | None,
+) -> dict[str, Any] | None:  # fmt: skip
+    """The force-token tracking summary (its plot to ``out``); ``None`` for an agent that does
+    not distil force."""
+    from fdvla_gym.force_tracking import (
+        NotDistillingError,
+        force_token_tracking,
+        plot_force_tracking,
+    )
+
+    try:
+        tracking = force_token_tracking(agent, task, episodes=episodes, seed_start=seed_start,
+                                        image_size=image_size,
+                                        max_episode_steps=max_episode_steps)  # fmt: skip
+    except NotDistillingError:
+        return None
     if out is not None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        tmp = out / "eval.json.tmp"
-        tmp.write_text(json.dumps(report, indent=2))
-        tmp.replace(out / "eval.json")
-    return report
+        Path(out).mkdir(parents=True, exist_ok=True)
+        plot_force_tracking(tracking, Path(out) / "force_tracking.png")
+    return {k: v for k, v in tracking.items() if k != "trace"}

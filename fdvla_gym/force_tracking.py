@@ -8,33 +8,110 @@ token the agent's force encoder makes from the measured wrench window:
 - R^2 of a linear (ridge) read-out of the noise-free wrench from ``f_pF``, fitted on half of
   the steps and scored on the other half: how much force information the token carries
   (axes that barely vary on the rollouts get no R^2).
+
+The rollouts run through :func:`fdvla_gym.rollout.run_episode`; :class:`ForceTokenTracker` is
+the subscriber that reads the tokens at every step. Which agents distil force is the registry's
+``AgentInfo.distills_force``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from fdvla_gym.agent_env import agent_image_size, build_agent, make_env
+from fdvla_gym.rollout import EVAL_SEED_START, Subscriber, Transition, run_episode, seed_episode
 from fdvla_gym.spec import FORCE_FEATURE, WRENCH_NAMES
 
-DISTILLING_MODES = ("distilled", "force_query")
+
+class NotDistillingError(ValueError):
+    """The agent has no force distillation module, so there is no predicted token to track."""
 
 
-def _tokens(agent: Any, obs: dict) -> tuple[np.ndarray, np.ndarray]:
-    """(D,) predicted and (D,) actual force tokens for one observation."""
+def distilling_agents() -> list[str]:
+    """The registered agents that predict a force token (``AgentInfo.distills_force``)."""
+    from fdvla_gym import agents
+
+    return [n for n in agents.available() if agents.info(n).distills_force]
+
+
+def check_distills_force(agent: Any, agent_spec: str = "") -> None:
+    """:class:`NotDistillingError` unless the registry says ``agent`` distils force."""
+    from fdvla_gym import agents
+
+    name = getattr(agent, "name", agent_spec)
+    if name in agents.available() and agents.info(name).distills_force:
+        return
+    raise NotDistillingError(
+        f"agent {name!r} has no force distillation module; force-token tracking applies to "
+        f"{' and '.join(distilling_agents())}"
+    )
+
+
+def force_tokens(agent: Any, obs: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """(D,) predicted token ``f_pF`` and (D,) actual token ``f_aF`` of a force-distilling VLA
+    agent for one observation (which must hold the measured ``"force"`` window)."""
     import torch
 
     core = agent.core
     with torch.no_grad():
-        inputs = agent._obs_inputs(obs)
+        inputs = agent.obs_inputs(obs)
         force = torch.as_tensor(np.asarray(obs["force"], dtype=np.float32))[None].to(agent.device)
         force = agent.normalizer.normalize(FORCE_FEATURE, force)
         cache = core.percept(inputs["images"], inputs["lang_ids"], inputs["lang_mask"])
         _, aux = core.control_tokens(cache["f_v"], inputs["state"], force)
-    return aux["f_pF"].reshape(-1).float().cpu().numpy(), aux["f_aF"].reshape(
-        -1
-    ).float().cpu().numpy()
+    predicted = aux["f_pF"].reshape(-1).float().cpu().numpy()
+    return predicted, aux["f_aF"].reshape(-1).float().cpu().numpy()
+
+
+class ForceTokenTracker(Subscriber):
+    """Subscriber recording, for the observation before every action: both force tokens, the
+    true wrench (mean over the sensor window) and the measured fz (mean over the window)."""
+
+    def __init__(self, agent: Any) -> None:
+        self.agent = agent
+        self.predicted: list[np.ndarray] = []
+        self.actual: list[np.ndarray] = []
+        self.wrench: list[np.ndarray] = []
+        self.measured_fz: list[float] = []
+
+    def on_step(self, transition: Transition) -> None:
+        obs, info = transition.obs, transition.info
+        predicted, actual = force_tokens(self.agent, obs)
+        self.predicted.append(predicted)
+        self.actual.append(actual)
+        self.wrench.append(np.asarray(info["force_true"], dtype=float).mean(axis=0))
+        self.measured_fz.append(float(np.asarray(obs["force"])[:, 2].mean()))
+
+    def summary(self) -> dict[str, Any]:
+        """Cosine similarity of the tokens, the read-out R^2 per wrench axis and the traces."""
+        predicted, actual = np.array(self.predicted), np.array(self.actual)
+        wrench = np.array(self.wrench)
+        cosine = (predicted * actual).sum(1) / (
+            np.linalg.norm(predicted, axis=1) * np.linalg.norm(actual, axis=1) + 1e-12
+        )
+        r2, readout = _ridge_r2(predicted, wrench)
+        return {
+            "steps": len(predicted),
+            "cosine_mean": float(cosine.mean()),
+            "cosine_median": float(np.median(cosine)),
+            "readout_r2": {
+                name: (None if np.isnan(v) else float(v)) for name, v in zip(WRENCH_NAMES, r2)
+            },
+            # mean over the force axes that vary on these rollouts (>= 0.5 N spread)
+            "readout_r2_force_mean": (
+                float(np.nanmean(r2[:3])) if np.isfinite(r2[:3]).any() else None
+            ),
+            "trace": {
+                "cosine": cosine.tolist(),
+                "measured_fz": list(self.measured_fz),
+                "true_fz": wrench[:, 2].tolist(),
+                "readout_fz": readout[:, 2].tolist(),
+            },
+        }
 
 
 def _ridge_r2(
@@ -65,66 +142,28 @@ def force_token_tracking(
     image_size: int | None = None,
     max_episode_steps: int | None = None,
 ) -> dict[str, Any]:
-    """Roll out a force-distilling agent and report token cosine similarity and read-out R^2."""
-    import gymnasium as gym
+    """Roll out a force-distilling agent and report token cosine similarity and read-out R^2.
 
-    import fdvla_gym  # noqa: F401
-    from fdvla_gym.envs.registration import env_id_for
-    from fdvla_gym.evaluate import EVAL_SEED_START, _agent_image_size, _seed_episode, build_agent
-
+    The agent acts sensor-free; the env's simulated UR5e sensor still records (``f_aF`` is
+    made from it). Episodes use seeds ``seed_start`` (default :data:`EVAL_SEED_START`) on,
+    the global RNGs seeded per episode. :class:`NotDistillingError` for another agent.
+    """
     agent = build_agent(agent_spec, None)
-    mode = getattr(getattr(agent, "config", None), "force_mode", None)
-    if mode not in DISTILLING_MODES:
-        raise ValueError(
-            f"agent {getattr(agent, 'name', agent_spec)!r} has no force distillation module "
-            f"(force_mode {mode!r}); force-token tracking applies to fdvla and fdvla_force_token"
-        )
-    size = image_size if image_size is not None else _agent_image_size(agent, 128)
-    limit = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
-    env = gym.make(env_id_for(task), obs_mode="rgb", image_size=size, force_sensor="ur5e", **limit)
+    check_distills_force(agent, agent_spec)
+    size = image_size if image_size is not None else agent_image_size(agent)
+    env = make_env(task, max_episode_steps, obs_mode="rgb", image_size=size, force_sensor="ur5e")
+    tracker = ForceTokenTracker(agent)
     start = EVAL_SEED_START if seed_start is None else seed_start
-    predicted, actual, wrench, measured_fz = [], [], [], []
-    for seed in range(start, start + episodes):
-        _seed_episode(seed)
-        obs, info = env.reset(seed=seed)
-        agent.reset(seed=seed)
-        while True:
-            f_pf, f_af = _tokens(agent, obs)
-            predicted.append(f_pf)
-            actual.append(f_af)
-            wrench.append(np.asarray(info["force_true"], dtype=float).mean(axis=0))
-            measured_fz.append(float(np.asarray(obs["force"])[:, 2].mean()))
-            obs, _, terminated, truncated, info = env.step(agent.act(obs))
-            if terminated or truncated:
-                break
-    env.close()
-    predicted, actual, wrench = np.array(predicted), np.array(actual), np.array(wrench)
-    cosine = (predicted * actual).sum(1) / (
-        np.linalg.norm(predicted, axis=1) * np.linalg.norm(actual, axis=1) + 1e-12
-    )
-    r2, readout = _ridge_r2(predicted, wrench)
-    return {
-        "agent": str(agent_spec),
-        "task": task,
-        "episodes": episodes,
-        "steps": len(predicted),
-        "cosine_mean": float(cosine.mean()),
-        "cosine_median": float(np.median(cosine)),
-        "readout_r2": {
-            name: (None if np.isnan(v) else float(v)) for name, v in zip(WRENCH_NAMES, r2)
-        },
-        # mean over the force axes that vary on these rollouts (>= 0.5 N spread)
-        "readout_r2_force_mean": float(np.nanmean(r2[:3])) if np.isfinite(r2[:3]).any() else None,
-        "trace": {
-            "cosine": cosine.tolist(),
-            "measured_fz": measured_fz,
-            "true_fz": wrench[:, 2].tolist(),
-            "readout_fz": readout[:, 2].tolist(),
-        },
-    }
+    try:
+        for seed in range(start, start + episodes):
+            seed_episode(seed)
+            run_episode(env, agent, seed, [tracker])
+    finally:
+        env.close()
+    return {"agent": str(agent_spec), "task": task, "episodes": episodes, **tracker.summary()}
 
 
-def plot_force_tracking(report: dict[str, Any], path) -> None:
+def plot_force_tracking(report: dict[str, Any], path: str | Path) -> None:
     """Predicted (linear read-out of f_pF) vs measured force over the rollout, as a PNG."""
     import matplotlib
 

@@ -12,7 +12,11 @@ is truncated or ``max_steps`` is reached. Subscribers see every transition in or
     on_step(Transition)              after each env.step
     on_episode_end(EpisodeResult)    once, after the last step
 
-A subscriber implements any of the three (the others default to doing nothing).
+A subscriber implements any of the three (the others default to doing nothing); the deploy
+runtime (:mod:`fdvla_gym.deploy.runtime`) calls the same three hooks through :func:`notify`.
+
+Seeds: demonstrations use seeds from 0, evaluation seeds start at :data:`EVAL_SEED_START`, so
+the two never overlap; :func:`seed_episode` seeds the global RNGs per evaluation episode.
 """
 
 from __future__ import annotations
@@ -23,6 +27,9 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
+
+EVAL_SEED_START = 100_000
+DEMO_SEED_LIMIT = EVAL_SEED_START  # demonstration seeds stay below this
 
 
 class Policy(Protocol):
@@ -99,7 +106,7 @@ def run_episode(
     started = time.perf_counter()
     obs, info = env.reset(seed=int(seed))
     policy.reset(seed=int(seed))
-    _notify(subscribers, "on_episode_start", EpisodeStart(int(seed), obs, info))
+    notify(subscribers, "on_episode_start", EpisodeStart(int(seed), obs, info))
     t, total, terminated, truncated = 0, 0.0, False, False
     while not (terminated or truncated):
         action = np.asarray(policy.act(obs))
@@ -109,7 +116,7 @@ def run_episode(
             truncated = truncated or not terminated
         step = Transition(t, obs, info, action, float(reward), next_obs, next_info,
                           terminated, truncated)  # fmt: skip
-        _notify(subscribers, "on_step", step)
+        notify(subscribers, "on_step", step)
         total += float(reward)
         obs, info, t = next_obs, next_info, t + 1
     result = EpisodeResult(
@@ -122,15 +129,28 @@ def run_episode(
         final_info=info,
         wall_time_s=time.perf_counter() - started,
     )
-    _notify(subscribers, "on_episode_end", result)
+    notify(subscribers, "on_episode_end", result)
     return result
 
 
-def _notify(subscribers: Sequence[Any], hook: str, event: Any) -> None:
+def notify(subscribers: Sequence[Any], hook: str, event: Any) -> None:
+    """Call ``subscriber.<hook>(event)`` on every subscriber that has the hook, in order."""
     for subscriber in subscribers:
         method = getattr(subscriber, hook, None)
         if method is not None:
             method(event)
+
+
+def seed_episode(seed: int) -> None:
+    """Seed the global RNGs (torch, numpy, random) for one episode, so that results depend on
+    the episode's seed, not on which worker ran it or what ran before."""
+    import random
+
+    import torch
+
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
 
 
 class ExpertPolicy:

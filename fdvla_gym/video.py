@@ -1,4 +1,7 @@
-"""Episode videos: both cameras side by side with the F/T trace drawn beside them (MP4)."""
+"""Episode videos: both cameras side by side with the F/T trace drawn beside them (MP4).
+
+:class:`VideoRecorder` is a :mod:`fdvla_gym.rollout` subscriber that writes one episode's video.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fdvla_gym.rollout import EpisodeResult, Subscriber, Transition
 from fdvla_gym.spec import CONTROL_HZ
 
 TRACE_COLOURS = np.array([[230, 60, 60], [60, 180, 60], [60, 90, 230]], dtype=np.uint8)  # fx fy fz
@@ -68,3 +72,26 @@ def write_episode_video(
         for image in images:
             writer.append_data(image)
     return path
+
+
+class VideoRecorder(Subscriber):
+    """Records the episode's frames after every step (both cameras and the true contact force
+    of the step's last physics tick) and writes them to ``path`` when the episode ends.
+
+    The env must give camera images (``obs_mode`` rgb / rgbd / pointcloud) and
+    ``info["force_true"]``.
+    """
+
+    def __init__(self, path: str | Path, fps: int = CONTROL_HZ) -> None:
+        self.path = Path(path)
+        self.fps = fps
+        self.frames: list[tuple[np.ndarray, np.ndarray]] = []
+        self.forces: list[np.ndarray] = []
+
+    def on_step(self, transition: Transition) -> None:
+        images = transition.next_obs["images"]
+        self.frames.append((images["main"], images["wrist"]))
+        self.forces.append(np.asarray(transition.next_info["force_true"][-1], dtype=float))
+
+    def on_episode_end(self, result: EpisodeResult) -> None:
+        write_episode_video(self.path, self.frames, np.asarray(self.forces), fps=self.fps)
