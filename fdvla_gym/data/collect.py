@@ -29,6 +29,9 @@ from fdvla_gym.rollout import (
 )
 
 ROBOT_TYPE = "ur5e"
+# observation modes ``fdvla-gym collect`` offers (the recorder needs the cameras; pointcloud
+# also stores DP3's point clouds)
+COLLECT_OBS_MODES: tuple[str, ...] = ("rgb", "pointcloud")
 # Steps an episode may take when the env has no TimeLimit of its own.
 FALLBACK_MAX_STEPS = 2000
 
@@ -272,62 +275,13 @@ def collect(
         raise ValueError(f"max_attempts must be >= 0, got {max_attempts}")
     out = Path(out)
     _check_writable(out)
-
-    existing_eps = 0
-    stored: dict[str, Any] = {}
-    if any(out.iterdir()):
-        from fdvla_gym.data.reader import LeRobotV3Dataset
-
-        if not (out / INFO_PATH).is_file():
-            raise DatasetError(
-                f"--out {out} is not empty and is not a LeRobot dataset ({INFO_PATH} is missing)"
-            )
-        meta = LeRobotV3Dataset(out, load_data=False)
-        existing_eps = meta.total_episodes
-        stored = dict(meta.info.get("fdvla_gym") or {})
-        seeds = [int(s) for s in meta.episodes["seed"]] if "seed" in meta.episodes else []
-        settings = {
-            "env_id": env_id,
-            "appearance": appearance,
-            "force_sensor": force_sensor,
-            "joint_torque": joint_torque,
-        }
-        clash = {k: (stored[k], v) for k, v in settings.items() if k in stored and stored[k] != v}
-        if clash:
-            raise DatasetError(
-                f"{out} was recorded with other settings "
-                + ", ".join(f"{k}={a!r} (requested {b!r})" for k, (a, b) in clash.items())
-                + "; use another --out"
-            )
-        next_seed = max(int(stored.get("next_seed", 0)), max(seeds, default=-1) + 1, seed_start)
-    else:
-        next_seed = int(seed_start)
-
+    settings = {"env_id": env_id, "appearance": appearance, "force_sensor": force_sensor,
+                "joint_torque": joint_torque}  # fmt: skip
+    existing_eps, next_seed = _resume_point(out, settings, int(seed_start))
     needed = max(0, episodes - existing_eps)
-    if max_attempts is None:
-        max_attempts = max(10, 3 * needed)
-    report: dict[str, Any] = {
-        "task": name,
-        "env_id": env_id,
-        "out": str(out),
-        "episodes_requested": episodes,
-        "episodes_before": existing_eps,
-        "episodes_saved": 0,
-        "episodes_total": existing_eps,
-        "attempts": 0,
-        "rejected": 0,
-        "saved_seeds": [],
-        "rejected_seeds": [],
-        "frames_saved": 0,
-        "success_rate": None,
-        "elapsed_s": 0.0,
-        "episodes_per_s": 0.0,
-        "frames_per_s": 0.0,
-        "complete": needed == 0,
-    }
+    report = _new_report(name, env_id, out, episodes, existing_eps)
     if needed == 0:
         return report
-
     make_kwargs: dict[str, Any] = {
         "obs_mode": obs_mode,
         "image_size": image_size,
@@ -338,34 +292,86 @@ def collect(
         make_kwargs["joint_torque"] = joint_torque
     if force_window is not None:
         make_kwargs["force_window"] = force_window
-    factory = env_factory or _gym_make
+    t0 = time.perf_counter()
+    env = (env_factory or _gym_make)(env_id, **make_kwargs)
+    extra_info = {"env_id": env_id, "task": name, "appearance": appearance, "obs_mode": obs_mode,
+                  "force_sensor": force_sensor, "joint_torque": joint_torque}  # fmt: skip
+    attempts = max(10, 3 * needed) if max_attempts is None else max_attempts
+    frames_stepped = _record(env, out, report, needed, attempts, next_seed, extra_info,
+                             record_depth=record_depth, progress=progress)  # fmt: skip
+    return _finish_report(report, episodes, frames_stepped, time.perf_counter() - t0)
 
+
+def _resume_point(out: Path, settings: Mapping[str, Any], seed_start: int) -> tuple[int, int]:
+    """``(episodes already in out, next seed to try)``; :class:`DatasetError` if ``out`` holds
+    something else or a dataset recorded with other ``settings``."""
+    if not any(out.iterdir()):
+        return 0, seed_start
+    from fdvla_gym.data.reader import LeRobotV3Dataset
+
+    if not (out / INFO_PATH).is_file():
+        raise DatasetError(
+            f"--out {out} is not empty and is not a LeRobot dataset ({INFO_PATH} is missing)"
+        )
+    meta = LeRobotV3Dataset(out, load_data=False)
+    stored = dict(meta.info.get("fdvla_gym") or {})
+    seeds = [int(s) for s in meta.episodes["seed"]] if "seed" in meta.episodes else []
+    clash = {k: (stored[k], v) for k, v in settings.items() if k in stored and stored[k] != v}
+    if clash:
+        raise DatasetError(
+            f"{out} was recorded with other settings "
+            + ", ".join(f"{k}={a!r} (requested {b!r})" for k, (a, b) in clash.items())
+            + "; use another --out"
+        )
+    next_seed = max(int(stored.get("next_seed", 0)), max(seeds, default=-1) + 1, seed_start)
+    return meta.total_episodes, next_seed
+
+
+def _new_report(name: str, env_id: str, out: Path, episodes: int, existing: int) -> dict[str, Any]:
+    return {
+        "task": name,
+        "env_id": env_id,
+        "out": str(out),
+        "episodes_requested": episodes,
+        "episodes_before": existing,
+        "episodes_saved": 0,
+        "episodes_total": existing,
+        "attempts": 0,
+        "rejected": 0,
+        "saved_seeds": [],
+        "rejected_seeds": [],
+        "frames_saved": 0,
+        "success_rate": None,
+        "elapsed_s": 0.0,
+        "episodes_per_s": 0.0,
+        "frames_per_s": 0.0,
+        "complete": episodes <= existing,
+    }
+
+
+def _record(
+    env: Any, out: Path, report: dict[str, Any], needed: int, max_attempts: int, seed: int,
+    extra_info: Mapping[str, Any], *, record_depth: bool, progress: bool,
+) -> int:  # fmt: skip
+    """Run expert episodes from ``seed`` on until ``needed`` are saved or ``max_attempts`` were
+    tried, counting them in ``report``; closes ``env``. Returns the frames stepped."""
     from tqdm.auto import tqdm
 
     t0 = time.perf_counter()
     frames_stepped = 0
-    env = factory(env_id, **make_kwargs)
     recorder = DatasetRecorder(out, record_depth=record_depth)
     recorder.state_names = getattr(env.unwrapped, "state_names", None)
+    state_names = list(getattr(env.unwrapped, "state_names", spec.STATE_NAMES))
     policy = ExpertPolicy(env)
-    bar = tqdm(total=needed, unit="ep", desc=f"collect {name}", disable=not progress)
+    bar = tqdm(total=needed, unit="ep", desc=f"collect {report['task']}", disable=not progress)
     try:
         limit = getattr(getattr(env, "spec", None), "max_episode_steps", None) or FALLBACK_MAX_STEPS
-        seed = next_seed
         while report["episodes_saved"] < needed and report["attempts"] < max_attempts:
             report["attempts"] += 1
             result = run_episode(env, policy, seed, [recorder], max_steps=int(limit))
             frames_stepped += result.steps
-            recorder.writer.extra_info.update(
-                env_id=env_id,
-                task=name,
-                appearance=appearance,
-                obs_mode=obs_mode,
-                force_sensor=force_sensor,
-                joint_torque=joint_torque,
-                state_names=list(getattr(env.unwrapped, "state_names", spec.STATE_NAMES)),
-                next_seed=seed + 1,
-            )
+            recorder.writer.extra_info.update(**extra_info, state_names=state_names,
+                                              next_seed=seed + 1)  # fmt: skip
             saved = recorder.keep_if_success(result)
             report["episodes_saved" if saved else "rejected"] += 1
             report["saved_seeds" if saved else "rejected_seeds"].append(seed)
@@ -382,8 +388,13 @@ def collect(
         recorder.close()
         with contextlib.suppress(Exception):
             env.close()
-    elapsed = time.perf_counter() - t0
-    report["episodes_total"] = existing_eps + report["episodes_saved"]
+    return frames_stepped
+
+
+def _finish_report(
+    report: dict[str, Any], episodes: int, frames_stepped: int, elapsed: float
+) -> dict[str, Any]:
+    report["episodes_total"] = report["episodes_before"] + report["episodes_saved"]
     report["success_rate"] = (
         report["episodes_saved"] / report["attempts"] if report["attempts"] else None
     )

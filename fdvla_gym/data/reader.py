@@ -440,45 +440,10 @@ class DemoDataset(torch.utils.data.Dataset):
         self.n_obs_steps = int(n_obs_steps)
         self.stats = self.meta.stats
         self.tasks = self.meta.tasks
-        feats = self.meta.features
-
-        if episodes is None:
-            episodes = list(range(self.meta.total_episodes))
-        episodes = [int(e) for e in episodes]
-        bad = [e for e in episodes if not 0 <= e < self.meta.total_episodes]
-        if bad:
-            raise ValueError(
-                f"episodes {bad} not in the dataset (0..{self.meta.total_episodes - 1})"
-            )
-        self.episode_indices = episodes
-
+        self.episode_indices = self._check_episodes(episodes)
         self.image_keys = [f"observation.images.{c}" for c in camera_names]
-        need = [spec.STATE_FEATURE, spec.ACTION_FEATURE, *self.image_keys]
-        if include_point_cloud:
-            need.append(spec.POINT_CLOUD_FEATURE)
-        if include_force_true:
-            need.append(spec.FORCE_TRUE_FEATURE)
-        missing = [k for k in need if k not in feats]
-        if missing:
-            raise DatasetError(f"{self.root} has no features {missing}; it has {list(feats)}")
-        self.array_keys = [spec.STATE_FEATURE]
-        if spec.FORCE_FEATURE in feats:
-            self.array_keys.append(spec.FORCE_FEATURE)
-        if include_force_true:
-            self.array_keys.append(spec.FORCE_TRUE_FEATURE)
-        if include_point_cloud:
-            self.array_keys.append(spec.POINT_CLOUD_FEATURE)
-
-        # Selected frames, in a compact local index space.
-        ranges = [self.meta.episode_range(e) for e in episodes]
-        sel = np.concatenate([np.arange(a, b) for a, b in ranges]) if ranges else np.zeros(0, int)
-        lengths = np.array([b - a for a, b in ranges], dtype=np.int64)
-        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
-        self._global = sel.astype(np.int64)
-        self._ep_of = np.repeat(np.arange(len(episodes)), lengths)
-        self._ep_start = np.repeat(starts, lengths)
-        self._ep_len = np.repeat(lengths, lengths)
-
+        self.array_keys = self._check_features(include_point_cloud, include_force_true)
+        sel = self._select_frames(self.episode_indices)
         self._arrays = {
             k: np.ascontiguousarray(self._column(k)[sel], dtype=np.float32) for k in self.array_keys
         }
@@ -488,28 +453,72 @@ class DemoDataset(torch.utils.data.Dataset):
         self._task_index = self._column("task_index")[sel].astype(np.int64)
         self._frame_index = self._column("frame_index")[sel].astype(np.int64)
         self._episode_index = self._column("episode_index")[sel].astype(np.int64)
-
         self.image_hw = _hw(image_size)
         self._png: dict[str, list[bytes]] = {}
         for k in self.image_keys:
             blobs = self.meta.column(k)
             self._png[k] = [blobs[g] for g in sel]
         self.meta.table = None  # the arrays above are all we need
-        if self.image_hw is not None:
-            h, w = self.image_hw
-        elif self.image_keys:
-            h, w = (int(x) for x in feats[self.image_keys[0]]["shape"][:2])
-        else:
-            h, w = 0, 0
-        decoded = len(sel) * len(self.image_keys) * h * w * 3
-        if preload_images is None:
-            preload_images = decoded <= preload_max_bytes
         self._images: dict[str, np.ndarray] | None = None
+        if preload_images is None:
+            preload_images = self._decoded_bytes(len(sel)) <= preload_max_bytes
         if preload_images and self.image_keys:
             self._images = {k: self._decode_all(k, self._png[k]) for k in self.image_keys}
             self._png = {}
         self._cache: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
         self._cache_size = int(cache_size)
+
+    def _check_episodes(self, episodes: Sequence[int] | None) -> list[int]:
+        """The selected episode indices (default: all); ``ValueError`` for one not stored."""
+        total = self.meta.total_episodes
+        selected = list(range(total)) if episodes is None else [int(e) for e in episodes]
+        bad = [e for e in selected if not 0 <= e < total]
+        if bad:
+            raise ValueError(f"episodes {bad} not in the dataset (0..{total - 1})")
+        return selected
+
+    def _check_features(self, include_point_cloud: bool, include_force_true: bool) -> list[str]:
+        """The array features of a sample; :class:`DatasetError` for a missing required one."""
+        feats = self.meta.features
+        need = [spec.STATE_FEATURE, spec.ACTION_FEATURE, *self.image_keys]
+        if include_point_cloud:
+            need.append(spec.POINT_CLOUD_FEATURE)
+        if include_force_true:
+            need.append(spec.FORCE_TRUE_FEATURE)
+        missing = [k for k in need if k not in feats]
+        if missing:
+            raise DatasetError(f"{self.root} has no features {missing}; it has {list(feats)}")
+        keys = [spec.STATE_FEATURE]
+        if spec.FORCE_FEATURE in feats:
+            keys.append(spec.FORCE_FEATURE)
+        if include_force_true:
+            keys.append(spec.FORCE_TRUE_FEATURE)
+        if include_point_cloud:
+            keys.append(spec.POINT_CLOUD_FEATURE)
+        return keys
+
+    def _select_frames(self, episodes: list[int]) -> np.ndarray:
+        """The selected frames' global indices; sets the compact local index (episode of each
+        sample, its episode's first sample and length)."""
+        ranges = [self.meta.episode_range(e) for e in episodes]
+        sel = np.concatenate([np.arange(a, b) for a, b in ranges]) if ranges else np.zeros(0, int)
+        lengths = np.array([b - a for a, b in ranges], dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+        self._global = sel.astype(np.int64)
+        self._ep_of = np.repeat(np.arange(len(episodes)), lengths)
+        self._ep_start = np.repeat(starts, lengths)
+        self._ep_len = np.repeat(lengths, lengths)
+        return sel
+
+    def _decoded_bytes(self, frames: int) -> int:
+        """Bytes of all images of ``frames`` frames decoded (uint8, at the output size)."""
+        if self.image_hw is not None:
+            h, w = self.image_hw
+        elif self.image_keys:
+            h, w = (int(x) for x in self.meta.features[self.image_keys[0]]["shape"][:2])
+        else:
+            h, w = 0, 0
+        return frames * len(self.image_keys) * h * w * 3
 
     def _column(self, key: str) -> np.ndarray:
         col = self.meta.column(key)

@@ -1,40 +1,17 @@
-"""Test helpers for the data layer: a tiny fake env with the fdvla_gym env contract.
-
-``ensure_fdvla_gym_importable()`` lets ``import fdvla_gym`` work while the env package is still
-being written (``fdvla_gym/__init__`` imports ``fdvla_gym.envs.registration``): only when that
-module does not exist yet, a stub with an empty ``ENV_IDS`` is put in its place.
-"""
+"""Test helpers for the data layer: a tiny fake env with the fdvla_gym env contract (the real
+env registry resolves task names; only the env itself is faked, through ``env_factory``)."""
 
 from __future__ import annotations
 
-import sys
 import time
-import types
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
 
-
-def ensure_fdvla_gym_importable() -> None:
-    try:
-        import fdvla_gym  # noqa: F401
-    except ModuleNotFoundError as e:
-        if e.name != "fdvla_gym.envs.registration":
-            raise
-        stub = types.ModuleType("fdvla_gym.envs.registration")
-        stub.ENV_IDS = ()
-        stub.register_envs = lambda: None
-        sys.modules["fdvla_gym.envs.registration"] = stub
-        import fdvla_gym  # noqa: F401
-
-
-ensure_fdvla_gym_importable()
-
-import gymnasium as gym  # noqa: E402
-from gymnasium import spaces  # noqa: E402
-
-from fdvla_gym import spec  # noqa: E402
+from fdvla_gym import spec
 
 FAKE_INSTRUCTION = "press the fake button"
 
