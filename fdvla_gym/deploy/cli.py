@@ -17,11 +17,18 @@ import json
 import sys
 from typing import Any
 
+from fdvla_gym.spec import DEFAULT_IMAGE_SIZE, FORCE_SENSOR_PROFILES
+
 EXIT_LATCHED = 3
 
 
 def add_deploy_commands(sub: argparse._SubParsersAction) -> None:
     """Add the ``serve`` and ``deploy`` sub-commands to the ``fdvla-gym`` parser."""
+    _add_serve(sub)
+    _add_deploy(sub)
+
+
+def _add_serve(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("serve", help="serve an agent over websockets (msgpack, no pickle)")
     p.add_argument("--agent", required=True, help="checkpoint directory or registered agent name")
     p.add_argument("--preset", default=None, help="named agents: config preset, e.g. tiny")
@@ -31,6 +38,10 @@ def add_deploy_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-clients", type=int, default=8)
     p.add_argument("--max-message-mb", type=float, default=8.0)
     p.set_defaults(func=cmd_serve)
+
+
+def _add_deploy(sub: argparse._SubParsersAction) -> None:
+    from fdvla_gym.deploy.executor import MERGE_RULES, MODES
 
     p = sub.add_parser(
         "deploy", help="run a policy on a robot (sim or UR5e) behind the safety layer"
@@ -46,15 +57,15 @@ def add_deploy_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--record", default=None, metavar="DIR", help="record episodes as a LeRobot v3 dataset"
     )
-    p.add_argument("--mode", default="sync", choices=("sync", "async"))
-    p.add_argument("--merge", default="latest", choices=("latest", "blend"))
+    p.add_argument("--mode", default="sync", choices=MODES)
+    p.add_argument("--merge", default="latest", choices=MERGE_RULES)
     p.add_argument("--rate", type=float, default=20.0, help="control rate [Hz]")
     p.add_argument(
         "--max-steps", type=int, default=None, help="per episode (ur5e default: the task's limit)"
     )
     p.add_argument("--api-key", default=None)
     p.add_argument("--preset", default=None, help="named local agents: config preset, e.g. tiny")
-    p.add_argument("--force-sensor", default="ur5e", choices=("ur5e", "ideal", "none"))
+    p.add_argument("--force-sensor", default="ur5e", choices=FORCE_SENSOR_PROFILES)
     p.add_argument("--observation-latency-ms", type=float, default=0.0, help="sim only")
     p.add_argument("--action-delay-ms", type=float, default=0.0, help="sim only")
     p.add_argument(
@@ -111,12 +122,12 @@ def cmd_deploy(args: argparse.Namespace) -> int:
 
 def _deploy(args: argparse.Namespace) -> int:
     from fdvla_gym.deploy.runtime import DeployRuntime, summarize
-    from fdvla_gym.evaluate import EVAL_SEED_START
+    from fdvla_gym.rollout import EVAL_SEED_START
 
     policy, obs_spec = resolve_policy(args)
     robot, max_steps = resolve_robot(args, obs_spec)
-    if getattr(policy, "_needs_env", False):
-        policy = _scripted_for(robot)
+    if isinstance(policy, PrivilegedAgent):
+        policy = policy.bind(robot)
     subscribers = []
     recorder = None
     if args.record:
@@ -156,8 +167,26 @@ def _deploy(args: argparse.Namespace) -> int:
     return 0
 
 
+class PrivilegedAgent:
+    """A privileged agent (``agents.info(name).privileged``, the scripted experts) before it has
+    an env: it reads simulator state, so it is built with the sim robot's env (:meth:`bind`)."""
+
+    requires: frozenset[str] = frozenset()
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    def bind(self, robot: Any) -> Any:
+        """The agent, built on ``robot``'s simulator (a :class:`SafetyLayer` over a SimRobot)."""
+        from fdvla_gym.agent_env import build_agent
+
+        return build_agent(self.name, robot.robot.env)
+
+
 def resolve_policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
-    """``--policy`` -> (agent or RemoteAgent, observation spec). ``scripted`` binds to the sim later."""
+    """``--policy`` -> (agent, RemoteAgent or :class:`PrivilegedAgent`, observation spec);
+    a privileged agent binds to the sim later."""
+    from fdvla_gym.agent_env import is_privileged
     from fdvla_gym.deploy.policy import observation_spec
 
     if args.policy.startswith(("ws://", "wss://")):
@@ -165,25 +194,19 @@ def resolve_policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
 
         remote = RemoteAgent(args.policy, api_key=args.api_key)
         return remote, dict(remote.metadata["observation"])
-    if args.policy == "scripted":
+    if is_privileged(args.policy):
         if not args.robot.startswith("sim:"):
             raise ValueError(
-                "the 'scripted' agent reads simulator state: use it with --robot sim:<Task>"
+                f"the {args.policy!r} agent reads simulator state: use it with --robot sim:<Task>"
             )
-        marker = argparse.Namespace(_needs_env=True, requires=frozenset())
         mode = "rgb" if args.record else "state"  # the expert needs no cameras; a dataset does
-        return marker, {"obs_mode": mode, "image_size": 128, "force": False}
+        obs = {"obs_mode": mode, "image_size": DEFAULT_IMAGE_SIZE, "force": False}
+        return PrivilegedAgent(args.policy), obs
     from fdvla_gym.deploy.policy import agent_factory
 
     overrides = {"preset": args.preset} if args.preset else {}
     agent = agent_factory(args.policy, **overrides)()
     return agent, observation_spec(agent)
-
-
-def _scripted_for(robot: Any) -> Any:
-    from fdvla_gym import agents
-
-    return agents.make("scripted", env=robot.robot.env)
 
 
 def resolve_robot(args: argparse.Namespace, obs_spec: dict[str, Any]) -> tuple[Any, int | None]:

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from fdvla_gym import spec
+from fdvla_gym.agent_env import agent_image_size, obs_mode_for
 
 SCHEMA_VERSION = 1
 PRIVILEGED_ENV = "privileged:env"
@@ -53,19 +54,9 @@ def chunk_length(agent: Any) -> int:
 def observation_spec(agent: Any) -> dict[str, Any]:
     """The observation an agent needs: obs_mode, image size, cameras, and the spec's names."""
     requires = set(getattr(agent, "requires", frozenset()))
-    if "point_cloud" in requires:
-        mode = "pointcloud"
-    elif "images" in requires:
-        mode = "rgb"
-    else:
-        mode = "state"
+    mode = obs_mode_for(agent)  # the same rules as evaluation
+    size = agent_image_size(agent, spec.DEFAULT_IMAGE_SIZE)
     config = getattr(agent, "config", None)
-    size = spec.DEFAULT_IMAGE_SIZE
-    for name in ("env_image_size", "image_size"):  # the same rule as fdvla_gym.evaluate
-        value = getattr(config, name, None)
-        if isinstance(value, int) and value >= 16:
-            size = value
-            break
     cameras = list(getattr(config, "cameras", spec.CAMERA_NAMES) or spec.CAMERA_NAMES)
     joint_torque = _joint_torque_for(getattr(config, "state_dim", None))
     return {
@@ -113,8 +104,10 @@ def agent_factory(agent_spec: str, seed: int = 0, **overrides: Any) -> Callable[
     """``agent_spec`` (a checkpoint directory or a registered name) -> a zero-arg builder.
 
     A registered name is built under ``torch.manual_seed(seed)``, so every agent the factory
-    builds (one per server connection) has the same initial weights. Raises ``ValueError`` for an unknown name and for agents that read privileged simulator
-    state (``scripted``): those cannot act on a robot through a server.
+    builds (one per server connection) has the same initial weights. Raises ``ValueError`` for
+    an unknown name and for agents that read privileged simulator state
+    (``agents.info(name).privileged``, the scripted experts): those cannot act on a robot
+    through a server.
     """
     from fdvla_gym import agents
 
@@ -127,9 +120,9 @@ def agent_factory(agent_spec: str, seed: int = 0, **overrides: Any) -> Callable[
             f"--agent {agent_spec!r} is neither a checkpoint directory nor a registered agent; "
             f"agents: {', '.join(agents.available())}"
         )
-    if agent_spec == "scripted":
+    if agents.info(agent_spec).privileged:
         raise ValueError(
-            "the 'scripted' agent reads privileged simulator state and cannot be served; "
+            f"the {agent_spec!r} agent reads privileged simulator state and cannot be served; "
             "serve a trained checkpoint or a learned agent name"
         )
 

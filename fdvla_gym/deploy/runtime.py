@@ -8,8 +8,16 @@ One tick (20 Hz by default)::
     subscribers.on_step(record)
 
 Subscribers (``on_episode_start(info)``, ``on_step(record)``, ``on_episode_end(result)``) see
-everything; :class:`EpisodeRecorder` is the one that writes a LeRobot v3 dataset. The hooks are
-the same shape a shared rollout module would offer, so this loop can move there unchanged.
+everything; :class:`~fdvla_gym.deploy.record.EpisodeRecorder` is the one that writes a LeRobot v3
+dataset. They are notified through :func:`fdvla_gym.rollout.notify`, with the same three hooks as
+the simulation episode loop (:func:`fdvla_gym.rollout.run_episode`).
+
+Why this is not ``run_episode``: a robot is not a gymnasium env. The loop reads an observation,
+sends an action and asks for a status (there is no ``step`` returning the next observation and a
+reward); actions come from a chunk executor that may hold still while a chunk is in flight; ticks
+are paced on the wall clock (and skipped when the loop falls behind); a lost policy link stops
+the robot at once; the safety layer can latch mid-episode. The events carry what only this loop
+knows (raw vs sent action, latencies, safety events), so they are deploy's own types.
 
 The safety watchdog watches this loop. In ``sync`` mode it is paused while the loop waits for a
 chunk on purpose (the robot holds still; the client's request timeout bounds the wait) and
@@ -35,6 +43,7 @@ import numpy as np
 from fdvla_gym.deploy.executor import ChunkExecutor, ExecutorStep
 from fdvla_gym.deploy.robots.base import Robot
 from fdvla_gym.deploy.safety import SafetyEvent, SafetyLayer
+from fdvla_gym.rollout import notify
 
 
 class SafetyLatchedError(RuntimeError):
@@ -80,6 +89,9 @@ class EpisodeResult:
 
 
 class Subscriber(Protocol):
+    """What the runtime notifies: the hooks of :class:`fdvla_gym.rollout.Subscriber` with the
+    deploy loop's events (any of the three may be left out)."""
+
     def on_episode_start(self, info: dict[str, Any]) -> None: ...
     def on_step(self, record: StepRecord) -> None: ...
     def on_episode_end(self, result: EpisodeResult) -> None: ...
@@ -293,10 +305,7 @@ class DeployRuntime:
         self._emit("on_step", record)
 
     def _emit(self, hook: str, payload: Any) -> None:
-        for sub in self.subscribers:
-            fn = getattr(sub, hook, None)
-            if fn is not None:
-                fn(payload)
+        notify(self.subscribers, hook, payload)
 
     def close(self) -> None:
         self.executor.close()

@@ -49,8 +49,9 @@ def _register_recorder(path: str) -> None:
     _CHECKPOINT["path"] = path
     if RECORDER_NAME not in agents.available():
         agents.register_agent(
-            RECORDER_NAME, _Recording, description="test: records evaluate's actions"
-        )
+            RECORDER_NAME, _Recording, description="test: records evaluate's actions",
+            kind="imitation", requires={"images", "state", "instruction"},
+        )  # fmt: skip
 
 
 def test_sync_deploy_through_server_safety_and_simrobot_equals_evaluate(tiny_checkpoint):
