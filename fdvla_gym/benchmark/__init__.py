@@ -26,19 +26,22 @@ FD-VLA is evaluated in the sensor-free profile (``force_sensor="none"``): that i
 deployment setting. Agents that read force are evaluated with the realistic ``ur5e`` sensor.
 """
 
+from typing import Any
+
+from fdvla_gym.benchmark import protocol as _protocol
 from fdvla_gym.benchmark.protocol import (
     ABLATION,
-    DISTILLING_AGENTS,
     GENERALISATION_MODES,
     MAIN_AGENTS,
     PRESETS,
     PROTOCOL_KEYS,
     REFERENCE_AGENTS,
-    SENSOR_FREE_AGENTS,
     BenchmarkError,
     BenchmarkPreset,
+    distilling_agents,
     load_cells,
     protocol_of,
+    sensor_free_agents,
 )
 from fdvla_gym.benchmark.render import plot_results, render_markdown
 from fdvla_gym.benchmark.runner import (
@@ -54,5 +57,11 @@ __all__ = [
     "ABLATION", "AGENT_GROUPS", "DEFAULT_AGENTS", "DEFAULT_PRESET", "DISTILLING_AGENTS",
     "GENERALISATION_MODES", "MAIN_AGENTS", "PRESETS", "PROTOCOL_KEYS", "REFERENCE_AGENTS",
     "SENSOR_FREE_AGENTS", "BenchmarkError", "BenchmarkPreset", "banner", "expected_minutes",
-    "load_cells", "plot_results", "protocol_of", "render_markdown", "run_benchmark",
+    "distilling_agents", "load_cells", "plot_results", "protocol_of", "render_markdown",
+    "run_benchmark", "sensor_free_agents",
 ]  # fmt: skip
+
+
+def __getattr__(name: str) -> Any:
+    """``SENSOR_FREE_AGENTS`` / ``DISTILLING_AGENTS``, asked of the registry when used."""
+    return getattr(_protocol, name)

@@ -20,10 +20,8 @@ from pathlib import Path
 from typing import Any
 
 from fdvla_gym.benchmark.protocol import (
-    DISTILLING_AGENTS,
     GENERALISATION_MODES,
     PRESETS,
-    SENSOR_FREE_AGENTS,
     protocol_of,
     read_json,
     write_json,
@@ -142,6 +140,7 @@ def _evaluate(
     job: dict[str, Any], mode: str, train: dict[str, Any], ctx: dict[str, Any], activity: dict
 ) -> None:
     """Evaluate one (agent, task, mode, seed) cell, or refresh its stale force tracking."""
+    from fdvla_gym import agents
     from fdvla_gym.evaluate import evaluate
 
     cfg, out = PRESETS[ctx["preset"]], Path(ctx["out"])
@@ -157,10 +156,11 @@ def _evaluate(
         else:
             activity["skipped"].append(f"eval {name}")
         return
-    tracked = mode == "default" and agent in DISTILLING_AGENTS
+    info = agents.info(agent)
+    tracked = mode == "default" and info.distills_force
     result = evaluate(train["checkpoint"], task, episodes=cfg.episodes,
                       seed_start=cfg.eval_seed_start, workers=ctx["workers"], appearance=mode,
-                      force_sensor="none" if agent in SENSOR_FREE_AGENTS else "ur5e",
+                      force_sensor="none" if info.sensor_free else "ur5e",
                       image_size=cfg.image_size, max_episode_steps=cfg.max_episode_steps,
                       force_tracking_episodes=1 if tracked else 0)  # fmt: skip
     if result.get("force_tracking"):

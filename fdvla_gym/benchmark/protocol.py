@@ -8,7 +8,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from fdvla_gym.evaluate import EVAL_SEED_START
+from fdvla_gym._fs import atomic_write_json
+from fdvla_gym.rollout import EVAL_SEED_START
 
 MAIN_AGENTS: tuple[str, ...] = ("fdvla", "smolvla", "smolvla_force", "pi0", "pi0_force", "dp3")
 # the paper's ablation of the Force Distillation Module (each row is compared with the one above)
@@ -24,8 +25,32 @@ REFERENCE_AGENTS: tuple[tuple[str, str], ...] = (
     ("random", "random"),
 )
 GENERALISATION_MODES: tuple[str, ...] = ("novel_background", "visual_perturbation")
-SENSOR_FREE_AGENTS = frozenset({"fdvla", "smolvla", "pi0"})
-DISTILLING_AGENTS = frozenset({"fdvla", "fdvla_force_token"})
+
+
+def sensor_free_agents() -> frozenset[str]:
+    """The agents evaluated in the sensor-free profile (``force_sensor="none"``): those that
+    never read force (``AgentInfo.sensor_free``). The others read the simulated UR5e sensor."""
+    from fdvla_gym import agents
+
+    return frozenset(n for n in agents.available() if agents.info(n).sensor_free)
+
+
+def distilling_agents() -> frozenset[str]:
+    """The agents whose force-token tracking is measured (``AgentInfo.distills_force``)."""
+    from fdvla_gym import agents
+
+    return frozenset(n for n in agents.available() if agents.info(n).distills_force)
+
+
+_DERIVED = {"SENSOR_FREE_AGENTS": sensor_free_agents, "DISTILLING_AGENTS": distilling_agents}
+
+
+def __getattr__(name: str) -> Any:
+    """``SENSOR_FREE_AGENTS`` / ``DISTILLING_AGENTS``: the registry's answer, computed when
+    asked (importing the registry's agents on import of this module would load torch)."""
+    if name in _DERIVED:
+        return _DERIVED[name]()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class BenchmarkError(ValueError):
@@ -129,11 +154,8 @@ def load_cells(cells_dir: Path, protocol: dict[str, Any], kind: str = "eval") ->
 
 
 def write_json(path: Path, payload: Any) -> None:
-    """Write ``payload`` atomically (a temporary file renamed into place)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(payload, indent=2, default=str))
-    tmp.replace(path)
+    """Write ``payload`` as JSON atomically (:func:`fdvla_gym._fs.atomic_write_json`)."""
+    atomic_write_json(path, payload, indent=2, default=str)
 
 
 def read_json(path: Path) -> Any | None:

@@ -92,6 +92,14 @@ def _section(title: str, summary: dict, table: str, how_to_run: str) -> list[str
     return lines
 
 
+def _sensor_free(summary: dict[str, Any]) -> str:
+    """The run's agents that the registry calls sensor-free (``AgentInfo.sensor_free``)."""
+    from fdvla_gym.benchmark.protocol import sensor_free_agents
+
+    names = [a for a in summary.get("agents", ()) if a in sensor_free_agents()]
+    return ", ".join(names) or "none in this run"
+
+
 def _header(summary: dict[str, Any]) -> list[str]:
     cfg = PRESETS[summary["preset"]]
     seeds = f"{len(cfg.train_seeds)} training seed(s) per agent x task" + "".join(
@@ -105,8 +113,9 @@ def _header(summary: dict[str, Any]) -> list[str]:
         f"same for every agent (cells show the first {cfg.headline}); {seeds}; training preset "
         f"`{cfg.train_preset}`. A cell of one seed: successes/episodes (rate, 95% Wilson "
         "interval); of several: mean over seeds (95% bootstrap interval over seeds and "
-        'episodes) [per-seed rates]. FD-VLA, SmolVLA and pi0 run sensor-free (`force_sensor="none"`); '
-        "the force baselines read the simulated UR5e sensor.",
+        "episodes) [per-seed rates]. Agents that never read force run sensor-free "
+        f'(`force_sensor="none"`: {_sensor_free(summary)}); the others read the simulated UR5e '
+        "sensor.",
         "",
     ]
 

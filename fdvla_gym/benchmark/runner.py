@@ -6,6 +6,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from fdvla_gym._fs import atomic_write_text
 from fdvla_gym.benchmark import render, report
 from fdvla_gym.benchmark.jobs import job_key, run_job, run_jobs
 from fdvla_gym.benchmark.protocol import (
@@ -164,12 +165,18 @@ def run_benchmark(
     )
     summary = _summarise(preset, out, task_names, agent_names, activity)
     summary["wall_time_s"] = time.perf_counter() - started
+    _write_outputs(out, summary, progress)
+    return summary
+
+
+def _write_outputs(out: Path, summary: dict[str, Any], progress: bool) -> None:
+    """``benchmark.json``, ``benchmark.md`` (both atomically) and the chart ``benchmark.png``."""
     write_json(out / "benchmark.json", summary)
-    (out / "benchmark.md").write_text(render.render_markdown(summary))
+    markdown = render.render_markdown(summary)
+    atomic_write_text(out / "benchmark.md", markdown)
     render.plot_results(summary, out / "benchmark.png")
     if progress:
-        print((out / "benchmark.md").read_text())
-    return summary
+        print(markdown)
 
 
 ACTIVITIES = ("collected", "trained", "evaluated", "retracked", "skipped")
