@@ -112,7 +112,7 @@ def test_smoke_preset_prunes_a_long_run(tmp_path, monkeypatch):
     out = tmp_path / "run"
     train_agent("smolvla", tmp_path, preset="smoke", steps=30, out_dir=out, progress=False)
     p = PRESETS["smoke"]
-    assert p["save_every"] == 5 and p["keep_last"] == 2
+    assert p.save_every == 5 and p.keep_last == 2
     assert steps_kept(out) == [25, 30]  # not six checkpoints, one every 5 steps
 
 

@@ -9,7 +9,15 @@ import torch
 from torch.utils.data import Dataset
 
 from fdvla_gym import agents
-from fdvla_gym.train import PRESETS, CosineWithWarmup, latest_checkpoint, scaled_schedule, train
+from fdvla_gym.train import (
+    PRESETS,
+    CosineWithWarmup,
+    TrainPreset,
+    agent_kwargs,
+    latest_checkpoint,
+    scaled_schedule,
+    train,
+)
 
 
 class SyntheticDemos(Dataset):
@@ -189,9 +197,12 @@ def test_schedule_and_presets():
     assert scaled_schedule(3000, 1000, 30000) == (100, 3000)
     assert scaled_schedule(40000, 1000, 30000) == (1000, 30000)
     assert set(PRESETS) == {"smoke", "cpu", "paper"}
-    for p in PRESETS.values():
-        assert {"agent_preset", "image_size", "chunk_size", "batch_size", "steps"} <= set(p)
-    assert PRESETS["paper"]["agent_preset"] == "paper" and PRESETS["paper"]["chunk_size"] == 50
+    for name, p in PRESETS.items():
+        assert isinstance(p, TrainPreset) and p.name == name and p.steps > 0 and p.batch_size > 0
+    assert PRESETS["paper"].chunk_size == 50 and PRESETS["paper"].image_size is None
+    # each agent resolves its own size for the preset's name (one vocabulary)
+    assert agent_kwargs("dp3", PRESETS["paper"]) == {"preset": "paper"}
+    assert agent_kwargs("fdvla", PRESETS["smoke"])["preset"] == "smoke"
 
 
 def test_train_agent_builds_dataset_and_agent_from_preset(tmp_path, monkeypatch):
@@ -212,13 +223,11 @@ def test_train_agent_builds_dataset_and_agent_from_preset(tmp_path, monkeypatch)
                       seed=0, progress=False)  # fmt: skip
     assert seen == {
         "data_dir": tmp_path / "demos",
-        "chunk_size": PRESETS["smoke"]["chunk_size"],
+        "chunk_size": PRESETS["smoke"].chunk_size,
         "n_obs_steps": 1,
     }
     agent = res["agent"]
-    assert (
-        agent.config.image_size == PRESETS["smoke"]["image_size"] and agent.config.preset == "tiny"
-    )
+    assert agent.config.image_size == PRESETS["smoke"].image_size and agent.config.preset == "smoke"
     # stats came from the dataset
     mean = torch.tensor(FakeDemoDataset(None, 10, 1).stats["observation.state"]["mean"])
     torch.testing.assert_close(

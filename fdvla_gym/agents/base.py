@@ -14,8 +14,9 @@ A checkpoint is a directory::
     model.safetensors   network weights (safetensors, never pickle)
     stats.json          normalisation statistics (the VLA family and DP3 always write it)
 
-``files`` lists the files the checkpoint requires; ``config.json`` is written last, so a save
-interrupted earlier is not a checkpoint, and :func:`read_checkpoint_config` refuses a checkpoint
+:func:`save_checkpoint` is the one writer (weights, then stats, then ``config.json``, each file
+atomically). ``files`` lists the files the checkpoint requires; ``config.json`` is written last,
+so a save interrupted earlier is not a checkpoint, and :func:`read_checkpoint_config` refuses a checkpoint
 whose required file is missing or differs from the recorded size and digest
 (:class:`CheckpointError`, never a silent fallback). Checkpoints written before ``files`` existed
 are read as before.
@@ -24,14 +25,20 @@ are read as before.
 from __future__ import annotations
 
 import json
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from fdvla_gym._fs import file_record
+from fdvla_gym._fs import atomic_write, atomic_write_json, atomic_write_text, file_record
+from fdvla_gym.agents.config import DataRequest, OptimizerPreset, SchedulerPreset, TrainPreset
+
+if TYPE_CHECKING:
+    import torch
+    from torch import nn
 
 CHECKPOINT_FORMAT = "fdvla-gym-checkpoint"
 CHECKPOINT_FORMAT_VERSION = 1
@@ -63,6 +70,108 @@ class Agent(Protocol):
     def act(self, obs: Mapping[str, Any]) -> np.ndarray: ...
 
 
+@runtime_checkable
+class TrainableConfig(Protocol):
+    """What the trainer needs from an imitation agent's config (a dataclass).
+
+    ``to_dict()`` is stored in the checkpoint and compared on resume; ``from_dict`` rebuilds it
+    (older spellings canonicalised). The optimiser / schedule presets belong to the config
+    (LeRobot's ``get_optimizer_preset()`` / ``get_scheduler_preset()``). ``chunk_size``: actions
+    per training sample.
+    """
+
+    chunk_size: int
+
+    def to_dict(self) -> dict[str, Any]: ...
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> TrainableConfig: ...
+
+    def optimizer_preset(self) -> OptimizerPreset: ...
+
+    def scheduler_preset(self) -> SchedulerPreset: ...
+
+
+class ImitationAgent(ABC):
+    """The contract between an agent that learns from demonstrations and the trainer.
+
+    A subclass holds one ``nn.Module`` (:meth:`module`) and a :class:`TrainableConfig`
+    ``config``. The trainer moves the agent (:meth:`to`), builds AdamW over
+    :meth:`trainable_parameters` from :meth:`optimizer_preset` / :meth:`scheduler_preset`,
+    wraps :meth:`module` (accelerate / DDP) and calls ``compute_loss(batch, wrapped)`` - the
+    agent never sees its attributes swapped -, then :meth:`after_optimizer_step` after every
+    optimiser step, and :meth:`save` for checkpoints (:func:`save_checkpoint`).
+    """
+
+    name: str
+    requires: frozenset[str]
+    config: TrainableConfig
+
+    # ------------------------------------------------------------------ what subclasses write
+    @abstractmethod
+    def module(self) -> nn.Module:
+        """The network the trainer optimises (and wraps); its ``state_dict`` is the weights."""
+
+    @abstractmethod
+    def compute_loss(
+        self, batch: Mapping[str, Any], module: nn.Module | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Losses of one training batch (:mod:`fdvla_gym.spec` keys, raw units, leading batch
+        axis B): a scalar ``"loss"`` to minimise; other scalar entries are logged.
+
+        ``module``: :meth:`module` or a wrapper of it with the same ``forward`` (the trainer's
+        DDP wrapper); the agent calls its forward for everything that has weights. ``None``:
+        :meth:`module`.
+        """
+
+    @abstractmethod
+    def set_stats(self, stats: Mapping[str, Any]) -> None:
+        """Install dataset statistics ``{feature: {"mean", "std", "min", "max"}}``."""
+
+    @abstractmethod
+    def save(self, directory: str | Path) -> Path:
+        """Write a checkpoint directory (through :func:`save_checkpoint`) and return it."""
+
+    @abstractmethod
+    def reset(self, seed: int | None = None) -> None: ...
+
+    @abstractmethod
+    def act(self, obs: Mapping[str, Any]) -> np.ndarray: ...
+
+    # ------------------------------------------------------------------ defaults
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """Parameters the optimiser updates: those of :meth:`module` with ``requires_grad``."""
+        return [p for p in self.module().parameters() if p.requires_grad]
+
+    def after_optimizer_step(self) -> None:
+        """Called by the trainer after every ``optimizer.step()`` (e.g. DP3's EMA); no-op."""
+
+    def to(self, device: str | torch.device) -> ImitationAgent:
+        """Move everything the agent computes with to ``device``."""
+        self.module().to(device)
+        return self
+
+    def optimizer_preset(self) -> OptimizerPreset:
+        return self.config.optimizer_preset()
+
+    def scheduler_preset(self) -> SchedulerPreset:
+        return self.config.scheduler_preset()
+
+    def data_request(self) -> DataRequest:
+        """What a training sample must hold: the config's ``chunk_size`` actions, one
+        observation step, the point cloud when ``act`` reads it, no force window."""
+        return DataRequest(int(self.config.chunk_size), point_cloud="point_cloud" in self.requires)
+
+    def parameter_counts(self) -> dict[str, int]:
+        """``{"total", "trainable"}`` parameters of :meth:`module` (subclasses may add more)."""
+        return _module_counts(self.module())
+
+    def load_weights(self, directory: str | Path) -> None:
+        """Load :meth:`module`'s weights from a checkpoint written by :meth:`save` (resume)."""
+        state = load_safetensors_checked(Path(directory) / WEIGHTS_FILE)
+        self.module().load_state_dict(state, strict=True)
+
+
 def check_required_keys(agent_name: str, requires: frozenset[str], obs: Mapping[str, Any]) -> None:
     """Raise :class:`MissingObservationKeyError` naming every required key ``obs`` lacks."""
     missing = sorted(k for k in requires if k not in obs)
@@ -79,44 +188,35 @@ def check_required_keys(agent_name: str, requires: frozenset[str], obs: Mapping[
         )
 
 
-def _torch_modules(agent: Any) -> list[Any]:
-    """The torch networks an agent acts with, each counted once (not an EMA copy, not a DDP wrapper)."""
-    from torch import nn
-
-    for owner, attr in (
-        (agent, "core"),
-        (agent, "model"),
-        (getattr(agent, "model", None), "policy"),
-    ):
-        module = getattr(owner, attr, None) if owner is not None else None
-        if isinstance(module, nn.Module):
-            return [getattr(module, "module", module)]
-    return []
+def _module_counts(module: Any) -> dict[str, int]:
+    params = list(module.parameters()) if module is not None else []
+    return {
+        "total": sum(p.numel() for p in params),
+        "trainable": sum(p.numel() for p in params if p.requires_grad),
+    }
 
 
 def parameter_count(agent: Any) -> dict[str, int]:
     """Parameter counts of ``agent``: ``{"total": int, "trainable": int}`` for every agent.
 
-    ``total`` counts each parameter of the acting network once (DP3's EMA copy and a DDP wrapper
-    are not counted twice); ``trainable`` those with ``requires_grad`` (a frozen VLM is not).
-    Agents with a Force Distillation Module (``fdvla``, ``fdvla_force_token``) add ``"fdm"``:
-    every parameter the FDM brings (attention module + force encoder + training-only decoder,
-    i.e. ``total(fdvla) - total(smolvla)`` at the same size) and ``"fdm_inference"``: the part
-    used when acting. Agents without a network (scripted, random) give zeros.
+    ``total`` counts each parameter of the acting network once (DP3's EMA copy is not counted);
+    ``trainable`` those with ``requires_grad`` (a frozen VLM is not). Agents with a Force
+    Distillation Module (``fdvla``, ``fdvla_force_token``) add ``"fdm"``: every parameter the
+    FDM brings (attention module + force encoder + training-only decoder, i.e.
+    ``total(fdvla) - total(smolvla)`` at the same size) and ``"fdm_inference"``: the part used
+    when acting. Agents without a network (scripted, random) give zeros.
     """
-    counts_of = getattr(agent, "parameter_counts", None)
-    if callable(counts_of):
-        counts = dict(counts_of())
-        out = {"total": int(counts["total"]), "trainable": int(counts["trainable"])}
-        if counts.get("fdm", 0) > 0:
-            out["fdm"] = int(counts["fdm"])
-            out["fdm_inference"] = int(counts.get("fdm_inference", counts["fdm"]))
-        return out
-    params = [p for m in _torch_modules(agent) for p in m.parameters()]
-    return {
-        "total": sum(p.numel() for p in params),
-        "trainable": sum(p.numel() for p in params if p.requires_grad),
-    }
+    from torch import nn
+
+    if not isinstance(agent, ImitationAgent):
+        policy = getattr(getattr(agent, "model", None), "policy", None)  # an SB3 agent's policy
+        return _module_counts(policy if isinstance(policy, nn.Module) else None)
+    counts = agent.parameter_counts()
+    out = {"total": int(counts["total"]), "trainable": int(counts["trainable"])}
+    if counts.get("fdm", 0) > 0:
+        out["fdm"] = int(counts["fdm"])
+        out["fdm_inference"] = int(counts.get("fdm_inference", counts["fdm"]))
+    return out
 
 
 # ----------------------------------------------------------------------------- registry
@@ -147,6 +247,17 @@ class AgentInfo:
     sensor_free: bool | None = None
     distills_force: bool = False
     description: str = ""
+    # imitation agents: the agent's config overrides for a training preset (its size, ...);
+    # None: ``{"preset": preset.name}``
+    train_preset: Callable[[TrainPreset], dict[str, Any]] | None = field(
+        default=None, compare=False, repr=False
+    )
+
+    def preset_kwargs(self, preset: TrainPreset) -> dict[str, Any]:
+        """Config overrides that build this agent for training preset ``preset``."""
+        if self.train_preset is None:
+            return {"preset": preset.name}
+        return dict(self.train_preset(preset))
 
     def __post_init__(self) -> None:
         if self.kind not in AGENT_KINDS:
@@ -204,13 +315,15 @@ def register_agent(
     privileged: bool = False,
     sensor_free: bool | None = None,
     distills_force: bool = False,
+    train_preset: Callable[[TrainPreset], dict[str, Any]] | None = None,
 ) -> None:
     """Register ``factory(**overrides) -> Agent`` and ``loader(dir, config_json) -> Agent``
-    with the agent's :class:`AgentInfo` (``kind`` etc.; see there)."""
+    with the agent's :class:`AgentInfo` (``kind`` etc.; see there). An ``"imitation"``
+    agent's factory builds an :class:`ImitationAgent`."""
     if name in _FACTORIES and _FACTORIES[name] is not factory:
         raise ValueError(f"agent name {name!r} is already registered")
     info = AgentInfo(name, kind, frozenset(requires), privileged, sensor_free, distills_force,
-                     description)  # fmt: skip
+                     description, train_preset)  # fmt: skip
     _FACTORIES[name] = factory
     if loader is not None:
         _LOADERS[name] = loader
@@ -273,10 +386,49 @@ def write_checkpoint_config(
         "files": {name: file_record(directory / name) for name in files},
     }
     path = directory / CONFIG_FILE
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(payload, indent=2, sort_keys=True))
-    tmp.replace(path)  # atomic: an interrupted save never leaves half a config
+    # atomic: an interrupted save never leaves half a config
+    atomic_write_text(path, json.dumps(payload, indent=2, sort_keys=True))
     return path
+
+
+def save_checkpoint(
+    directory: str | Path,
+    agent_name: str,
+    config: Mapping[str, Any],
+    tensors: Mapping[str, torch.Tensor],
+    stats: Any = None,
+    *,
+    metadata: Mapping[str, str] | None = None,
+) -> Path:
+    """The one checkpoint writer: ``model.safetensors``, then ``stats.json`` (when ``stats`` is
+    not None: a JSON-able object), then ``config.json`` listing both with their size and sha256.
+
+    Every file is written atomically (:func:`fdvla_gym._fs.atomic_write`) and ``config.json``
+    comes last, so an interrupted save is never a loadable checkpoint. ``tensors``: flat name ->
+    tensor (moved to CPU; tensors sharing storage are copied, as safetensors requires).
+    ``metadata``: the safetensors header metadata (part of the file's bytes).
+    """
+    from safetensors.torch import save_file
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    seen: set[int] = set()
+    flat = {}
+    for key, value in tensors.items():
+        t = value.detach().cpu().contiguous()
+        ptr = t.untyped_storage().data_ptr()
+        if ptr in seen:
+            t = t.clone()
+        seen.add(ptr)
+        flat[key] = t
+    meta = None if metadata is None else dict(metadata)
+    atomic_write(directory / WEIGHTS_FILE, lambda tmp: save_file(flat, str(tmp), metadata=meta))
+    files = [WEIGHTS_FILE]
+    if stats is not None:
+        atomic_write_json(directory / STATS_FILE, stats, indent=2, sort_keys=True)
+        files.append(STATS_FILE)
+    write_checkpoint_config(directory, agent_name, config, files=files)
+    return directory
 
 
 def verify_checkpoint_files(directory: str | Path, payload: Mapping[str, Any]) -> None:

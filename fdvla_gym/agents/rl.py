@@ -16,14 +16,13 @@ from typing import Any
 
 import numpy as np
 
-from fdvla_gym._fs import honour_umask
 from fdvla_gym.agents.base import (
     WEIGHTS_FILE,
     check_required_keys,
     config_from_checkpoint,
     load_safetensors_checked,
     register_agent,
-    write_checkpoint_config,
+    save_checkpoint,
 )
 
 ALGORITHMS = ("sac", "ppo")
@@ -172,19 +171,11 @@ class SB3Agent:
             raise
 
     def save(self, directory: str | Path) -> Path:
-        from safetensors.torch import save_file
-
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        state = {
-            k: v.detach().cpu().contiguous() for k, v in self.model.policy.state_dict().items()
-        }
-        tmp = directory / (WEIGHTS_FILE + ".tmp")
-        save_file(state, str(tmp))
-        honour_umask(tmp)
-        tmp.replace(directory / WEIGHTS_FILE)
-        write_checkpoint_config(directory, self.name, asdict(self.config), files=(WEIGHTS_FILE,))
-        return directory
+        """Write model.safetensors (the SB3 policy's state dict) and config.json
+        (:func:`~fdvla_gym.agents.base.save_checkpoint`; no stats)."""
+        return save_checkpoint(
+            directory, self.name, asdict(self.config), self.model.policy.state_dict()
+        )
 
 
 def _factory(algorithm: str):

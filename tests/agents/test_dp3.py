@@ -253,7 +253,7 @@ def test_loss_is_masked_by_action_is_pad(monkeypatch):
     out = agent.compute_loss(batch)
     assert set(out) >= {"loss"} and out["loss"].ndim == 0 and out["loss"].requires_grad
     # with a predictor that outputs zeros the masked loss is the mean square of the valid targets
-    monkeypatch.setattr(agent.model, "forward", lambda traj, t, cond: torch.zeros_like(traj))
+    monkeypatch.setattr(agent.model, "forward", lambda traj, t, pts, st: torch.zeros_like(traj))
     changed = dict(batch, action=batch["action"].clone())
     changed["action"][:, 10:] = 50.0  # padded steps: must not count
     expected = (batch["action"][:, :10] ** 2).mean()
@@ -296,13 +296,13 @@ def test_min_max_normalisation_round_trips_and_handles_zero_range():
     agent.set_stats(make_stats(action_range=2.0))
     stats = make_stats()["observation.state"]
     x = torch.tensor([stats["min"], stats["max"]], dtype=torch.float32)
-    y = agent.state_normalizer.normalize(x)
+    y = agent.normalizer.normalize("observation.state", x)
     assert torch.isfinite(y).all()
     expected = torch.tensor([-1.0, 1.0])[:, None].expand_as(y).clone()
     expected[:, 3] = 0.0  # the constant dimension maps to 0
     torch.testing.assert_close(y, expected)
-    torch.testing.assert_close(agent.state_normalizer.unnormalize(y), x)
-    a = agent.action_normalizer.normalize(torch.full((ACTION_DIM,), 2.0))
+    torch.testing.assert_close(agent.normalizer.unnormalize("observation.state", y), x)
+    a = agent.normalizer.normalize("action", torch.full((ACTION_DIM,), 2.0))
     torch.testing.assert_close(a, torch.ones(ACTION_DIM))
     with pytest.raises(ValueError, match="action"):
         agent.set_stats({"observation.state": stats})
@@ -375,7 +375,7 @@ def test_save_load_gives_identical_actions(tmp_path):
         "stats.json",
     }
     cfg = json.loads((tmp_path / "ckpt" / "config.json").read_text())
-    assert cfg["agent"] == "dp3" and cfg["config"]["preset"] == "tiny"
+    assert cfg["agent"] == "dp3" and cfg["config"]["preset"] == "smoke"  # "tiny": older name
 
     loaded = agents.load(tmp_path / "ckpt")
     assert isinstance(loaded, DP3Agent)

@@ -25,7 +25,9 @@ def test_cpu_pi0_to_smolvla_ratio_is_the_papers():
     )
     assert 7.5 < paper < 8.5  # PaliGemma-3B + expert vs SmolVLM2-500M (16 layers) + expert
     assert 0.8 * paper < cpu <= paper, (cpu, paper)  # as close as one core's budget allows
-    assert cpu_kwargs("pi0_force")["preset"] == "cpu" and cpu_kwargs("smolvla")["preset"] == "tiny"
+    assert cpu_kwargs("pi0_force")["preset"] == "cpu" and cpu_kwargs("smolvla")["preset"] == "cpu"
+    # SmolVLA's cpu size is its smoke size
+    assert total("smolvla", preset="cpu") == total("smolvla", preset="smoke")
 
 
 @pytest.mark.parametrize(

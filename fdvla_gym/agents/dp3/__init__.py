@@ -1,19 +1,21 @@
-"""DP3-style point-cloud diffusion policy (``make("dp3", preset="tiny")``).
+"""DP3-style point-cloud diffusion policy (``make("dp3", preset="smoke")``).
 
-Public API: :class:`DP3Agent`, :class:`DP3Config` (presets ``tiny``, ``cpu``, ``paper``),
+Public API: :class:`DP3Agent`, :class:`DP3Config` (presets ``smoke``, ``cpu``, ``paper``),
 :func:`crop_points`, :func:`farthest_point_sample`, :func:`farthest_point_sample_batch`.
 Importing this module registers the agent ``"dp3"`` with :mod:`fdvla_gym.agents`.
 
-Training contract (what a trainer does with it)::
+Training contract: :class:`~fdvla_gym.agents.base.ImitationAgent` (what
+:func:`fdvla_gym.train.train` does with it)::
 
     agent = fdvla_gym.agents.make("dp3", preset="cpu")
     agent.set_stats(dataset.stats)                  # min/max of observation.state and action
-    opt = torch.optim.AdamW(agent.trainable_parameters(), lr=agent.config.lr,
-                            betas=agent.config.betas, weight_decay=agent.config.weight_decay)
+    opt_cfg = agent.optimizer_preset()              # lr, betas, weight_decay, grad_clip_norm
+    opt = torch.optim.AdamW(agent.trainable_parameters(), lr=opt_cfg.lr, betas=opt_cfg.betas,
+                            weight_decay=opt_cfg.weight_decay)
     for batch in loader:                            # DemoDataset(chunk_size=agent.config.chunk_size,
         loss = agent.compute_loss(batch)["loss"]    #   n_obs_steps=agent.config.n_obs_steps,
         opt.zero_grad(); loss.backward()            #   include_point_cloud=True)
-        torch.nn.utils.clip_grad_norm_(agent.trainable_parameters(), agent.config.grad_clip)
+        torch.nn.utils.clip_grad_norm_(agent.trainable_parameters(), opt_cfg.grad_clip_norm)
         opt.step()
         agent.after_optimizer_step()                # updates the EMA used by act() and save()
     agent.save("checkpoints/dp3")                   # fdvla_gym.agents.load(...) restores it
@@ -39,6 +41,7 @@ register_agent(
     "diffusers DDIM); requires obs_mode='pointcloud'",
     kind="imitation",
     requires=DP3Agent.requires,
+    train_preset=DP3Config.for_train_preset,
 )
 
 __all__ = [

@@ -6,11 +6,17 @@ Defaults follow the DP3 paper's code (``diffusion_policy_3d``): a PointNet-like 
 horizon 16 with 8 executed actions, and diffusers' ``DDIMScheduler`` (100 train steps,
 ``squaredcos_cap_v2``, ``clip_sample``, ``prediction_type="sample"``, 10 inference steps).
 
-Presets::
+Presets (the one vocabulary of :mod:`fdvla_gym.agents.config`; ``"tiny"`` is the older name of
+``"smoke"``), each the size the training preset of that name trains::
 
-    tiny    U-Net 32/64/128, 256 points      unit tests, seconds on a CPU
-    cpu     U-Net 128/256/384 (DP3 "small"), 512 points
+    smoke   U-Net 32/64/128, 256 points      unit tests, seconds on a CPU
+    cpu     U-Net 128/256/384 (DP3 "small"), 512 points; measured (50 demos, 30 eval episodes,
+            ~40 min per task on a core): PressButton 30%, InsertPlug 3%, CleanWhiteboard 40%
     paper   U-Net 512/1024/2048 (DP3 full), 1024 points
+
+The optimiser preset is DP3's (AdamW lr 1e-4, betas (0.95, 0.999), weight decay 1e-6, gradient
+clip ``grad_clip``); the schedule the trainer's cosine with warm-up. This module imports no
+model module.
 """
 
 from __future__ import annotations
@@ -20,6 +26,13 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from fdvla_gym._fs import jsonable
+from fdvla_gym.agents.config import (
+    OptimizerPreset,
+    SchedulerPreset,
+    TrainPreset,
+    canonical_preset,
+)
 from fdvla_gym.spec import ACTION_DIM, STATE_DIM, STATE_NAMES
 
 # Beta schedules diffusers' DDIMScheduler accepts.
@@ -80,6 +93,10 @@ class DP3Config:
     betas: tuple[float, float] = (0.95, 0.999)
     weight_decay: float = 1e-6
     grad_clip: float = 10.0
+    # learning-rate schedule (the trainer's cosine decay with linear warm-up)
+    warmup_steps: int = 1000
+    decay_steps: int = 30000
+    decay_lr: float = 2.5e-6
 
     # EMA of the weights (DP3's schedule: decay = 1 - (1 + step / inv_gamma) ** -power)
     use_ema: bool = True
@@ -138,28 +155,21 @@ class DP3Config:
         self._validate()
 
     def _validate(self) -> None:
-        def positive_int(name: str) -> None:
+        for name in _POSITIVE_INTS:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        self.preset = canonical_preset(self.preset)
+        if not isinstance(self.fps_start_index, int) or self.fps_start_index < 0:
+            raise ValueError(
+                f"fps_start_index must be a non-negative integer, got {self.fps_start_index!r}"
+            )
+        self._validate_network()
+        self._validate_diffusion()
+        self._validate_optimiser()
 
-        for name in (
-            "n_obs_steps",
-            "horizon",
-            "n_action_steps",
-            "state_dim",
-            "action_dim",
-            "num_points",
-            "pointnet_out_dim",
-            "kernel_size",
-            "n_groups",
-            "diffusion_step_embed_dim",
-            "num_train_timesteps",
-            "num_inference_steps",
-        ):
-            positive_int(name)
-        if self.preset not in PRESETS:
-            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
+    def _validate_network(self) -> None:
+        """Layer widths, kernel and the U-Net's down/up-sampling of the horizon."""
         if self.n_action_steps > self.horizon:
             raise ValueError(
                 f"n_action_steps ({self.n_action_steps}) must not exceed horizon ({self.horizon})"
@@ -172,10 +182,6 @@ class DP3Config:
             raise ValueError(
                 f"diffusion_step_embed_dim must be even and >= 4, got {self.diffusion_step_embed_dim}"
             )
-        if not isinstance(self.fps_start_index, int) or self.fps_start_index < 0:
-            raise ValueError(
-                f"fps_start_index must be a non-negative integer, got {self.fps_start_index!r}"
-            )
         for name in ("pointnet_dims", "state_mlp_dims", "down_dims"):
             dims = getattr(self, name)
             if (
@@ -186,17 +192,18 @@ class DP3Config:
                 raise ValueError(
                     f"{name} must be a non-empty tuple of positive integers, got {dims!r}"
                 )
-        for d in self.down_dims:
-            if d % self.n_groups != 0:
-                raise ValueError(
-                    f"down_dims entries must be divisible by n_groups ({self.n_groups}), got {self.down_dims}"
-                )
+        if any(d % self.n_groups for d in self.down_dims):
+            raise ValueError(
+                f"down_dims entries must be divisible by n_groups ({self.n_groups}), got {self.down_dims}"
+            )
         factor = 2 ** (len(self.down_dims) - 1)
         if self.horizon % factor != 0:
             raise ValueError(
                 f"horizon ({self.horizon}) must be divisible by 2**(len(down_dims)-1) = {factor} "
                 "so the U-Net's down/up-sampling returns the same length"
             )
+
+    def _validate_diffusion(self) -> None:
         if self.num_inference_steps > self.num_train_timesteps:
             raise ValueError(
                 f"num_inference_steps ({self.num_inference_steps}) must not exceed "
@@ -210,6 +217,9 @@ class DP3Config:
             raise ValueError(
                 f"prediction_type must be one of {_PREDICTION_TYPES}, got {self.prediction_type!r}"
             )
+
+    def _validate_optimiser(self) -> None:
+        """AdamW, gradient clip, schedule and EMA settings."""
         if not (isinstance(self.lr, int | float) and math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"lr must be a positive finite number, got {self.lr!r}")
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
@@ -218,6 +228,8 @@ class DP3Config:
             raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay!r}")
         if not self.grad_clip > 0:
             raise ValueError(f"grad_clip must be > 0, got {self.grad_clip!r}")
+        if self.warmup_steps < 0 or self.decay_steps <= 0 or not self.decay_lr > 0:
+            raise ValueError("warmup_steps must be >= 0, decay_steps > 0 and decay_lr > 0")
         if not 0.0 <= self.ema_min_decay <= self.ema_max_decay <= 1.0:
             raise ValueError(
                 "need 0 <= ema_min_decay <= ema_max_decay <= 1, got "
@@ -228,12 +240,25 @@ class DP3Config:
         if not self.ema_inv_gamma > 0:
             raise ValueError(f"ema_inv_gamma must be > 0, got {self.ema_inv_gamma!r}")
 
+    # ------------------------------------------------------------------ training contract
+    def optimizer_preset(self) -> OptimizerPreset:
+        """DP3's AdamW settings with its own gradient clip (``grad_clip``)."""
+        return OptimizerPreset(self.lr, self.betas, self.weight_decay, self.grad_clip)
+
+    def scheduler_preset(self) -> SchedulerPreset:
+        return SchedulerPreset(self.warmup_steps, self.decay_steps, self.decay_lr)
+
+    @staticmethod
+    def for_train_preset(preset: TrainPreset) -> dict[str, Any]:
+        """Config overrides of DP3 trained at ``preset``: its size of the same name (DP3 keeps
+        its own horizon, 16, and observation steps whatever the preset's chunk)."""
+        return {"preset": preset.name}
+
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_preset(cls, preset: str = "cpu", **overrides: Any) -> DP3Config:
         """The ``preset``'s values with ``overrides`` on top; unknown names raise ValueError."""
-        if preset not in PRESETS:
-            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+        preset = canonical_preset(preset)
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(overrides) - names)
         if unknown:
@@ -255,19 +280,16 @@ class DP3Config:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (tuples become lists)."""
-        return json_ready(dataclasses.asdict(self))
+        return jsonable(dataclasses.asdict(self))
 
 
-def json_ready(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: json_ready(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_ready(v) for v in value]
-    return value
-
+_POSITIVE_INTS = (
+    "n_obs_steps horizon n_action_steps state_dim action_dim num_points pointnet_out_dim "
+    "kernel_size n_groups diffusion_step_embed_dim num_train_timesteps num_inference_steps"
+).split()
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": {"num_points": 256, "down_dims": (32, 64, 128), "diffusion_step_embed_dim": 32},
+    "smoke": {"num_points": 256, "down_dims": (32, 64, 128), "diffusion_step_embed_dim": 32},
     "cpu": {"num_points": 512, "down_dims": (128, 256, 384), "diffusion_step_embed_dim": 128},
     "paper": {"num_points": 1024, "down_dims": (512, 1024, 2048), "diffusion_step_embed_dim": 128},
 }

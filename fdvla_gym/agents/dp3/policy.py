@@ -14,8 +14,9 @@ the current frame (what the data loader yields), noised with the scheduler's ``a
 uniformly drawn train step; the U-Net predicts the clean sample (``prediction_type="sample"``);
 the MSE is masked by ``action_is_pad``. Noise and timesteps come from torch's global RNG, so the
 trainer's ``torch.manual_seed`` makes a run reproducible. After every optimiser step the trainer
-must call :meth:`DP3Agent.after_optimizer_step` to update the EMA weights that ``act`` and
-``save`` use.
+calls :meth:`DP3Agent.after_optimizer_step` (the :class:`~fdvla_gym.agents.base.ImitationAgent`
+contract) to update the EMA weights that ``act`` and ``save`` use. State, action and point
+cloud are min/max-normalised by the package's one :class:`~fdvla_gym.agents.normalize.Normalizer`.
 """
 
 from __future__ import annotations
@@ -33,21 +34,23 @@ from diffusers import DDIMScheduler
 from torch import nn
 from torch.optim.swa_utils import AveragedModel
 
-from fdvla_gym._fs import honour_umask
 from fdvla_gym.agents.base import (
     STATS_FILE,
     WEIGHTS_FILE,
     CheckpointError,
+    ImitationAgent,
     check_required_keys,
     config_from_checkpoint,
     load_safetensors_checked,
     require_file,
-    write_checkpoint_config,
+    save_checkpoint,
 )
+from fdvla_gym.agents.config import DataRequest
 from fdvla_gym.agents.dp3.config import DP3Config
 from fdvla_gym.agents.dp3.encoder import DP3Encoder
 from fdvla_gym.agents.dp3.pointcloud import crop_mask, farthest_point_sample_batch
 from fdvla_gym.agents.dp3.unet import ConditionalUnet1D
+from fdvla_gym.agents.normalize import Normalizer
 from fdvla_gym.spec import ACTION_FEATURE, POINT_CLOUD_FEATURE, STATE_FEATURE
 
 MODEL_PREFIX = "model."
@@ -55,46 +58,8 @@ EMA_PREFIX = "ema."
 EMA_COUNT_KEY = "ema_meta.n_averaged"
 
 
-# ----------------------------------------------------------------------------- normaliser
-
-
-class MinMaxNormalizer:
-    """Per-dimension affine map of [min, max] onto [-1, 1].
-
-    A dimension whose range is below ``eps`` (constant in the data) is only shifted, so its
-    constant value maps to 0 instead of dividing by ~0; ``unnormalize`` inverts exactly.
-    """
-
-    def __init__(self, minimum: np.ndarray, maximum: np.ndarray, eps: float = 1e-6):
-        mn = np.asarray(minimum, dtype=np.float64).reshape(-1)
-        mx = np.asarray(maximum, dtype=np.float64).reshape(-1)
-        if mn.shape != mx.shape:
-            raise ValueError(f"min and max shapes differ: {mn.shape} vs {mx.shape}")
-        if not (np.all(np.isfinite(mn)) and np.all(np.isfinite(mx))):
-            raise ValueError("min/max statistics must be finite")
-        if np.any(mx < mn):
-            raise ValueError("max is below min in some dimension")
-        rng = mx - mn
-        constant = rng < eps
-        scale = np.where(constant, 1.0, 2.0 / np.where(constant, 1.0, rng))
-        offset = np.where(constant, -mn, -1.0 - mn * scale)
-        self.scale = torch.as_tensor(scale, dtype=torch.float32)
-        self.offset = torch.as_tensor(offset, dtype=torch.float32)
-
-    @classmethod
-    def identity(cls, dim: int) -> MinMaxNormalizer:
-        return cls(-np.ones(dim), np.ones(dim))
-
-    @property
-    def dim(self) -> int:
-        return int(self.scale.numel())
-
-    def normalize(self, x: torch.Tensor) -> torch.Tensor:
-        """x (..., dim) raw -> (..., dim) in [-1, 1] on the data range."""
-        return x * self.scale.to(x.device) + self.offset.to(x.device)
-
-    def unnormalize(self, y: torch.Tensor) -> torch.Tensor:
-        return (y - self.offset.to(y.device)) / self.scale.to(y.device)
+# min/max onto [-1, 1] for every feature DP3 reads (a constant dimension is only shifted)
+NORM_MODES = {STATE_FEATURE: "min_max", ACTION_FEATURE: "min_max", POINT_CLOUD_FEATURE: "min_max"}
 
 
 def _stat_vector(stats: Mapping[str, Any], feature: str, key: str) -> np.ndarray:
@@ -139,11 +104,22 @@ class DP3Model(nn.Module):
         feat = self.encoder(points.flatten(0, 1), state.flatten(0, 1))  # (B*T, F)
         return feat.reshape(b, t * feat.shape[-1])
 
-    def forward(
+    def denoise(
         self, trajectory: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor
     ) -> torch.Tensor:
         """trajectory (B, H, A), timestep (B,) or scalar, global_cond (B, C) -> (B, H, A)."""
         return self.unet(trajectory, timestep, global_cond)
+
+    def forward(
+        self,
+        trajectory: torch.Tensor,
+        timestep: torch.Tensor | int,
+        points: torch.Tensor,
+        state: torch.Tensor,
+    ) -> torch.Tensor:
+        """The training forward: prepared points (B, T, n, 3) and normalised state (B, T, D)
+        condition the denoising of ``trajectory`` (B, H, A) at ``timestep`` -> (B, H, A)."""
+        return self.unet(trajectory, timestep, self.encode_obs(points, state))
 
 
 def make_noise_scheduler(config: DP3Config) -> DDIMScheduler:
@@ -161,8 +137,8 @@ def make_noise_scheduler(config: DP3Config) -> DDIMScheduler:
 # ----------------------------------------------------------------------------- agent
 
 
-class DP3Agent:
-    """DP3-style point-cloud diffusion policy behind the :class:`~fdvla_gym.agents.base.Agent` protocol."""
+class DP3Agent(ImitationAgent):
+    """DP3-style point-cloud diffusion policy: an :class:`~fdvla_gym.agents.base.ImitationAgent`."""
 
     name = "dp3"
     requires = frozenset({"point_cloud", "state"})
@@ -177,10 +153,8 @@ class DP3Agent:
             self.ema = AveragedModel(self.model, multi_avg_fn=self._ema_update)
             self.ema.requires_grad_(False)
             self.ema.eval()
-        self._stats: dict[str, dict[str, list]] | None = None
-        self.state_normalizer = MinMaxNormalizer.identity(cfg.state_dim)
-        self.action_normalizer = MinMaxNormalizer.identity(cfg.action_dim)
-        self.point_normalizer: MinMaxNormalizer | None = None
+        self.normalizer = Normalizer(None, NORM_MODES)  # identity until set_stats
+        self._has_stats = False
         self._obs_history: deque[tuple[torch.Tensor, torch.Tensor]] = deque(maxlen=cfg.n_obs_steps)
         self._action_queue: deque[np.ndarray] = deque()
         self._generator = torch.Generator().manual_seed(0)
@@ -206,9 +180,6 @@ class DP3Agent:
     def after_optimizer_step(self) -> None:
         """Update the EMA weights; the trainer must call this after every ``optimizer.step()``."""
         if self.ema is not None:
-            device = self.device
-            if next(self.ema.parameters()).device != device:  # trainer moved only agent.model
-                self.ema.to(device)
             self.ema.update_parameters(self.model)
 
     @property
@@ -217,9 +188,14 @@ class DP3Agent:
         return self.ema.module if self.ema is not None else self.model  # type: ignore[return-value]
 
     # ------------------------------------------------------------------ training interface
-    def trainable_parameters(self) -> list[nn.Parameter]:
-        """Parameters the optimiser updates (the EMA copy is not among them)."""
-        return [p for p in self.model.parameters() if p.requires_grad]
+    def module(self) -> DP3Model:
+        """The trained network (the EMA copy is not part of it, nor of the optimiser's)."""
+        return self.model
+
+    def data_request(self) -> DataRequest:
+        """``horizon`` actions, ``n_obs_steps`` observation steps and the point cloud."""
+        cfg = self.config
+        return DataRequest(cfg.chunk_size, n_obs_steps=cfg.n_obs_steps, point_cloud=True)
 
     def to(self, device: str | torch.device) -> DP3Agent:
         self.model.to(device)
@@ -233,7 +209,7 @@ class DP3Agent:
 
     @property
     def has_stats(self) -> bool:
-        return self._stats is not None
+        return self._has_stats
 
     def set_stats(self, stats: Mapping[str, Any]) -> None:
         """Set normalisation from LeRobot-style stats ``{feature: {"min", "max", ...}}``.
@@ -242,45 +218,25 @@ class DP3Agent:
         "observation.point_cloud" is optional (per-xyz min/max; identity without it).
         """
         cfg = self.config
-        kept: dict[str, dict[str, list]] = {}
+        kept: dict[str, dict[str, np.ndarray]] = {}
         for feature, dim in ((STATE_FEATURE, cfg.state_dim), (ACTION_FEATURE, cfg.action_dim)):
             mn, mx = _stat_vector(stats, feature, "min"), _stat_vector(stats, feature, "max")
             if mn.size != dim or mx.size != dim:
                 raise ValueError(
                     f"stats[{feature!r}] min/max have {mn.size}/{mx.size} values, expected {dim}"
                 )
-        state_norm = MinMaxNormalizer(
-            _stat_vector(stats, STATE_FEATURE, "min"), _stat_vector(stats, STATE_FEATURE, "max")
-        )
-        action_norm = MinMaxNormalizer(
-            _stat_vector(stats, ACTION_FEATURE, "min"), _stat_vector(stats, ACTION_FEATURE, "max")
-        )
-        point_norm = None
+            kept[feature] = {"min": mn, "max": mx}
         if POINT_CLOUD_FEATURE in stats and "min" in stats[POINT_CLOUD_FEATURE]:
             mn = _stat_vector(stats, POINT_CLOUD_FEATURE, "min")
             mx = _stat_vector(stats, POINT_CLOUD_FEATURE, "max")
             if mn.size % 3 or mx.size % 3:
                 raise ValueError(f"stats[{POINT_CLOUD_FEATURE!r}] min/max must be per-xyz")
-            point_norm = MinMaxNormalizer(mn.reshape(-1, 3).min(0), mx.reshape(-1, 3).max(0))
             kept[POINT_CLOUD_FEATURE] = {
                 "min": mn.reshape(-1, 3).min(0),
                 "max": mx.reshape(-1, 3).max(0),
             }
-        for feature in (STATE_FEATURE, ACTION_FEATURE):
-            entry = {}
-            for key, value in stats[feature].items():
-                if isinstance(value, torch.Tensor):
-                    value = value.detach().cpu().numpy()
-                try:
-                    entry[key] = np.asarray(value, dtype=np.float64)
-                except (TypeError, ValueError):
-                    continue  # a non-numeric entry is not needed (only min/max are used)
-            kept[feature] = entry
-        self.state_normalizer, self.action_normalizer = state_norm, action_norm
-        self.point_normalizer = point_norm
-        self._stats = {
-            f: {k: np.asarray(v).tolist() for k, v in e.items()} for f, e in kept.items()
-        }
+        self.normalizer = Normalizer(kept, NORM_MODES)
+        self._has_stats = True
 
     def prepare_points(self, points: torch.Tensor) -> torch.Tensor:
         """Raw clouds (B, N, C>=3) -> (B, num_points, 3): optional crop, FPS, optional normalisation.
@@ -295,14 +251,13 @@ class DP3Agent:
             points = farthest_point_sample_batch(
                 points, cfg.num_points, mask=mask, start_index=cfg.fps_start_index
             )
-        if self.point_normalizer is not None:
-            points = self.point_normalizer.normalize(points)
-        return points
+        return self.normalizer.normalize(POINT_CLOUD_FEATURE, points)
 
-    def _global_cond(
-        self, model: DP3Model, points: torch.Tensor, state: torch.Tensor
-    ) -> torch.Tensor:
-        """Raw points (B, T or 1, N, C), raw state (B, T, D) -> global condition (B, T * 128).
+    def _encoder_inputs(
+        self, points: torch.Tensor, state: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Raw points (B, T or 1, N, C), raw state (B, T, D) -> the encoder's inputs: prepared
+        points (B, T, num_points, 3) and normalised state (B, T, D).
 
         A single cloud (T = 1) is sampled once and shared by all T observation steps.
         """
@@ -310,7 +265,7 @@ class DP3Agent:
         pts = self.prepare_points(points.reshape(b * t, n, c)).reshape(b, t, -1, 3)
         if t == 1 and state.shape[1] > 1:
             pts = pts.expand(-1, state.shape[1], -1, -1)
-        return model.encode_obs(pts, self.state_normalizer.normalize(state.float()))
+        return pts, self.normalizer.normalize(STATE_FEATURE, state.float())
 
     def _obs_tensors(
         self, batch: Mapping[str, Any], device: torch.device | None = None
@@ -349,12 +304,14 @@ class DP3Agent:
             )
         return points[:, -n:], state[:, -n:]
 
-    def compute_loss(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+    def compute_loss(
+        self, batch: Mapping[str, Any], module: nn.Module | None = None
+    ) -> dict[str, torch.Tensor]:
         """Masked diffusion loss for one batch.
 
         batch: "observation.point_cloud" (B, T_obs, N, 3), "observation.state" (B, T_obs, D),
         "action" (B, >=horizon, A) raw, optional "action_is_pad" (B, >=horizon) bool.
-        Returns {"loss": scalar}.
+        ``module``: :meth:`module` or the trainer's wrapper of it. Returns {"loss": scalar}.
         """
         cfg = self.config
         self.model.train()
@@ -372,12 +329,12 @@ class DP3Agent:
         else:
             valid = (~torch.as_tensor(pad).to(device).bool())[:, : cfg.horizon].float()
 
-        global_cond = self._global_cond(self.model, points, state)
-        target_sample = self.action_normalizer.normalize(action)
+        pts, norm_state = self._encoder_inputs(points, state)
+        target_sample = self.normalizer.normalize(ACTION_FEATURE, action)
         noise = torch.randn_like(target_sample)
         timesteps = torch.randint(0, cfg.num_train_timesteps, (action.shape[0],), device=device)
         noisy = self.noise_scheduler.add_noise(target_sample, noise, timesteps)
-        pred = self.model(noisy, timesteps, global_cond)
+        pred = (module if module is not None else self.model)(noisy, timesteps, pts, norm_state)
         if cfg.prediction_type == "sample":
             target = target_sample
         elif cfg.prediction_type == "epsilon":
@@ -403,7 +360,7 @@ class DP3Agent:
         model = self.inference_model
         model.eval()
         points, state = self._obs_tensors(batch, device=next(model.parameters()).device)
-        global_cond = self._global_cond(model, points, state)
+        global_cond = model.encode_obs(*self._encoder_inputs(points, state))
         gen = generator if generator is not None else self._generator
         b = global_cond.shape[0]
         traj = torch.randn((b, cfg.horizon, cfg.action_dim), generator=gen, device=gen.device)
@@ -411,9 +368,9 @@ class DP3Agent:
         scheduler = self.noise_scheduler
         scheduler.set_timesteps(cfg.num_inference_steps, device=global_cond.device)
         for t in scheduler.timesteps:
-            out = model(traj, t, global_cond)
+            out = model.denoise(traj, t, global_cond)
             traj = scheduler.step(out, t, traj, generator=gen).prev_sample
-        return self.action_normalizer.unnormalize(traj)
+        return self.normalizer.unnormalize(ACTION_FEATURE, traj)
 
     def reset(self, seed: int | None = None) -> None:
         """Clear the observation history and the action queue; reseed the sampling noise."""
@@ -462,28 +419,14 @@ class DP3Agent:
         return tensors
 
     def save(self, directory: str | Path) -> Path:
-        """Write config.json, model.safetensors (model + EMA) and stats.json into ``directory``."""
-        from safetensors.torch import save_file
-
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        weights = directory / WEIGHTS_FILE
-        tmp = weights.with_suffix(".safetensors.tmp")
-        save_file(self.state_tensors(), str(tmp), metadata={"agent": self.name})
-        honour_umask(tmp)
-        tmp.replace(weights)
-        stats_path = directory / STATS_FILE
-        stats_tmp = stats_path.with_suffix(".json.tmp")
-        stats_tmp.write_text(json.dumps({"stats": self._stats}, indent=2))
-        stats_tmp.replace(stats_path)
-        # config last: a save interrupted before this point is not a loadable checkpoint
-        write_checkpoint_config(
-            directory, self.name, self.config.to_dict(), files=(WEIGHTS_FILE, STATS_FILE)
-        )
-        return directory
+        """Write model.safetensors (model + EMA), stats.json and config.json
+        (:func:`~fdvla_gym.agents.base.save_checkpoint`)."""
+        stats = self.normalizer.to_dict() if self._has_stats else {"stats": None}
+        return save_checkpoint(directory, self.name, self.config.to_dict(), self.state_tensors(),
+                               stats, metadata={"agent": self.name})  # fmt: skip
 
     def load_weights(self, directory: str | Path) -> None:
-        """Model and EMA weights from a checkpoint directory (the trainer's resume hook)."""
+        """Model and EMA weights from a checkpoint directory (resume; the EMA is part of it)."""
         path = Path(directory) / WEIGHTS_FILE
         self.load_state_tensors(load_safetensors_checked(path), source=str(path))
 
@@ -526,5 +469,5 @@ def load_dp3(directory: Path, payload: dict) -> DP3Agent:
 
 
 def make_dp3(preset: str = "cpu", **overrides: Any) -> DP3Agent:
-    """Registry factory: ``make("dp3", preset="tiny", num_points=128, ...)``."""
+    """Registry factory: ``make("dp3", preset="smoke", num_points=128, ...)``."""
     return DP3Agent(DP3Config.from_preset(preset, **overrides))

@@ -1,6 +1,6 @@
 """The VLA agent family: SmolVLA, pi0-style and FD-VLA (force distillation), one model with switches.
 
-Registered agents (``fdvla_gym.agents.make(name, preset="tiny" | "paper", **overrides)``):
+Registered agents (``fdvla_gym.agents.make(name, preset="smoke" | "cpu" | "paper", **overrides)``):
 
 ==================== ======== =========== ===========================================
 name                 backbone force_mode  force at inference
@@ -41,7 +41,7 @@ _DESCRIPTIONS = {
 
 
 def make_vla_agent(name: str, stats: Any = None, device: str = "cpu", **overrides: Any) -> VLAAgent:
-    """Build the registered VLA agent ``name`` with config overrides (e.g. ``preset="tiny"``)."""
+    """Build the registered VLA agent ``name`` with config overrides (e.g. ``preset="smoke"``)."""
     return VLAAgent(make_config(name, **overrides), stats=stats, device=device)
 
 
@@ -58,6 +58,7 @@ for _name, (_family, _force_mode) in AGENT_VARIANTS.items():
         kind="imitation",
         requires=vla_requires(_force_mode),
         distills_force=_force_mode in DISTILLING_FORCE_MODES,
+        train_preset=VLAConfig.for_train_preset,
     )
 
 __all__ = ["AGENT_VARIANTS", "VLAAgent", "VLAConfig", "VLAModel", "make_config", "make_vla_agent"]

@@ -63,33 +63,6 @@ def hf_config(cfg: VLAConfig, n_text_layers: int | None = None) -> Any:
     )
 
 
-def arch_from_pretrained(path: str, family: str) -> dict[str, Any]:
-    """Read a local SmolVLM / PaliGemma ``config.json`` into VLAConfig architecture fields."""
-    from transformers import AutoConfig
-
-    hc = AutoConfig.from_pretrained(path, local_files_only=True)
-    t, v = hc.text_config, hc.vision_config
-    rope = getattr(t, "rope_parameters", None) or {}
-    out = dict(
-        vlm_hidden=t.hidden_size,
-        vlm_total_layers=t.num_hidden_layers,
-        vlm_heads=t.num_attention_heads,
-        vlm_kv_heads=t.num_key_value_heads,
-        vlm_head_dim=getattr(t, "head_dim", None) or t.hidden_size // t.num_attention_heads,
-        vlm_intermediate=t.intermediate_size,
-        vocab_size=t.vocab_size,
-        rope_theta=float(rope.get("rope_theta", getattr(t, "rope_theta", 10000.0))),
-        vision_hidden=v.hidden_size,
-        vision_layers=v.num_hidden_layers,
-        vision_heads=v.num_attention_heads,
-        vision_intermediate=v.intermediate_size,
-        patch_size=v.patch_size,
-        image_size=v.image_size,
-        scale_factor=getattr(hc, "scale_factor", 1) if family == "smolvla" else 1,
-    )
-    return out
-
-
 def _rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
     """x: (B, H, L, hd); cos/sin: (B, L, hd)."""
     cos, sin = cos.unsqueeze(1), sin.unsqueeze(1)

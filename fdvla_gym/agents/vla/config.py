@@ -1,14 +1,15 @@
 """Configuration of the VLA agent family (SmolVLA / pi0-style backbones, force modes, FD-VLA).
 
-One dataclass, :class:`VLAConfig`, describes every agent of the family. ``preset`` fills the
-architecture fields that are left ``None``:
+One dataclass, :class:`VLAConfig`, describes every agent of the family. ``preset`` (the one
+vocabulary of :mod:`fdvla_gym.agents.config`; ``"tiny"`` is the older name of ``"smoke"``) fills
+the architecture fields that are left ``None``:
 
-``"tiny"``  the same architecture, small and random (hidden 64, 2 kept layers, a SigLIP tower on
+``"smoke"`` the same architecture, small and random (hidden 64, 2 kept layers, a SigLIP tower on
             32x32 images): builds offline in well under a second, used by the tests. Its FDM is
             6 wide (``fdm_dim``) with 6-wide force MLPs (``force_hidden``: one unit per wrench
             axis), so that fdvla adds 3.5 % to SmolVLA's parameters, 2.0 % of them used when
             acting (paper scale: 1.97 % / 1.83 %), not 76 %.
-``"cpu"``   the sizes of the training preset "cpu": SmolVLA family = tiny; pi0 family 6.8x
+``"cpu"``   the sizes of the training preset "cpu": SmolVLA family = smoke; pi0 family 6.8x
             SmolVLA's parameters (paper: 8.0x) with a VLM 192 wide, trainable on one core.
 ``"paper"`` paper scale. SmolVLA family: SmolVLM2-500M (text hidden 960, first 16 of 32 layers
             kept, SigLIP at 512x512, 64 tokens per image after the connector's pixel shuffle by 4),
@@ -16,7 +17,9 @@ architecture fields that are left ``None``:
             layers, SigLIP-so400m at 224x224, 256 tokens per image) with a Gemma-300M-like expert.
 
 Every resolved field is stored in the checkpoint's ``config.json``, so a saved agent is rebuilt
-with exactly the same architecture whatever the preset tables become.
+with exactly the same architecture whatever the preset tables become. What a training preset
+changes besides the size (chunk, image size, replanning, learning rate) is
+:meth:`VLAConfig.for_train_preset`. This module imports no model module.
 """
 
 from __future__ import annotations
@@ -26,6 +29,13 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from fdvla_gym.agents.config import (
+    PRESET_NAMES,
+    OptimizerPreset,
+    SchedulerPreset,
+    TrainPreset,
+    canonical_preset,
+)
 from fdvla_gym.spec import ACTION_DIM, CAMERA_NAMES, DEFAULT_FORCE_WINDOW, STATE_DIM, STATE_NAMES
 
 FAMILIES = ("smolvla", "pi0")
@@ -40,12 +50,14 @@ def vla_requires(force_mode: str) -> frozenset[str]:
     """Observation keys a VLA agent of ``force_mode`` reads when acting."""
     force = {"force"} if force_mode in FORCE_INPUT_MODES else set()
     return frozenset({"images", "state", "instruction", *force})
-PRESETS = ("tiny", "cpu", "paper")
+
+
+PRESETS = PRESET_NAMES
 NORM_MODES = ("mean_std", "min_max", "identity")
 
 # Architecture tables. Keys are VLAConfig field names.
 _ARCH: dict[tuple[str, str], dict[str, Any]] = {
-    ("smolvla", "tiny"): dict(
+    ("smolvla", "smoke"): dict(
         vlm_hidden=64,
         vlm_total_layers=4,
         vlm_layers=2,
@@ -96,7 +108,7 @@ _ARCH: dict[tuple[str, str], dict[str, Any]] = {
         fdm_heads=8,
         force_hidden=256,
     ),
-    ("pi0", "tiny"): dict(
+    ("pi0", "smoke"): dict(
         vlm_hidden=64,
         vlm_total_layers=2,
         vlm_layers=2,
@@ -149,14 +161,14 @@ _ARCH: dict[tuple[str, str], dict[str, Any]] = {
     ),
 }
 
-# "cpu": the training preset "cpu"'s sizes. SmolVLA family: the tiny model. pi0 family: close to
+# "cpu": the training preset "cpu"'s sizes. SmolVLA family: the smoke model. pi0 family: close to
 # the paper's size ratio (PaliGemma-3B + expert: 8.0x SmolVLA's 0.40 B in these tables) within
 # a CPU budget (6000 steps well under 30 min on one core): a 3x wider VLM (192, Gemma's MQA:
-# 1 KV head, MLP 4x), the tiny SigLIP and expert; at the "cpu" training preset 1.23 M
+# 1 KV head, MLP 4x), the smoke SigLIP and expert; at the "cpu" training preset 1.23 M
 # parameters, 6.8x SmolVLA's 0.18 M, for ~2.2x SmolVLA's training time per step.
-_ARCH[("smolvla", "cpu")] = dict(_ARCH[("smolvla", "tiny")])
+_ARCH[("smolvla", "cpu")] = dict(_ARCH[("smolvla", "smoke")])
 _ARCH[("pi0", "cpu")] = {
-    **_ARCH[("pi0", "tiny")],
+    **_ARCH[("pi0", "smoke")],
     **dict(vlm_hidden=192, vlm_heads=12, vlm_intermediate=768),
 }
 
@@ -171,6 +183,52 @@ _OPTIM: dict[str, dict[str, Any]] = {
         warmup_steps=1000, decay_steps=30000, decay_lr=2.5e-6,
     ),
 }  # fmt: skip
+
+# What a training preset sets besides the size, chunk and image size (those come from the
+# TrainPreset). cpu: measured on PressButton, 50 demos (fdvla, 30 eval episodes): frozen random
+# VLM, lr 1e-4, 3000 steps 3.3%; trained VLM 23.3%; + lr 3e-4, 6000 steps 36.7%; + 64 image
+# tokens per camera (scale_factor 1) 63.3%. Replanning: execute 5 actions (0.25 s at 20 Hz) of
+# each chunk, then query again.
+_TRAIN_PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
+    "smoke": {},
+    "cpu": {"scale_factor": 1, "n_action_steps": 5, "lr": 3e-4},
+    "paper": {"n_action_steps": 5},
+}
+
+_POSITIVE_FIELDS = (
+    "state_dim action_dim force_window force_dim vlm_hidden vlm_total_layers vlm_layers "
+    "vlm_heads vlm_kv_heads vlm_head_dim vlm_intermediate vocab_size vision_hidden "
+    "vision_layers vision_heads vision_intermediate patch_size image_size scale_factor "
+    "expert_width expert_intermediate expert_layers fdm_heads fdm_dim fdm_ffn_mult force_hidden "
+    "max_language_tokens chunk_size n_action_steps num_steps"
+).split()
+
+
+def arch_from_pretrained(path: str, family: str) -> dict[str, Any]:
+    """Read a local SmolVLM / PaliGemma ``config.json`` into VLAConfig architecture fields."""
+    from transformers import AutoConfig
+
+    hc = AutoConfig.from_pretrained(path, local_files_only=True)
+    t, v = hc.text_config, hc.vision_config
+    rope = getattr(t, "rope_parameters", None) or {}
+    return dict(
+        vlm_hidden=t.hidden_size,
+        vlm_total_layers=t.num_hidden_layers,
+        vlm_heads=t.num_attention_heads,
+        vlm_kv_heads=t.num_key_value_heads,
+        vlm_head_dim=getattr(t, "head_dim", None) or t.hidden_size // t.num_attention_heads,
+        vlm_intermediate=t.intermediate_size,
+        vocab_size=t.vocab_size,
+        rope_theta=float(rope.get("rope_theta", getattr(t, "rope_theta", 10000.0))),
+        vision_hidden=v.hidden_size,
+        vision_layers=v.num_hidden_layers,
+        vision_heads=v.num_attention_heads,
+        vision_intermediate=v.intermediate_size,
+        patch_size=v.patch_size,
+        image_size=v.image_size,
+        scale_factor=getattr(hc, "scale_factor", 1) if family == "smolvla" else 1,
+    )
+
 
 # Registered agent name -> (family, force_mode).
 AGENT_VARIANTS: dict[str, tuple[str, str]] = {
@@ -190,7 +248,7 @@ class VLAConfig:
     agent: str = "fdvla"
     family: str = "smolvla"
     force_mode: str = "distilled"
-    preset: str = "tiny"
+    preset: str = "smoke"
     pretrained_path: str | None = None
     tokenizer_path: str | None = None
     cameras: tuple[str, ...] = CAMERA_NAMES
@@ -262,6 +320,26 @@ class VLAConfig:
 
     def __post_init__(self) -> None:
         self.state_names = tuple(self.state_names)
+        self.cameras = tuple(self.cameras)
+        self._check_choices()
+        self.preset = canonical_preset(self.preset)
+        if self.freeze_vlm is None:
+            self.freeze_vlm = bool(self.pretrained_path) or self.preset == "paper"
+        if self.pretrained_path and self.vlm_hidden is None:
+            self._resolve_pretrained_arch()
+        for table in (_ARCH[(self.family, self.preset)], _OPTIM[self.family]):
+            for name, value in table.items():
+                if getattr(self, name) is None:
+                    setattr(self, name, value)
+        self.betas = tuple(float(b) for b in self.betas)  # type: ignore[assignment]
+        if self.fdm_dim is None:
+            self.fdm_dim = self.vlm_hidden  # the paper's FDM: attention and FFN D wide
+        self._resolve_replanning()
+        self._check_sizes()
+        self._check_training()
+
+    def _check_choices(self) -> None:
+        """Family, force mode, preset, cameras and state names (before anything is resolved)."""
         if len(self.state_names) != self.state_dim:
             raise ValueError(
                 f"state_names has {len(self.state_names)} entries but state_dim is {self.state_dim}"
@@ -270,88 +348,64 @@ class VLAConfig:
             raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
         if self.force_mode not in FORCE_MODES:
             raise ValueError(f"force_mode must be one of {FORCE_MODES}, got {self.force_mode!r}")
-        if self.preset not in PRESETS:
-            raise ValueError(f"preset must be one of {PRESETS}, got {self.preset!r}")
-        if self.family == "pi0" and self.force_mode in ("distilled", "force_query"):
+        canonical_preset(self.preset)
+        if self.family == "pi0" and self.force_mode in DISTILLING_FORCE_MODES:
             raise ValueError(
                 f"force_mode {self.force_mode!r} is only implemented for family 'smolvla' "
                 "(the FD-VLA model); the pi0 family supports 'none' and 'raw'"
             )
-        self.cameras = tuple(self.cameras)
-        if self.freeze_vlm is None:
-            self.freeze_vlm = bool(self.pretrained_path) or self.preset == "paper"
-        if self.pretrained_path and self.vlm_hidden is None:
-            from fdvla_gym.agents.vla.backbone import arch_from_pretrained
-
-            for name, value in arch_from_pretrained(self.pretrained_path, self.family).items():
-                if getattr(self, name) is None:
-                    setattr(self, name, value)
-            if self.vlm_layers is None and self.family == "smolvla":
-                self.vlm_layers = min(16, self.vlm_total_layers)
-            if self.vlm_layers is None:
-                self.vlm_layers = self.vlm_total_layers
-            if self.expert_layers is None:
-                self.expert_layers = self.vlm_layers
-            if self.expert_width is None:
-                width = int(0.75 * self.vlm_hidden) if self.family == "smolvla" else 1024
-                self.expert_width = width
-            if self.expert_intermediate is None:
-                self.expert_intermediate = max(64, int(8 * self.expert_width / 3) // 64 * 64)
         if not self.cameras:
             raise ValueError("cameras must name at least one camera")
-        for name, value in _ARCH[(self.family, self.preset)].items():
+
+    def _resolve_pretrained_arch(self) -> None:
+        """Fill the architecture from the pretrained checkpoint's ``config.json``."""
+        for name, value in arch_from_pretrained(self.pretrained_path, self.family).items():
             if getattr(self, name) is None:
                 setattr(self, name, value)
-        for name, value in _OPTIM[self.family].items():
-            if getattr(self, name) is None:
-                setattr(self, name, value)
-        self.betas = tuple(float(b) for b in self.betas)  # type: ignore[assignment]
-        if self.fdm_dim is None:
-            self.fdm_dim = self.vlm_hidden  # the paper's FDM: attention and FFN D wide
-        self._resolve_replanning()
-        positive = (
-            "state_dim action_dim force_window force_dim vlm_hidden vlm_total_layers vlm_layers "
-            "vlm_heads vlm_kv_heads vlm_head_dim vlm_intermediate vocab_size vision_hidden "
-            "vision_layers vision_heads vision_intermediate patch_size image_size scale_factor "
-            "expert_width expert_intermediate expert_layers fdm_heads fdm_dim fdm_ffn_mult force_hidden "
-            "max_language_tokens chunk_size n_action_steps num_steps"
-        ).split()
-        for name in positive:
+        if self.vlm_layers is None and self.family == "smolvla":
+            self.vlm_layers = min(16, self.vlm_total_layers)
+        if self.vlm_layers is None:
+            self.vlm_layers = self.vlm_total_layers
+        if self.expert_layers is None:
+            self.expert_layers = self.vlm_layers
+        if self.expert_width is None:
+            width = int(0.75 * self.vlm_hidden) if self.family == "smolvla" else 1024
+            self.expert_width = width
+        if self.expert_intermediate is None:
+            self.expert_intermediate = max(64, int(8 * self.expert_width / 3) // 64 * 64)
+
+    def _check_sizes(self) -> None:
+        """Every size positive and the architecture consistent (ValueError naming the field)."""
+        for name in _POSITIVE_FIELDS:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        if self.vlm_layers > self.vlm_total_layers:
-            raise ValueError(
-                f"vlm_layers ({self.vlm_layers}) cannot exceed vlm_total_layers ({self.vlm_total_layers})"
-            )
-        if self.expert_layers != self.vlm_layers:
-            raise ValueError(
-                f"expert_layers ({self.expert_layers}) must equal vlm_layers ({self.vlm_layers}): "
-                "expert layer i reads the keys/values of VLM layer i"
-            )
-        if self.vlm_heads % self.vlm_kv_heads:
-            raise ValueError(
-                f"vlm_heads ({self.vlm_heads}) must be a multiple of vlm_kv_heads ({self.vlm_kv_heads})"
-            )
-        if self.image_size % (self.patch_size * self.scale_factor):
-            raise ValueError(
-                f"image_size ({self.image_size}) must be a multiple of patch_size*scale_factor "
-                f"({self.patch_size}*{self.scale_factor})"
-            )
-        if self.fdm_dim % self.fdm_heads:
-            raise ValueError(f"fdm_heads ({self.fdm_heads}) must divide fdm_dim ({self.fdm_dim})")
-        if self.vision_hidden % self.vision_heads:
-            raise ValueError(
-                f"vision_heads ({self.vision_heads}) must divide vision_hidden ({self.vision_hidden})"
-            )
-        if self.n_action_steps > self.chunk_size:
-            raise ValueError(
-                f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size})"
-            )
-        if self.self_attn_every_n_layers < 0:
-            raise ValueError(
-                "self_attn_every_n_layers must be >= 0 (0: every layer cross-attention)"
-            )
+        pairs = (
+            (self.vlm_layers > self.vlm_total_layers,
+             f"vlm_layers ({self.vlm_layers}) cannot exceed vlm_total_layers ({self.vlm_total_layers})"),
+            (self.expert_layers != self.vlm_layers,
+             f"expert_layers ({self.expert_layers}) must equal vlm_layers ({self.vlm_layers}): "
+             "expert layer i reads the keys/values of VLM layer i"),
+            (self.vlm_heads % self.vlm_kv_heads,
+             f"vlm_heads ({self.vlm_heads}) must be a multiple of vlm_kv_heads ({self.vlm_kv_heads})"),
+            (self.image_size % (self.patch_size * self.scale_factor),
+             f"image_size ({self.image_size}) must be a multiple of patch_size*scale_factor "
+             f"({self.patch_size}*{self.scale_factor})"),
+            (self.fdm_dim % self.fdm_heads,
+             f"fdm_heads ({self.fdm_heads}) must divide fdm_dim ({self.fdm_dim})"),
+            (self.vision_hidden % self.vision_heads,
+             f"vision_heads ({self.vision_heads}) must divide vision_hidden ({self.vision_hidden})"),
+            (self.n_action_steps > self.chunk_size,
+             f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size})"),
+            (self.self_attn_every_n_layers < 0,
+             "self_attn_every_n_layers must be >= 0 (0: every layer cross-attention)"),
+        )  # fmt: skip
+        for failed, message in pairs:
+            if failed:
+                raise ValueError(message)
+
+    def _check_training(self) -> None:
+        """Normalisation modes, loss weights and the optimiser settings."""
         for name in ("state_norm", "action_norm", "force_norm"):
             if getattr(self, name) not in NORM_MODES:
                 raise ValueError(f"{name} must be one of {NORM_MODES}, got {getattr(self, name)!r}")
@@ -365,6 +419,23 @@ class VLAConfig:
             raise ValueError(f"betas must be two numbers in [0, 1), got {self.betas!r}")
         if self.warmup_steps < 0 or self.decay_steps <= 0:
             raise ValueError("warmup_steps must be >= 0 and decay_steps > 0")
+
+    # --------------------------------------------------------------- training contract
+    def optimizer_preset(self) -> OptimizerPreset:
+        """AdamW settings (family defaults: LeRobot's SmolVLA / PI0, unless overridden)."""
+        return OptimizerPreset(self.lr, self.betas, self.weight_decay, self.grad_clip_norm)
+
+    def scheduler_preset(self) -> SchedulerPreset:
+        return SchedulerPreset(self.warmup_steps, self.decay_steps, self.decay_lr)
+
+    @staticmethod
+    def for_train_preset(preset: TrainPreset) -> dict[str, Any]:
+        """Config overrides of a VLA agent trained at ``preset``: its size (the same name),
+        the preset's chunk and image size, and the family's settings of that preset."""
+        kw: dict[str, Any] = {"preset": preset.name, "chunk_size": preset.chunk_size}
+        if preset.image_size is not None:
+            kw["image_size"] = preset.image_size
+        return {**kw, **_TRAIN_PRESET_OVERRIDES[preset.name]}
 
     def _resolve_replanning(self) -> None:
         """Fill ``n_action_steps`` (whole chunk, or 1 when ensembling) and check the pair."""

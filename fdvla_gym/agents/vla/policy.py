@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 from collections import deque
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -29,17 +29,18 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from fdvla_gym._fs import honour_umask
 from fdvla_gym.agents.base import (
     STATS_FILE,
     WEIGHTS_FILE,
     CheckpointError,
+    ImitationAgent,
     check_required_keys,
     config_from_checkpoint,
     load_safetensors_checked,
     require_file,
-    write_checkpoint_config,
+    save_checkpoint,
 )
+from fdvla_gym.agents.config import DataRequest
 from fdvla_gym.agents.normalize import Normalizer, stats_to_plain
 from fdvla_gym.agents.vla.backbone import VLMBackbone
 from fdvla_gym.agents.vla.config import VLAConfig, vla_requires
@@ -331,13 +332,14 @@ class VLAModel(nn.Module):
         }
 
 
-class VLAAgent:
-    """One agent of the VLA family behind the :class:`~fdvla_gym.agents.base.Agent` interface.
+class VLAAgent(ImitationAgent):
+    """One agent of the VLA family: an :class:`~fdvla_gym.agents.base.ImitationAgent`.
 
     ``act(obs)`` -> (7,) float32 in [-1, 1]; ``compute_loss(batch)`` for training with the batch
     keys of :mod:`fdvla_gym.spec` ("observation.images.<cam>" (B, 3, H, W) in [0, 1],
     "observation.state" (B, 26), "observation.force" (B, 24, 6), "action" (B, T, 7),
-    "action_is_pad" (B, T), "task" list[str]).
+    "action_is_pad" (B, T), "task" list[str]). Training and acting preprocess through the same
+    :meth:`prepare_batch` (``act`` builds a batch of one, :func:`obs_to_batch`).
     """
 
     def __init__(
@@ -364,65 +366,66 @@ class VLAAgent:
         self._generator.manual_seed(0)
 
     # ------------------------------------------------------------------ plumbing
+    def module(self) -> VLAModel:
+        """The network the trainer optimises (its forward returns the training losses)."""
+        return self.model
+
     @property
     def core(self) -> VLAModel:
-        """The unwrapped :class:`VLAModel` (``model`` may be a DDP wrapper during training)."""
-        return getattr(self.model, "module", self.model)
+        """The :class:`VLAModel` (the same object as :meth:`module`)."""
+        return self.model
 
     def set_stats(self, stats: Mapping[str, Any] | Normalizer | None) -> None:
         """Install dataset statistics ({feature: {"mean", "std", "min", "max"}}) or a Normalizer."""
         if isinstance(stats, Normalizer):
             self.normalizer = stats
             return
+        modes = self._norm_modes()
+        wanted = {k: v for k, v in (stats or {}).items() if k in modes}
+        self.normalizer = Normalizer(stats_to_plain(wanted), modes)
+
+    def _norm_modes(self) -> dict[str, str]:
         cfg = self.config
-        modes = {
+        return {
             STATE_FEATURE: cfg.state_norm,
             ACTION_FEATURE: cfg.action_norm,
             FORCE_FEATURE: cfg.force_norm,
         }
-        wanted = {k: v for k, v in (stats or {}).items() if k in modes}
-        self.normalizer = Normalizer(stats_to_plain(wanted), modes)
+
+    def data_request(self) -> DataRequest:
+        """The config's chunk; the force window for every force mode (the FDM's target)."""
+        return DataRequest(int(self.config.chunk_size), force=self.config.has_force_token)
 
     def to(self, device: str | torch.device) -> VLAAgent:
         self.device = torch.device(device)
-        self.core.to(self.device)
+        self.model.to(self.device)
         return self
 
-    def trainable_parameters(self) -> Iterator[nn.Parameter]:
-        return (p for p in self.core.parameters() if p.requires_grad)
-
     def parameter_counts(self) -> dict[str, int]:
-        return self.core.parameter_counts()
-
-    def optimizer_settings(self) -> dict[str, Any]:
-        """lr / betas / weight_decay / grad_clip_norm / warmup_steps / decay_steps / decay_lr."""
-        c = self.config
-        return dict(
-            lr=c.lr, betas=tuple(c.betas), weight_decay=c.weight_decay, grad_clip_norm=c.grad_clip_norm,
-            warmup_steps=c.warmup_steps, decay_steps=c.decay_steps, decay_lr=c.decay_lr,
-        )  # fmt: skip
+        return self.model.parameter_counts()
 
     def _images(self, per_cam: list[torch.Tensor]) -> torch.Tensor:
         """per camera (B, 3, H, W) in [0, 1] -> (B, N_cam, 3, S, S) in [-1, 1]."""
         size = self.config.image_size
         return torch.stack([resize_with_pad(x, size) for x in per_cam], dim=1) * 2.0 - 1.0
 
-    def prepare_batch(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-        """Training batch (spec keys, raw units) -> normalised model inputs on the agent's device."""
+    def prepare_batch(
+        self, batch: Mapping[str, Any], training: bool = True
+    ) -> dict[str, torch.Tensor]:
+        """A batch in the training format (spec keys, raw units) -> normalised model inputs on
+        the agent's device; the one preprocessing path of training and acting.
+
+        batch: "observation.images.<cam>" (B, 3, H, W) in [0, 1], "observation.state" (B, S),
+        "observation.force" (B, W_f, 6) (each optionally with an n_obs_steps axis after B, of
+        which the last step is used), "task" str or list[str]; training: "action" (B, T, A),
+        optional "action_is_pad" (B, T). Returns "images" (B, N_cam, 3, S, S) in [-1, 1],
+        "lang_ids" / "lang_mask" (B, L), "state" (B, S), "force" (B, W_f, 6) when used;
+        training: "actions" (B, T, A), "action_is_pad" (B, T). The force window is read when
+        training any force mode, and when acting only by the modes that act on it.
+        """
         dev, cfg = self.device, self.config
-
-        def last(x: torch.Tensor, dims: int) -> torch.Tensor:  # drop an n_obs_steps axis
-            x = torch.as_tensor(x).to(dev, torch.float32)
-            return x[:, -1] if x.dim() == dims + 1 else x
-
-        cams = []
-        for cam in cfg.cameras:
-            key = f"observation.images.{cam}"
-            if key not in batch:
-                raise KeyError(
-                    f"training batch lacks {key!r} (agent {self.name!r} uses cameras {list(cfg.cameras)})"
-                )
-            cams.append(last(batch[key], 4))
+        cams = [_last_step(_require(batch, f"observation.images.{cam}", self, list(cfg.cameras)), 4, dev)
+                for cam in cfg.cameras]  # fmt: skip
         tasks = batch["task"]
         tasks = [tasks] * cams[0].shape[0] if isinstance(tasks, str) else list(tasks)
         ids, mask = self.instructions(tasks)
@@ -430,28 +433,26 @@ class VLAAgent:
             "images": self._images(cams),
             "lang_ids": ids.to(dev),
             "lang_mask": mask.to(dev),
-            "state": self.normalizer.normalize(STATE_FEATURE, last(batch[STATE_FEATURE], 2)),
-            "actions": self.normalizer.normalize(
-                ACTION_FEATURE, torch.as_tensor(batch[ACTION_FEATURE]).to(dev, torch.float32)
+            "state": self.normalizer.normalize(
+                STATE_FEATURE, _last_step(batch[STATE_FEATURE], 2, dev)
             ),
         }
-        if "action_is_pad" in batch:
-            out["action_is_pad"] = torch.as_tensor(batch["action_is_pad"]).to(dev, torch.bool)
-        if cfg.has_force_token:
-            if FORCE_FEATURE not in batch:
-                raise KeyError(
-                    f"training batch lacks {FORCE_FEATURE!r}, which agent {self.name!r} trains on"
-                )
-            force = torch.as_tensor(batch[FORCE_FEATURE]).to(dev, torch.float32)
-            if force.dim() == 4:
-                force = force[:, -1]
+        if training:
+            actions = torch.as_tensor(batch[ACTION_FEATURE]).to(dev, torch.float32)
+            out["actions"] = self.normalizer.normalize(ACTION_FEATURE, actions)
+            if "action_is_pad" in batch:
+                out["action_is_pad"] = torch.as_tensor(batch["action_is_pad"]).to(dev, torch.bool)
+        if cfg.has_force_token if training else cfg.uses_force_input:
+            force = _last_step(_require(batch, FORCE_FEATURE, self), 3, dev)
             out["force"] = self.normalizer.normalize(FORCE_FEATURE, force)
         return out
 
-    def compute_loss(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+    def compute_loss(
+        self, batch: Mapping[str, Any], module: nn.Module | None = None
+    ) -> dict[str, torch.Tensor]:
         """Losses: "loss", "loss_flow"; distilled / force_query add "loss_dist", "loss_recon",
-        "target_var"; raw adds "force_token_var"."""
-        return self.model(**self.prepare_batch(batch))
+        "target_var"; raw adds "force_token_var". ``module``: :meth:`module` or its wrapper."""
+        return (module if module is not None else self.model)(**self.prepare_batch(batch))
 
     # ------------------------------------------------------------------ acting
     def reset(self, seed: int | None = None) -> None:
@@ -463,30 +464,12 @@ class VLAAgent:
         if seed is not None:
             self._generator.manual_seed(int(seed))
 
-    def _obs_inputs(self, obs: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-        cfg, dev = self.config, self.device
-        images = obs["images"]
-        cams = []
-        for cam in cfg.cameras:
-            if cam not in images:
-                raise KeyError(f"obs['images'] lacks camera {cam!r}; it has {sorted(images)}")
-            arr = np.asarray(images[cam])
-            if arr.ndim != 3 or arr.shape[-1] != 3:
-                raise ValueError(f"obs['images'][{cam!r}] must be (H, W, 3), got {arr.shape}")
-            img = torch.from_numpy(np.ascontiguousarray(arr)).to(dev).permute(2, 0, 1)[None].float()
-            cams.append(img / 255.0 if arr.dtype == np.uint8 else img)  # uint8 -> [0, 1]
-        ids, mask = self.instructions([str(obs["instruction"])])
-        state = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32)).to(dev)[None]
-        out = {
-            "images": self._images(cams),
-            "lang_ids": ids.to(dev),
-            "lang_mask": mask.to(dev),
-            "state": self.normalizer.normalize(STATE_FEATURE, state),
-        }
-        if cfg.uses_force_input:  # "distilled" never reads obs["force"]
-            force = torch.as_tensor(np.asarray(obs["force"], dtype=np.float32)).to(dev)[None]
-            out["force"] = self.normalizer.normalize(FORCE_FEATURE, force)
-        return out
+    def obs_inputs(self, obs: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """Model inputs (batch of one) for an env observation, through :meth:`prepare_batch`."""
+        return self.prepare_batch(obs_to_batch(obs, self.config.cameras), training=False)
+
+    # the older private name (kept for callers outside the agents package)
+    _obs_inputs = obs_inputs
 
     @torch.no_grad()
     def predict_chunk(self, obs: Mapping[str, Any]) -> np.ndarray:
@@ -495,7 +478,7 @@ class VLAAgent:
         was_training = self.core.training
         self.core.eval()
         try:
-            chunk = self.core.sample_actions(**self._obs_inputs(obs), generator=self._generator)
+            chunk = self.core.sample_actions(**self.obs_inputs(obs), generator=self._generator)
         finally:
             self.core.train(was_training)
         return self.normalizer.unnormalize(ACTION_FEATURE, chunk)[0].float().cpu().numpy()
@@ -520,32 +503,11 @@ class VLAAgent:
 
     # ------------------------------------------------------------------ checkpoints
     def save(self, directory: str | Path) -> Path:
-        """Write config.json, model.safetensors (shared tensors de-duplicated by copy), stats.json."""
-        from safetensors.torch import save_file
-
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        seen: set[int] = set()
-        tensors = {}
-        for key, value in self.core.state_dict().items():
-            t = value.detach().cpu().contiguous()
-            ptr = t.untyped_storage().data_ptr()
-            if ptr in seen:
-                t = t.clone()
-            seen.add(ptr)
-            tensors[key] = t
-        tmp = directory / (WEIGHTS_FILE + ".tmp")
+        """Write model.safetensors, stats.json and config.json (:func:`save_checkpoint`)."""
         # one metadata key: safetensors orders several in a per-process random order, and the
         # same training must give a bitwise identical file
-        save_file(tensors, str(tmp), metadata={"format": "pt"})
-        honour_umask(tmp)
-        tmp.replace(directory / WEIGHTS_FILE)
-        self.normalizer.save(directory / STATS_FILE)
-        # config last, with the files it requires: a partial save is not a checkpoint
-        write_checkpoint_config(
-            directory, self.name, self.config.to_dict(), files=(WEIGHTS_FILE, STATS_FILE)
-        )
-        return directory
+        return save_checkpoint(directory, self.name, self.config.to_dict(), self.model.state_dict(),
+                               self.normalizer.to_dict(), metadata={"format": "pt"})  # fmt: skip
 
     @classmethod
     def from_checkpoint(cls, directory: str | Path, payload: Mapping[str, Any]) -> VLAAgent:
@@ -567,3 +529,38 @@ class VLAAgent:
                 f"config.json: {err}"
             ) from err
         return agent
+
+
+def obs_to_batch(obs: Mapping[str, Any], cameras: tuple[str, ...]) -> dict[str, Any]:
+    """An env observation -> a training-format batch of one (images (1, 3, H, W) in [0, 1],
+    "observation.state" (1, S), "observation.force" (1, W_f, 6) when present, "task")."""
+    images = obs["images"]
+    batch: dict[str, Any] = {"task": [str(obs["instruction"])]}
+    for cam in cameras:
+        if cam not in images:
+            raise KeyError(f"obs['images'] lacks camera {cam!r}; it has {sorted(images)}")
+        arr = np.asarray(images[cam])
+        if arr.ndim != 3 or arr.shape[-1] != 3:
+            raise ValueError(f"obs['images'][{cam!r}] must be (H, W, 3), got {arr.shape}")
+        img = torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1)[None].float()
+        batch[f"observation.images.{cam}"] = img / 255.0 if arr.dtype == np.uint8 else img
+    batch[STATE_FEATURE] = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32))[None]
+    if "force" in obs:
+        batch[FORCE_FEATURE] = torch.as_tensor(np.asarray(obs["force"], dtype=np.float32))[None]
+    return batch
+
+
+def _last_step(x: Any, dims: int, device: torch.device) -> torch.Tensor:
+    """float32 on ``device``; drops an n_obs_steps axis (keeps the last step) when ``x`` has
+    ``dims + 1`` dimensions."""
+    x = torch.as_tensor(x).to(device, torch.float32)
+    return x[:, -1] if x.dim() == dims + 1 else x
+
+
+def _require(
+    batch: Mapping[str, Any], key: str, agent: VLAAgent, cameras: list[str] | None = None
+) -> Any:
+    if key not in batch:
+        uses = f" (agent {agent.name!r} uses cameras {cameras})" if cameras else ""
+        raise KeyError(f"batch lacks {key!r}, which agent {agent.name!r} reads{uses}")
+    return batch[key]

@@ -1,0 +1,62 @@
+"""The seeded, resumable order in which the trainer reads the dataset, and batch collation."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Sampler
+
+
+class StreamSampler(Sampler[int]):
+    """Infinite, seeded index stream (a fresh permutation per epoch) starting at ``start``.
+
+    Global position k of the stream is element ``k % n`` of epoch ``k // n``'s permutation, so
+    resuming at position ``step * global_batch`` reproduces the uninterrupted order exactly. With
+    several processes, process ``rank`` takes its slice of every global batch.
+    """
+
+    def __init__(
+        self, n: int, seed: int, start: int, batch_size: int, rank: int = 0, world: int = 1
+    ) -> None:
+        if n <= 0:
+            raise ValueError("the dataset is empty")
+        self.n, self.seed, self.start = n, seed, start
+        self.batch_size, self.rank, self.world = batch_size, rank, world
+
+    def _perm(self, epoch: int) -> torch.Tensor:
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
+        return torch.randperm(self.n, generator=g)
+
+    def __iter__(self) -> Iterator[int]:
+        k = self.start
+        perm_epoch, perm = -1, None
+        gb = self.batch_size * self.world
+        while True:
+            # positions of this process inside the current global batch
+            for j in range(self.batch_size):
+                pos = k + self.rank * self.batch_size + j
+                epoch = pos // self.n
+                if epoch != perm_epoch:
+                    perm_epoch, perm = epoch, self._perm(epoch)
+                yield int(perm[pos % self.n])
+            k += gb
+
+
+def collate(samples: list[Mapping[str, Any]]) -> dict[str, Any]:
+    """Stack samples into a batch: tensors and arrays along a new axis 0, numbers into a
+    tensor, anything else (e.g. the task string) into a list."""
+    out: dict[str, Any] = {}
+    for key in samples[0]:
+        values = [s[key] for s in samples]
+        if isinstance(values[0], torch.Tensor):
+            out[key] = torch.stack(values)
+        elif isinstance(values[0], np.ndarray):
+            out[key] = torch.as_tensor(np.stack(values))
+        elif isinstance(values[0], (bool, int, float, np.number)):
+            out[key] = torch.as_tensor(values)
+        else:
+            out[key] = values
+    return out

@@ -1,0 +1,60 @@
+"""The training presets (one vocabulary for every agent: ``smoke / cpu / paper``).
+
+A :class:`~fdvla_gym.agents.config.TrainPreset` holds the trainer's fields only; each agent's
+config resolves its own size and family settings for the preset's name (the registry's
+:meth:`~fdvla_gym.agents.base.AgentInfo.preset_kwargs`, e.g. ``VLAConfig.for_train_preset``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from fdvla_gym.agents.config import TrainPreset
+
+PRESETS: dict[str, TrainPreset] = {
+    "smoke": TrainPreset("smoke", steps=10, batch_size=4, image_size=32, chunk_size=10,
+                         save_every=5, log_every=1, keep_last=2, keep_every=0),
+    # VLA: see VLAConfig's cpu overrides (measured success rates); DP3 at its "cpu" size:
+    # DESIGN's small U-Net (128/256/384) and 512 points; pi0 at its "cpu" size: 6.8x SmolVLA's
+    # parameters (paper: 8.0x), 1.23 M vs 0.18 M
+    "cpu": TrainPreset("cpu", steps=6000, batch_size=16, image_size=64, chunk_size=16,
+                       save_every=1000, log_every=10, keep_last=2, keep_every=2000),
+    "paper": TrainPreset("paper", steps=30000, batch_size=64, image_size=None, chunk_size=50,
+                         save_every=5000, log_every=100, keep_last=2, keep_every=10000),
+}  # fmt: skip
+
+
+def train_preset(name: str) -> TrainPreset:
+    """The training preset ``name`` (ValueError naming the choices)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown training preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]
+
+
+def agent_kwargs(
+    agent_name: str, preset: TrainPreset, overrides: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """Config overrides that build ``agent_name`` for training at ``preset``: the agent's own
+    resolution of the preset, then ``overrides`` (``agent_preset``: another model size)."""
+    from fdvla_gym import agents
+
+    kw = agents.info(agent_name).preset_kwargs(preset)
+    extra = dict(overrides or {})
+    if "agent_preset" in extra:
+        kw["preset"] = extra.pop("agent_preset")
+    return {**kw, **extra}
+
+
+def _agent_kwargs(
+    agent_name: str,
+    preset: TrainPreset,
+    overrides: dict[str, Any],
+    train_kw: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The older private spelling of :func:`agent_kwargs` (``benchmarks/policy_latency.py``);
+    pops ``agent_preset`` from ``overrides``. ``train_kw`` is no longer written to."""
+    del train_kw
+    kw = agent_kwargs(agent_name, preset, overrides)
+    overrides.pop("agent_preset", None)
+    return kw
