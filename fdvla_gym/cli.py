@@ -11,10 +11,16 @@ import argparse
 import json
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures.process import BrokenProcessPool
 
-from fdvla_gym.spec import APPEARANCE_MODES, FORCE_SENSOR_PROFILES, JOINT_TORQUE_PROFILES
+from fdvla_gym.spec import (
+    APPEARANCE_MODES,
+    DEFAULT_IMAGE_SIZE,
+    FORCE_SENSOR_PROFILES,
+    JOINT_TORQUE_PROFILES,
+    TASK_NAMES,
+)
 
 
 def _cmd_envs(args: argparse.Namespace) -> int:
@@ -55,9 +61,6 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
-RL_AGENTS = ("sac", "ppo")
-
-
 def _check_rl_out(out: str, overwrite: bool) -> None:
     from pathlib import Path
 
@@ -74,9 +77,10 @@ def _check_rl_out(out: str, overwrite: bool) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from fdvla_gym import agents
     from fdvla_gym.train import check_trainable
 
-    if args.agent in RL_AGENTS:
+    if args.agent in agents.available("rl"):
         if not args.task:
             raise SystemExit(
                 "error: --task is required to train an RL agent (e.g. --task PressButton)"
@@ -221,7 +225,58 @@ POSITIVE = _int_at_least(1)
 NON_NEGATIVE = _int_at_least(0)
 
 
+class TableChoices(Sequence[str]):
+    """argparse ``choices`` read from a table the first time they are needed (a value to check,
+    a usage error, ``--help``), so that building the parser imports no heavy module.
+
+    Give the argument a ``metavar``: argparse formats choices without one when it is added.
+    """
+
+    def __init__(self, load: Callable[[], Iterable[str]]) -> None:
+        self._load = load
+        self._names: tuple[str, ...] | None = None
+
+    def _table(self) -> tuple[str, ...]:
+        if self._names is None:
+            self._names = tuple(self._load())
+        return self._names
+
+    def __getitem__(self, index: int) -> str:  # type: ignore[override]
+        return self._table()[index]
+
+    def __len__(self) -> int:
+        return len(self._table())
+
+    def __contains__(self, value: object) -> bool:
+        return value in self._table()
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._table())
+
+
+def _training_presets() -> Iterable[str]:
+    from fdvla_gym.train import PRESETS
+
+    return PRESETS
+
+
+def _benchmark_presets() -> Iterable[str]:
+    from fdvla_gym.benchmark.protocol import PRESETS
+
+    return PRESETS
+
+
+def _collect_obs_modes() -> Iterable[str]:
+    from fdvla_gym.data.collect import COLLECT_OBS_MODES
+
+    return COLLECT_OBS_MODES
+
+
+TASK_HELP = "one of " + ", ".join(TASK_NAMES) + " (or its env id / snake_case name)"
+
+
 def build_parser() -> argparse.ArgumentParser:
+    """The ``fdvla-gym`` parser; every choice list comes from its table."""
     parser = _Parser(
         prog="fdvla-gym",
         description="Force-aware VLA environments and agents (FD-VLA) in PyBullet.",
@@ -233,9 +288,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_envs)
     p = sub.add_parser("agents", help="list the registered agents")
     p.set_defaults(func=_cmd_agents)
+    for add in (_add_collect, _add_train, _add_eval, _add_benchmark, _add_check):
+        add(sub)
 
+    from fdvla_gym.deploy.cli import add_deploy_commands
+
+    add_deploy_commands(sub)  # serve, deploy
+    return parser
+
+
+def _add_collect(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("collect", help="record scripted-expert demos as a LeRobot v3 dataset")
-    p.add_argument("--task", required=True, help="InsertPlug, CleanWhiteboard or PressButton")
+    p.add_argument("--task", required=True, help=TASK_HELP)
     p.add_argument("--episodes", type=NON_NEGATIVE, default=50, help="successful episodes to keep")
     p.add_argument("--out", required=True, help="dataset directory (resumed if it exists)")
     p.add_argument("--seed-start", type=NON_NEGATIVE, default=0)
@@ -244,23 +308,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="none: a force-free dataset (no observation.force)")  # fmt: skip
     p.add_argument("--joint-torque", default="ur5e", choices=JOINT_TORQUE_PROFILES,
                    help="joint torques in the state: ur5e estimate, ideal, none (no entries)")  # fmt: skip
-    p.add_argument("--image-size", type=POSITIVE, default=128)
-    p.add_argument(
-        "--obs-mode",
-        default="rgb",
-        choices=("rgb", "pointcloud"),
-        help="pointcloud also stores DP3's point clouds",
-    )
+    p.add_argument("--image-size", type=POSITIVE, default=DEFAULT_IMAGE_SIZE)
+    p.add_argument("--obs-mode", default="rgb", choices=TableChoices(_collect_obs_modes),
+                   metavar="MODE", help="%(choices)s; pointcloud also stores DP3's point clouds")  # fmt: skip
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_collect)
 
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "train", help="train an agent on demos (VLA family, dp3) or by RL (sac, ppo)"
+        "train", help="train an agent on demos (imitation agents) or by RL (the rl agents)"
     )
     p.add_argument("--agent", required=True)
     p.add_argument("--data", help="dataset directory (for imitation agents)")
-    p.add_argument("--task", help="task for RL agents")
-    p.add_argument("--preset", default="cpu", choices=("smoke", "cpu", "paper"))
+    p.add_argument("--task", help="task for RL agents: " + TASK_HELP)
+    p.add_argument("--preset", default="cpu", choices=TableChoices(_training_presets),
+                   metavar="PRESET", help="training preset: %(choices)s (default %(default)s)")  # fmt: skip
     p.add_argument(
         "--steps", type=POSITIVE, default=None, help="optimizer steps (default: the preset's)"
     )
@@ -285,11 +348,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_train)
 
+
+def _add_eval(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "eval", help="success rate with a 95%% Wilson interval on fixed evaluation seeds"
     )
     p.add_argument("--agent", required=True, help="checkpoint directory or agent name")
-    p.add_argument("--task", required=True)
+    p.add_argument("--task", required=True, help=TASK_HELP)
     p.add_argument("--episodes", type=POSITIVE, default=30)
     p.add_argument("--seed-start", type=NON_NEGATIVE, default=None)
     p.add_argument("--workers", type=POSITIVE, default=1)
@@ -307,14 +372,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="force-distilling agents: N extra rollouts comparing predicted and real force tokens")  # fmt: skip
     p.set_defaults(func=_cmd_eval)
 
+
+def _add_benchmark(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "benchmark", help="the paper's comparison: demos, training, evaluation, tables"
     )
-    p.add_argument("--preset", default=None, choices=("smoke", "cpu", "paper"),
-                   help="default: the cpu preset's reference rows only (minutes); "
+    p.add_argument("--preset", default=None, choices=TableChoices(_benchmark_presets),
+                   metavar="PRESET",
+                   help="%(choices)s; default: the cpu preset's reference rows only (minutes); "
                    "--preset cpu runs every agent")  # fmt: skip
     p.add_argument("--out", default="results")
-    p.add_argument("--tasks", nargs="*", default=None)
+    p.add_argument("--tasks", nargs="*", default=None, help="default: " + " ".join(TASK_NAMES))
     p.add_argument("--agents", nargs="*", default=None,
                    help="agent names or groups: reference, learned, all (default: all; "
                    "without --preset: reference)")  # fmt: skip
@@ -328,16 +396,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_benchmark)
 
+
+def _add_check(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "check", help="decode every frame of a dataset and report every problem at once"
     )
     p.add_argument("dataset", help="dataset directory (from 'fdvla-gym collect')")
     p.set_defaults(func=_cmd_check)
-
-    from fdvla_gym.deploy.cli import add_deploy_commands
-
-    add_deploy_commands(sub)  # serve, deploy
-    return parser
 
 
 def _expected_errors() -> tuple[type[BaseException], ...]:
@@ -356,7 +421,7 @@ def one_line(err: BaseException) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
-    from fdvla_gym.evaluate import import_pybullet_quietly
+    from fdvla_gym.agent_env import import_pybullet_quietly
 
     args = build_parser().parse_args(argv)
     import_pybullet_quietly()  # its banner on stderr is not an error line
