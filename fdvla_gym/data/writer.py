@@ -483,8 +483,32 @@ class LeRobotV3Writer:
         new_tasks = dict(self._tasks)
         for f in frames:
             new_tasks.setdefault(f["task"], len(new_tasks))
-        ep_tasks = list(dict.fromkeys(f["task"] for f in frames))
+        table, ep_stats = self._episode_table(frames, ep, start, new_tasks)
+        tables = self._write_data_file(table)  # 1. data file
+        # 2. episodes table, tasks, stats; 3. info.json (commit)
+        row = self._episode_row(frames, ep, start, ep_stats, extra)
+        old = (self._episodes, self._episode_stats, self._tasks, self._total_frames)
+        self._episodes = [*self._episodes, row]
+        self._episode_stats = [*self._episode_stats, ep_stats]
+        self._tasks = new_tasks
+        self._total_frames = start + n
+        try:
+            self._write_episodes_table()
+            self._write_tasks()
+            self._write_stats()
+            self._write_info()
+        except BaseException:
+            self._episodes, self._episode_stats, self._tasks, self._total_frames = old
+            raise
+        self._file_tables = tables
+        self._buffer = []
+        return ep
 
+    def _episode_table(
+        self, frames: list[dict[str, Any]], ep: int, start: int, tasks: dict[str, int]
+    ) -> tuple[pa.Table, dict[str, Any]]:
+        """The episode's frames as an Arrow table (user features + index columns) and stats."""
+        n = len(frames)
         columns: dict[str, np.ndarray] = {
             key: np.stack([f[key] for f in frames]) for key in self.user_features
         }
@@ -493,8 +517,7 @@ class LeRobotV3Writer:
         columns["frame_index"] = frame_index
         columns["episode_index"] = np.full(n, ep, dtype=np.int64)
         columns["index"] = np.arange(start, start + n, dtype=np.int64)
-        columns["task_index"] = np.array([new_tasks[f["task"]] for f in frames], dtype=np.int64)
-
+        columns["task_index"] = np.array([tasks[f["task"]] for f in frames], dtype=np.int64)
         arrays = []
         for key, ft in self.features.items():
             if ft["dtype"] == "image":
@@ -502,9 +525,11 @@ class LeRobotV3Writer:
             else:
                 arrays.append(_array_to_arrow(columns[key], ft))
         table = pa.Table.from_arrays(arrays, schema=self._schema)
-        ep_stats = compute_episode_stats(columns, self.features)
+        return table, compute_episode_stats(columns, self.features)
 
-        # 1. data file (new or rewritten with the episode appended)
+    def _write_data_file(self, table: pa.Table) -> list[pa.Table]:
+        """Write the current data file with ``table`` appended (or a new file once the current
+        one is full); returns the tables the file now holds."""
         if self._file_tables is not None:
             cur = self.root / DATA_PATH.format(chunk_index=self._chunk, file_index=self._file)
             size = cur.stat().st_size if cur.exists() else 0
@@ -522,11 +547,17 @@ class LeRobotV3Writer:
                     w.write_table(t)
 
         atomic_write(path, write_data)
+        return tables
 
-        # 2. episodes table, tasks, stats; 3. info.json (commit)
+    def _episode_row(
+        self, frames: list[dict[str, Any]], ep: int, start: int, ep_stats: dict[str, Any],
+        extra: dict[str, Any],
+    ) -> dict[str, Any]:  # fmt: skip
+        """The episode's row of the episodes table (with its stats and ``extra`` columns)."""
+        n = len(frames)
         row: dict[str, Any] = {
             "episode_index": ep,
-            "tasks": ep_tasks,
+            "tasks": list(dict.fromkeys(f["task"] for f in frames)),
             "length": n,
             "data/chunk_index": self._chunk,
             "data/file_index": self._file,
@@ -539,22 +570,7 @@ class LeRobotV3Writer:
         row["meta/episodes/chunk_index"] = 0
         row["meta/episodes/file_index"] = 0
         row.update(extra)
-        old = (self._episodes, self._episode_stats, self._tasks, self._total_frames)
-        self._episodes = [*self._episodes, row]
-        self._episode_stats = [*self._episode_stats, ep_stats]
-        self._tasks = new_tasks
-        self._total_frames = start + n
-        try:
-            self._write_episodes_table()
-            self._write_tasks()
-            self._write_stats()
-            self._write_info()
-        except BaseException:
-            self._episodes, self._episode_stats, self._tasks, self._total_frames = old
-            raise
-        self._file_tables = tables
-        self._buffer = []
-        return ep
+        return row
 
     def _encode_images(self, frames: np.ndarray) -> pa.Array:
         if self._pool is None:
