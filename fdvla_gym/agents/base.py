@@ -1,6 +1,8 @@
 """The agent interface, the agent registry and the checkpoint directory format.
 
-Every policy (scripted, random, RL, DP3, the VLA family) implements :class:`Agent`::
+Every policy (scripted, random, RL, DP3, the VLA family) implements :class:`Agent`; those that
+learn from demonstrations (registry kind ``"imitation"``) are :class:`ImitationAgent` s, the
+contract :func:`fdvla_gym.train.train` trains::
 
     agent = fdvla_gym.agents.make("fdvla", preset="tiny")
     agent.reset(seed=0)
@@ -152,9 +154,11 @@ class ImitationAgent(ABC):
         return self
 
     def optimizer_preset(self) -> OptimizerPreset:
+        """AdamW settings and gradient clip: the config's (``config.optimizer_preset()``)."""
         return self.config.optimizer_preset()
 
     def scheduler_preset(self) -> SchedulerPreset:
+        """Warm-up / cosine-decay settings: the config's (``config.scheduler_preset()``)."""
         return self.config.scheduler_preset()
 
     def data_request(self) -> DataRequest:

@@ -322,7 +322,6 @@ class VLAConfig:
         self.state_names = tuple(self.state_names)
         self.cameras = tuple(self.cameras)
         self._check_choices()
-        self.preset = canonical_preset(self.preset)
         if self.freeze_vlm is None:
             self.freeze_vlm = bool(self.pretrained_path) or self.preset == "paper"
         if self.pretrained_path and self.vlm_hidden is None:
@@ -339,7 +338,7 @@ class VLAConfig:
         self._check_training()
 
     def _check_choices(self) -> None:
-        """Family, force mode, preset, cameras and state names (before anything is resolved)."""
+        """Family, force mode, preset (canonicalised), cameras and state names."""
         if len(self.state_names) != self.state_dim:
             raise ValueError(
                 f"state_names has {len(self.state_names)} entries but state_dim is {self.state_dim}"
@@ -348,7 +347,7 @@ class VLAConfig:
             raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
         if self.force_mode not in FORCE_MODES:
             raise ValueError(f"force_mode must be one of {FORCE_MODES}, got {self.force_mode!r}")
-        canonical_preset(self.preset)
+        self.preset = canonical_preset(self.preset)  # "tiny": the older name of "smoke"
         if self.family == "pi0" and self.force_mode in DISTILLING_FORCE_MODES:
             raise ValueError(
                 f"force_mode {self.force_mode!r} is only implemented for family 'smolvla' "
