@@ -221,7 +221,7 @@ def train_rl(
     import torch
 
     if "OMP_NUM_THREADS" not in os.environ:
-        torch.set_num_threads(1)  # small MLPs: one thread is faster on 2 cores (see train.py)
+        torch.set_num_threads(1)  # small MLPs: one thread is faster on 2 cores (see train/loop.py)
     agent = SB3Agent(RLConfig(algorithm=algorithm, task=task, seed=seed, **overrides))
     agent.learn(timesteps, progress_bar=progress, out_dir=out_dir, save_every=save_every)
     agent.save(out_dir)
