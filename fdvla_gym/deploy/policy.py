@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from fdvla_gym import spec
-from fdvla_gym.agent_env import agent_image_size, obs_mode_for
+from fdvla_gym.agent_env import agent_image_size, joint_torque_for, obs_mode_for
 
 SCHEMA_VERSION = 1
 PRIVILEGED_ENV = "privileged:env"
@@ -58,28 +58,15 @@ def observation_spec(agent: Any) -> dict[str, Any]:
     size = agent_image_size(agent, spec.DEFAULT_IMAGE_SIZE)
     config = getattr(agent, "config", None)
     cameras = list(getattr(config, "cameras", spec.CAMERA_NAMES) or spec.CAMERA_NAMES)
-    joint_torque = _joint_torque_for(getattr(config, "state_dim", None))
+    joint_torque = joint_torque_for(agent)  # from its trained state names, as in evaluation
     return {
         "obs_mode": mode,
         "image_size": int(size),
         "cameras": cameras,
         "joint_torque": joint_torque,
-        "state_names": list(_state_names(joint_torque)),
+        "state_names": list(spec.state_names(joint_torque)),
         "force": "force" in requires,
     }
-
-
-def _state_names(joint_torque: str) -> tuple[str, ...]:
-    names = getattr(spec, "state_names", None)
-    return tuple(names(joint_torque)) if names is not None else tuple(spec.STATE_NAMES)
-
-
-def _joint_torque_for(state_dim: int | None) -> str:
-    """The env's ``joint_torque`` profile whose state length matches the agent's ``state_dim``."""
-    if state_dim is not None and state_dim != len(spec.STATE_NAMES):
-        if len(_state_names("none")) == state_dim:
-            return "none"
-    return "ur5e"
 
 
 def agent_metadata(agent: Any, agent_spec: str = "") -> dict[str, Any]:
