@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from fdvla_gym import spec
+from fdvla_gym.agent_env import make_env
 from fdvla_gym.data._io import INFO_PATH
 from fdvla_gym.data.errors import DatasetError
 from fdvla_gym.data.writer import LeRobotV3Writer
@@ -214,14 +215,6 @@ def _check_writable(out: Path) -> None:
         raise PermissionError(f"--out {out} is not writable: {e}") from e
 
 
-def _gym_make(env_id: str, **kwargs: Any) -> Any:
-    import gymnasium as gym
-
-    import fdvla_gym  # noqa: F401  (registers the env ids)
-
-    return gym.make(env_id, **kwargs)
-
-
 def collect(
     task: str,
     episodes: int,
@@ -258,7 +251,8 @@ def collect(
         record_depth: also store depth maps (``obs_mode`` rgbd / pointcloud) as
             ``observation.depth.<cam>`` ``(H, W, 1)``; the point cloud is stored whenever the
             observation has one (``obs_mode="pointcloud"``).
-        env_factory: ``env_factory(env_id, **make_kwargs) -> env`` (default ``gym.make``).
+        env_factory: ``env_factory(env_id, **make_kwargs) -> env`` (default
+            :func:`fdvla_gym.agent_env.make_env`, i.e. ``gym.make``).
 
     Frame ``t`` is the observation before action ``t``, action ``t`` and ``info["force_true"]``
     of that observation. ``fps = spec.CONTROL_HZ``.
@@ -293,7 +287,7 @@ def collect(
     if force_window is not None:
         make_kwargs["force_window"] = force_window
     t0 = time.perf_counter()
-    env = (env_factory or _gym_make)(env_id, **make_kwargs)
+    env = (env_factory or make_env)(env_id, **make_kwargs)
     extra_info = {"env_id": env_id, "task": name, "appearance": appearance, "obs_mode": obs_mode,
                   "force_sensor": force_sensor, "joint_torque": joint_torque}  # fmt: skip
     attempts = max(10, 3 * needed) if max_attempts is None else max_attempts
