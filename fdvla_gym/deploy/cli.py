@@ -261,12 +261,9 @@ def _ur5e_steps(args: argparse.Namespace) -> int:
 
 
 def _instruction(task: str) -> str:
-    import gymnasium as gym
+    from fdvla_gym.agent_env import make_env
 
-    import fdvla_gym  # noqa: F401
-    from fdvla_gym.envs.registration import env_id_for
-
-    env = gym.make(env_id_for(task), obs_mode="state")
+    env = make_env(task, obs_mode="state")
     try:
         return str(env.unwrapped.task.instruction)
     finally:

@@ -178,13 +178,10 @@ class PyBulletRTDE(_FakeRTDE):
     """``servoL`` drives the PyBullet UR5e of ``task``'s env through its impedance controller."""
 
     def __init__(self, task: str = "PressButton", seed: int = 0) -> None:
-        import gymnasium as gym
-
-        import fdvla_gym  # noqa: F401
-        from fdvla_gym.envs.registration import env_id_for
+        from fdvla_gym.agent_env import make_env
 
         super().__init__()
-        self.env = gym.make(env_id_for(task), obs_mode="state", force_sensor="ideal")
+        self.env = make_env(task, obs_mode="state", force_sensor="ideal")
         self.env.reset(seed=seed)
         self.u = self.env.unwrapped
         self.arm = self.u.robot

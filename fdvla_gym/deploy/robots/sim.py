@@ -17,10 +17,10 @@ from __future__ import annotations
 from collections import deque
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
 from fdvla_gym import spec
+from fdvla_gym.agent_env import make_env
 from fdvla_gym.deploy.robots.base import ActionScale, Robot, validate_action
 
 
@@ -48,7 +48,6 @@ class SimRobot(Robot):
         frame_drop_prob: float = 0.0,
         env_kwargs: dict[str, Any] | None = None,
     ) -> None:
-        import fdvla_gym  # noqa: F401  (registers the env ids)
         from fdvla_gym.envs.registration import env_id_for
 
         for name, value in (
@@ -62,10 +61,9 @@ class SimRobot(Robot):
         self.task = task
         self.name = f"sim:{task}"
         self.env_id = env_id_for(task)
-        limit = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
-        self.env = gym.make(
-            self.env_id, obs_mode=obs_mode, image_size=image_size, force_sensor=force_sensor,
-            appearance=appearance, **limit, **(env_kwargs or {}),
+        self.env = make_env(
+            self.env_id, max_episode_steps, obs_mode=obs_mode, image_size=image_size,
+            force_sensor=force_sensor, appearance=appearance, **(env_kwargs or {}),
         )  # fmt: skip
         self.observation_space = self.env.observation_space
         self.action_scale = _env_action_scale()
