@@ -374,6 +374,8 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_benchmark(sub: argparse._SubParsersAction) -> None:
+    from fdvla_gym.benchmark.runner import AGENT_GROUPS, DEFAULT_AGENTS
+
     p = sub.add_parser(
         "benchmark", help="the paper's comparison: demos, training, evaluation, tables"
     )
@@ -384,8 +386,8 @@ def _add_benchmark(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="results")
     p.add_argument("--tasks", nargs="*", default=None, help="default: " + " ".join(TASK_NAMES))
     p.add_argument("--agents", nargs="*", default=None,
-                   help="agent names or groups: reference, learned, all (default: all; "
-                   "without --preset: reference)")  # fmt: skip
+                   help=f"agent names or groups: {', '.join(AGENT_GROUPS)} (default: all; "
+                   f"without --preset: {' '.join(DEFAULT_AGENTS)})")  # fmt: skip
     p.add_argument("--jobs", type=POSITIVE, default=1,
                    help="cells in N processes (one torch thread each); 2 on a 2-core machine")  # fmt: skip
     p.add_argument(
