@@ -1,4 +1,4 @@
-"""Latency, parameter counts and peak memory of every VLA agent at tiny, cpu and paper scale.
+"""Latency, parameter counts and peak memory of every VLA agent at smoke, cpu and paper scale.
 
 ``cpu`` is the agent as the training preset "cpu" builds it (its image size, chunk length,
 replanning and the pi0 family's "cpu" size).
@@ -19,8 +19,8 @@ Random weights (no download). Each (agent, scale) runs in its own subprocess so 
 Writes ``outputs/benchmarks/policy_latency.json`` and prints a table, plus the FD-VLA / SmolVLA
 act ratio, the FDM parameter overhead and the pi0 / SmolVLA size ratio at each scale.
 
-    python benchmarks/policy_latency.py                      # tiny + cpu + paper (pi0 paper skipped on CPU)
-    python benchmarks/policy_latency.py --scales tiny --repeats 20
+    python benchmarks/policy_latency.py                      # smoke + cpu + paper (pi0 paper skipped on CPU)
+    python benchmarks/policy_latency.py --scales smoke --repeats 20
 """
 
 from __future__ import annotations
@@ -33,6 +33,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+from fdvla_gym.agents.config import PRESET_NAMES
 
 AGENTS = ["smolvla", "smolvla_force", "fdvla", "fdvla_force_token", "pi0", "pi0_force"]
 
@@ -66,9 +68,9 @@ def agent_kwargs(agent_name: str, scale: str) -> dict:
     """Config overrides of ``agent_name`` at ``scale``: an agent preset, or "cpu" (training preset)."""
     if scale != "cpu":
         return {"preset": scale}
-    from fdvla_gym.train import PRESETS, _agent_kwargs
+    from fdvla_gym.train import PRESETS, agent_kwargs
 
-    return _agent_kwargs(agent_name, PRESETS["cpu"], {}, {})
+    return agent_kwargs(agent_name, PRESETS["cpu"])
 
 
 def worker(
@@ -109,7 +111,7 @@ def worker(
     agent.act(obs)  # warm-up
     chunk_ms, step_ms, prefix_ms, flow_ms = [], [], [], []
     n_steps = agent.config.n_action_steps
-    inp = agent._obs_inputs(obs)
+    inp = agent.obs_inputs(obs)
     core = agent.core
     box: dict = {}
     for r in range(repeats):
@@ -169,11 +171,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument(
-        "--scales", nargs="+", default=["tiny", "cpu", "paper"], choices=["tiny", "cpu", "paper"]
-    )
+    ap.add_argument("--scales", nargs="+", default=list(PRESET_NAMES), choices=PRESET_NAMES)
     ap.add_argument("--agents", nargs="+", default=AGENTS, choices=AGENTS)
-    ap.add_argument("--repeats", type=int, default=None, help="default: 20 (tiny, cpu), 3 (paper)")
+    ap.add_argument("--repeats", type=int, default=None, help="default: 20 (smoke, cpu), 3 (paper)")
     ap.add_argument("--obs-size", type=int, default=128, help="env image size fed to act")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")

@@ -29,7 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 
 EVAL_SEED_START = 100_000
-DEMO_SEED_LIMIT = EVAL_SEED_START  # demonstration seeds stay below this
+DEMO_SEED_LIMIT = EVAL_SEED_START  # demonstration seeds stay below this (collect enforces it)
 
 
 class Policy(Protocol):

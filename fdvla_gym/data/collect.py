@@ -21,6 +21,7 @@ from fdvla_gym.data._io import INFO_PATH
 from fdvla_gym.data.errors import DatasetError
 from fdvla_gym.data.writer import LeRobotV3Writer
 from fdvla_gym.rollout import (
+    DEMO_SEED_LIMIT,
     EpisodeResult,
     EpisodeStart,
     ExpertPolicy,
@@ -267,6 +268,11 @@ def collect(
     episodes = int(episodes)
     if max_attempts is not None and max_attempts < 0:
         raise ValueError(f"max_attempts must be >= 0, got {max_attempts}")
+    if int(seed_start) != seed_start or not 0 <= seed_start < DEMO_SEED_LIMIT:
+        raise ValueError(
+            f"seed_start must be an integer in [0, {DEMO_SEED_LIMIT}) (evaluation seeds start at "
+            f"{DEMO_SEED_LIMIT}), got {seed_start!r}"
+        )
     out = Path(out)
     _check_writable(out)
     settings = {"env_id": env_id, "appearance": appearance, "force_sensor": force_sensor,
@@ -291,6 +297,8 @@ def collect(
     extra_info = {"env_id": env_id, "task": name, "appearance": appearance, "obs_mode": obs_mode,
                   "force_sensor": force_sensor, "joint_torque": joint_torque}  # fmt: skip
     attempts = max(10, 3 * needed) if max_attempts is None else max_attempts
+    if next_seed + attempts > DEMO_SEED_LIMIT:  # demonstrations never use an evaluation seed
+        attempts = DEMO_SEED_LIMIT - next_seed
     frames_stepped = _record(env, out, report, needed, attempts, next_seed, extra_info,
                              record_depth=record_depth, progress=progress)  # fmt: skip
     return _finish_report(report, episodes, frames_stepped, time.perf_counter() - t0)

@@ -31,7 +31,7 @@ def add_deploy_commands(sub: argparse._SubParsersAction) -> None:
 def _add_serve(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("serve", help="serve an agent over websockets (msgpack, no pickle)")
     p.add_argument("--agent", required=True, help="checkpoint directory or registered agent name")
-    p.add_argument("--preset", default=None, help="named agents: config preset, e.g. tiny")
+    p.add_argument("--preset", default=None, help="named agents: config preset, e.g. smoke")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
     p.add_argument("--port", type=int, default=8765)
     p.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key <key>'")
@@ -64,7 +64,7 @@ def _add_deploy(sub: argparse._SubParsersAction) -> None:
         "--max-steps", type=int, default=None, help="per episode (ur5e default: the task's limit)"
     )
     p.add_argument("--api-key", default=None)
-    p.add_argument("--preset", default=None, help="named local agents: config preset, e.g. tiny")
+    p.add_argument("--preset", default=None, help="named local agents: config preset, e.g. smoke")
     p.add_argument("--force-sensor", default="ur5e", choices=FORCE_SENSOR_PROFILES)
     p.add_argument("--observation-latency-ms", type=float, default=0.0, help="sim only")
     p.add_argument("--action-delay-ms", type=float, default=0.0, help="sim only")

@@ -58,7 +58,7 @@ from fdvla_gym.train.layout import (
     latest_checkpoint,
 )
 from fdvla_gym.train.loop import train
-from fdvla_gym.train.presets import PRESETS, _agent_kwargs, agent_kwargs, train_preset
+from fdvla_gym.train.presets import PRESETS, agent_kwargs, train_preset
 from fdvla_gym.train.run_safety import (
     check_resume_match,
     check_run_dir,
@@ -81,7 +81,6 @@ __all__ = [
     "StreamSampler",
     "TrainPreset",
     "TrainingRunError",
-    "_agent_kwargs",
     "agent_kwargs",
     "check_resume_match",
     "check_run_dir",

@@ -44,17 +44,3 @@ def agent_kwargs(
     if "agent_preset" in extra:
         kw["preset"] = extra.pop("agent_preset")
     return {**kw, **extra}
-
-
-def _agent_kwargs(
-    agent_name: str,
-    preset: TrainPreset,
-    overrides: dict[str, Any],
-    train_kw: dict[str, Any] | None = None,
-) -> dict[str, Any]:
-    """The older private spelling of :func:`agent_kwargs` (``benchmarks/policy_latency.py``);
-    pops ``agent_preset`` from ``overrides``. ``train_kw`` is no longer written to."""
-    del train_kw
-    kw = agent_kwargs(agent_name, preset, overrides)
-    overrides.pop("agent_preset", None)
-    return kw

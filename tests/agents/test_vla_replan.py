@@ -9,7 +9,7 @@ import pytest
 from fdvla_gym import agents, spec
 from fdvla_gym.agents.vla import AGENT_VARIANTS, make_config
 from fdvla_gym.agents.vla.replan import TemporalEnsembler
-from fdvla_gym.train import PRESETS, _agent_kwargs
+from fdvla_gym.train import PRESETS, agent_kwargs
 
 
 def make_obs(seed=0, size=32):
@@ -178,18 +178,18 @@ def test_old_checkpoint_without_the_new_fields_loads_as_before(tmp_path):
 @pytest.mark.parametrize("preset", ["cpu", "paper"])
 def test_training_presets_record_replanning(preset):
     for name in AGENT_VARIANTS:
-        kw = _agent_kwargs(name, PRESETS[preset], {}, {})
+        kw = agent_kwargs(name, PRESETS[preset])
         assert kw["n_action_steps"] == 5, name  # 0.25 s at 20 Hz
-    assert "n_action_steps" not in _agent_kwargs("dp3", PRESETS[preset], {}, {})
+    assert "n_action_steps" not in agent_kwargs("dp3", PRESETS[preset])
 
 
 def test_cpu_preset_agent_replans_every_5_and_dp3_keeps_8():
-    kw = _agent_kwargs("fdvla", PRESETS["cpu"], {}, {})
+    kw = agent_kwargs("fdvla", PRESETS["cpu"])
     agent = agents.make("fdvla", **kw)
     assert agent.config.n_action_steps == 5 and agent.config.chunk_size == 16
     calls = count_model_calls(agent)
     agent.reset(seed=0)
     run(agent, 11)
     assert calls == [0, 5, 10]
-    dp3 = agents.make("dp3", **_agent_kwargs("dp3", PRESETS["cpu"], {}, {}))
+    dp3 = agents.make("dp3", **agent_kwargs("dp3", PRESETS["cpu"]))
     assert dp3.config.n_action_steps == 8

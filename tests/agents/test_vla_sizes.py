@@ -5,7 +5,7 @@ import torch
 
 from fdvla_gym.agents.vla import VLAModel, make_config
 from fdvla_gym.agents.vla.fdm import ForceDistillationModule
-from fdvla_gym.train import PRESETS, _agent_kwargs
+from fdvla_gym.train import PRESETS, agent_kwargs
 
 
 def total(name, **kw):
@@ -14,7 +14,7 @@ def total(name, **kw):
 
 
 def cpu_kwargs(name):
-    return _agent_kwargs(name, PRESETS["cpu"], {}, {})
+    return agent_kwargs(name, PRESETS["cpu"])
 
 
 def test_cpu_pi0_to_smolvla_ratio_is_the_papers():

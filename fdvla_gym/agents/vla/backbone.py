@@ -63,7 +63,7 @@ def hf_config(cfg: VLAConfig, n_text_layers: int | None = None) -> Any:
     )
 
 
-def _rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+def rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
     """x: (B, H, L, hd); cos/sin: (B, L, hd)."""
     cos, sin = cos.unsqueeze(1), sin.unsqueeze(1)
     x1, x2 = x[..., : x.shape[-1] // 2], x[..., x.shape[-1] // 2 :]
@@ -166,7 +166,7 @@ class VLMBackbone(nn.Module):
         q = att.q_proj(x).view(b, n, -1, self.head_dim).transpose(1, 2)
         k = att.k_proj(x).view(b, n, -1, self.head_dim).transpose(1, 2)
         v = att.v_proj(x).view(b, n, -1, self.head_dim).transpose(1, 2)
-        return _rope(q, cos, sin), _rope(k, cos, sin), v
+        return rope(q, cos, sin), rope(k, cos, sin), v
 
     def finish(self, i: int, h: torch.Tensor, att_out: torch.Tensor) -> torch.Tensor:
         """Residual + MLP of layer ``i``: h (B, L, D), att_out (B, L, H*hd) -> (B, L, D)."""

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from fdvla_gym.agents.vla.backbone import _rope, attention
+from fdvla_gym.agents.vla.backbone import attention, rope
 from fdvla_gym.agents.vla.config import VLAConfig
 
 
@@ -75,10 +75,10 @@ class ExpertLayer(nn.Module):
         pk, pv = prefix_kv
         lp = pk.shape[2]
         if self.kind == "joint":
-            q = _rope(q, cos, sin)
+            q = rope(q, cos, sin)
             k = self.k_proj(y).view(b, ls, -1, self.head_dim).transpose(1, 2)
             v = self.v_proj(y).view(b, ls, -1, self.head_dim).transpose(1, 2)
-            k = torch.cat([pk, _rope(k, cos, sin)], dim=2)
+            k = torch.cat([pk, rope(k, cos, sin)], dim=2)
             v = torch.cat([pv, v], dim=2)
             out = attention(q, k, v, mask)
         else:

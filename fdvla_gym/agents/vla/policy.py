@@ -468,9 +468,6 @@ class VLAAgent(ImitationAgent):
         """Model inputs (batch of one) for an env observation, through :meth:`prepare_batch`."""
         return self.prepare_batch(obs_to_batch(obs, self.config.cameras), training=False)
 
-    # the older private name (kept for callers outside the agents package)
-    _obs_inputs = obs_inputs
-
     @torch.no_grad()
     def predict_chunk(self, obs: Mapping[str, Any]) -> np.ndarray:
         """Action chunk (T, 7) in raw (un-normalised, unclipped) units for one observation."""
