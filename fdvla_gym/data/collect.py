@@ -263,16 +263,7 @@ def collect(
     :class:`DatasetError` (``out`` is not a dataset, or one recorded with other settings).
     """
     name, env_id = resolve_task(task)
-    if int(episodes) != episodes or episodes < 0:
-        raise ValueError(f"episodes must be a non-negative integer, got {episodes!r}")
-    episodes = int(episodes)
-    if max_attempts is not None and max_attempts < 0:
-        raise ValueError(f"max_attempts must be >= 0, got {max_attempts}")
-    if int(seed_start) != seed_start or not 0 <= seed_start < DEMO_SEED_LIMIT:
-        raise ValueError(
-            f"seed_start must be an integer in [0, {DEMO_SEED_LIMIT}) (evaluation seeds start at "
-            f"{DEMO_SEED_LIMIT}), got {seed_start!r}"
-        )
+    episodes = _check_counts(episodes, max_attempts, seed_start)
     out = Path(out)
     _check_writable(out)
     settings = {"env_id": env_id, "appearance": appearance, "force_sensor": force_sensor,
@@ -302,6 +293,20 @@ def collect(
     frames_stepped = _record(env, out, report, needed, attempts, next_seed, extra_info,
                              record_depth=record_depth, progress=progress)  # fmt: skip
     return _finish_report(report, episodes, frames_stepped, time.perf_counter() - t0)
+
+
+def _check_counts(episodes: Any, max_attempts: int | None, seed_start: Any) -> int:
+    """``episodes`` as an int; ValueError naming a bad count or a seed outside the demo range."""
+    if int(episodes) != episodes or episodes < 0:
+        raise ValueError(f"episodes must be a non-negative integer, got {episodes!r}")
+    if max_attempts is not None and max_attempts < 0:
+        raise ValueError(f"max_attempts must be >= 0, got {max_attempts}")
+    if int(seed_start) != seed_start or not 0 <= seed_start < DEMO_SEED_LIMIT:
+        raise ValueError(
+            f"seed_start must be an integer in [0, {DEMO_SEED_LIMIT}) (evaluation seeds start at "
+            f"{DEMO_SEED_LIMIT}), got {seed_start!r}"
+        )
+    return int(episodes)
 
 
 def _resume_point(out: Path, settings: Mapping[str, Any], seed_start: int) -> tuple[int, int]:
