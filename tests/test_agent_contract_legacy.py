@@ -6,11 +6,12 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import torch
 from test_train import KW, SyntheticDemos, make_agent
 
 from fdvla_gym import agents
-from fdvla_gym.train import train
+from fdvla_gym.train import TrainingRunError, train
 
 
 def _rewrite_config(ckpt, **changes):
@@ -34,6 +35,25 @@ def test_a_run_written_with_the_older_preset_name_resumes(tmp_path):
     _rewrite_config(out / "checkpoints" / "last" / "agent", preset="tiny")
     res = train(make_agent(), SyntheticDemos(), steps=3, out_dir=out, seed=0, resume=True, **KW)
     assert res["step"] == 3
+
+
+def test_a_cpu_run_of_the_older_spelling_resumes_with_the_lr_it_trained_with(tmp_path):
+    # before the one vocabulary a cpu-preset VLA run stored the size name "tiny" and the
+    # config's lr, while the trainer used the preset's lr (train.json records it)
+    out = tmp_path / "run"
+    kw = {**KW, "lr": None}
+    first = make_agent()
+    first.config.lr = 3e-4
+    train(first, SyntheticDemos(), steps=2, out_dir=out, seed=0, save_every=2, **kw)
+    _rewrite_config(out / "checkpoints" / "last" / "agent", preset="tiny", lr=1e-4)
+    resumed = make_agent()
+    resumed.config.lr, resumed.config.preset = 3e-4, "cpu"
+    res = train(resumed, SyntheticDemos(), steps=3, out_dir=out, seed=0, resume=True, **kw)
+    assert res["step"] == 3
+    # a difference that changes training still refuses the resume
+    _rewrite_config(out / "checkpoints" / "last" / "agent", preset="tiny", chunk_size=7)
+    with pytest.raises(TrainingRunError, match="chunk_size"):
+        train(make_agent(), SyntheticDemos(), steps=4, out_dir=out, seed=0, resume=True, **kw)
 
 
 def test_dp3_reads_the_older_stats_layout(tmp_path):

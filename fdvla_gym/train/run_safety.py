@@ -21,6 +21,7 @@ import torch
 
 from fdvla_gym._fs import jsonable
 from fdvla_gym.agents.base import CheckpointError, ImitationAgent, read_checkpoint_config
+from fdvla_gym.agents.config import PRESET_ALIASES
 from fdvla_gym.train.layout import (
     AGENT_DIR,
     CHECKPOINTS_DIR,
@@ -87,12 +88,29 @@ def _plain(config: Mapping[str, Any]) -> dict[str, Any]:
     return json.loads(json.dumps(jsonable(config)))
 
 
-def _run_config(agent: ImitationAgent, stored: Mapping[str, Any]) -> dict[str, Any]:
-    """The run's stored config as this version spells it (e.g. an older preset name)."""
+def _run_configs(
+    agent: ImitationAgent, stored: Mapping[str, Any], settings: Mapping[str, Any] | None = None
+) -> list[dict[str, Any]]:
+    """The run's stored config as this version spells it (e.g. an older preset name), first;
+    then, for a run written before the one preset vocabulary, how it trained.
+
+    Such a run stored the size name ``tiny`` for the smoke and the cpu preset alike and the
+    config's own learning rate although the cpu preset's trainer used its own (``settings``,
+    from ``train.json``, records the rate it trained with): it is also read with that rate
+    (and, for ``tiny``, this config's preset label), so that only a difference that changes
+    the model or the training refuses the resume.
+    """
     try:
-        return _plain(type(agent.config).from_dict(dict(stored)).to_dict())
+        config = _plain(type(agent.config).from_dict(dict(stored)).to_dict())
     except (TypeError, ValueError, KeyError):
-        return dict(stored)
+        return [dict(stored)]
+    configs = [config]
+    if settings and "lr" in settings:  # the rate it trained with, whatever its config said
+        trained = {**config, "lr": float(settings["lr"])}
+        if stored.get("preset") in PRESET_ALIASES:
+            trained["preset"] = _plain(agent.config.to_dict()).get("preset", config.get("preset"))
+        configs.append(trained)
+    return configs
 
 
 def _differences(run: Mapping[str, Any], now: Mapping[str, Any], limit: int = 4) -> str:
@@ -110,8 +128,9 @@ def check_resume_match(ckpt: Path, agent: ImitationAgent, dataset_id: Mapping[st
             f"cannot resume {ckpt.parent.parent}: the run trains agent {payload['agent']!r}, "
             f"not {agent.name!r}; use another --out for a new run"
         )
-    config, run_config = _plain(agent.config.to_dict()), _run_config(agent, payload["config"])
-    if config != run_config:
+    run_configs = _run_configs(agent, payload["config"], (info or {}).get("settings"))
+    config, run_config = _plain(agent.config.to_dict()), run_configs[0]
+    if config not in run_configs:
         raise TrainingRunError(
             f"cannot resume {ckpt.parent.parent}: the agent config differs from the run's: "
             f"{_differences(run_config, config)}"
