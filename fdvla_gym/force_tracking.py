@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from fdvla_gym.agent_env import agent_image_size, build_agent, make_env
+from fdvla_gym.agent_env import agent_image_size, build_agent, joint_torque_for, make_env
 from fdvla_gym.rollout import EVAL_SEED_START, Subscriber, Transition, run_episode, seed_episode
 from fdvla_gym.spec import FORCE_FEATURE, WRENCH_NAMES
 
@@ -151,7 +151,9 @@ def force_token_tracking(
     agent = build_agent(agent_spec, None)
     check_distills_force(agent, agent_spec)
     size = image_size if image_size is not None else agent_image_size(agent)
-    env = make_env(task, max_episode_steps, obs_mode="rgb", image_size=size, force_sensor="ur5e")
+    # the real force is read from the sensor; the state layout is the one the agent was trained on
+    env = make_env(task, max_episode_steps, obs_mode="rgb", image_size=size, force_sensor="ur5e",
+                   joint_torque=joint_torque_for(agent))  # fmt: skip
     tracker = ForceTokenTracker(agent)
     start = EVAL_SEED_START if seed_start is None else seed_start
     try:

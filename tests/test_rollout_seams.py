@@ -159,3 +159,16 @@ def test_seed_episode_seeds_every_global_rng():
     a = (torch.rand(1).item(), np.random.rand(), random.random())
     rollout.seed_episode(3)
     assert a == (torch.rand(1).item(), np.random.rand(), random.random())
+
+
+def test_force_tracking_gives_the_agent_the_state_layout_it_was_trained_on(tmp_path):
+    from fdvla_gym import agents, spec
+    from fdvla_gym.force_tracking import force_token_tracking
+
+    names = spec.state_names("none")  # trained without joint torques: a (20,) state
+    agent = agents.make("fdvla", preset="smoke", image_size=32, state_dim=len(names),
+                        state_names=names)  # fmt: skip
+    agent.save(tmp_path / "ckpt")
+    report = force_token_tracking(str(tmp_path / "ckpt"), "PressButton", episodes=1,
+                                  max_episode_steps=4)  # fmt: skip
+    assert report["steps"] == 4 and np.isfinite(report["cosine_mean"])
