@@ -210,8 +210,8 @@ def test_board_tilt_is_below_what_the_cameras_resolve(monkeypatch):
     env.close()
 
 
-def test_board_tilt_changes_the_force_of_a_constant_depth_wipe():
-    """Across one lane the tilt alone shifts a constant-depth press by about a millimetre."""
+def test_board_tilt_moves_the_surface_under_a_lane():
+    """Across one lane the tilt alone shifts the surface a constant-depth press meets."""
     env = gym.make(env_id_for("CleanWhiteboard"), obs_mode="state")
     env.reset(seed=1)
     task = env.unwrapped.task

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
@@ -553,7 +554,7 @@ def _wipe_compliance_prior(samples: int = 2000, seed: int = 12345):
 
 # The strongest blind wipe depth, calibrated in the simulation: a grid of 1.5-4 mm on the
 # training seeds 0-39 succeeded 22.5 / 27.5 / 37.5 / 30 / 32.5 / 32.5 % at
-# 1.5 / 2 / 2.5 / 3 / 3.5 / 4 mm. The quasi-static prior (prior_blind_wipe_depth) differs: the
+# 1.5 / 2 / 2.5 / 3 / 3.5 / 4 mm. A quasi-static model of the prior picks another depth: the
 # contact force fluctuates while wiping (the felt tips at each stroke reversal), more than
 # the quasi-static model says.
 BLIND_WIPE_DEPTH_M = 0.0025
@@ -564,16 +565,7 @@ def best_blind_wipe_depth() -> float:
     return BLIND_WIPE_DEPTH_M
 
 
-def prior_blind_wipe_depth() -> float:
-    """Constant press depth below the visible surface that erases all marks on most boards of
-    the hidden-mount prior in the quasi-static model [m] (see BLIND_WIPE_DEPTH_M)."""
-    c_min, c_max = _wipe_compliance_prior()
-    lo, hi = ERASE_FORCE_RANGE
-    grid = np.linspace(0.0, 0.03, 601)
-    rate = [np.mean((d / c_max >= lo) & (d / c_min <= hi)) for d in grid]
-    return float(grid[int(np.argmax(rate))])
-
-
+@functools.cache
 def deep_wipe_depth() -> float:
     """A press depth that reaches the erase band even on the softest boards of the prior [m]."""
     _, c_max = _wipe_compliance_prior()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
@@ -302,6 +303,7 @@ def _press_depth_window(samples: int = 4000, seed: int = 12345):
     return latches, trips
 
 
+@functools.cache  # an expert reset asks every episode; the prior does not change
 def best_blind_press_depth() -> float:
     """The press depth below the visible cap top that succeeds on most of the prior [m].
 
@@ -315,6 +317,7 @@ def best_blind_press_depth() -> float:
     return float(grid[int(np.argmax(rate))])
 
 
+@functools.cache
 def deep_press_depth() -> float:
     """A press depth that latches every button of the prior (99th percentile + 1 mm) [m]."""
     latches, _ = _press_depth_window()
