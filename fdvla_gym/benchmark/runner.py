@@ -32,14 +32,19 @@ AGENT_GROUPS: dict[str, tuple[str, ...]] = {
 }
 AGENT_GROUPS["all"] = (*AGENT_GROUPS["reference"], *AGENT_GROUPS["learned"])
 
-# measured on this 2-core machine, one core per job (cpu preset): minutes per training, seconds
-# per evaluation episode. Training: SmolVLA-size VLAs ~10 min (0.10 s per step), pi0 ~22 min
-# (0.23 s per step; README "Agent sizes"), DP3 ~40 min (fdvla_gym/train.py PRESETS). An episode
-# with replanning every 5 actions: 2-3 s for a VLA that runs to the 150-step limit, scripted
-# experts 0.1-1 s (measured with other jobs on the machine).
-CPU_COST = {"train_min": {"dp3": 40.0, "pi0": 22.0, "pi0_force": 22.0}, "train_min_vla": 10.0,
+# measured on this 2-core machine, one core per job, the other core busy (cpu preset, the
+# benchmark's own train cells): minutes per training, seconds per evaluation episode. Training:
+# fdvla ~11 min, smolvla_force ~14, smolvla ~19, pi0 (1.2 M parameters) ~51, DP3 ~40. An episode
+# with replanning every 5 actions: 1-3.5 s for a VLA, scripted experts 0.2-0.7 s.
+CPU_COST = {"train_min": {"dp3": 40.0, "pi0": 51.0, "pi0_force": 51.0, "smolvla": 19.0,
+                          "smolvla_force": 14.0, "fdvla": 11.0, "fdvla_force_token": 11.0},
+            "train_min_vla": 15.0,
             "episode_s": {"dp3": 4.0, "scripted": 0.5, "scripted_blind": 0.5, "random": 0.8},
             "episode_s_vla": 3.0, "collect_min": 2.0}  # fmt: skip
+
+
+def _train_minutes(agent: str) -> float:
+    return CPU_COST["train_min"].get(agent, CPU_COST["train_min_vla"])
 
 
 def resolve_agents(agents: list[str] | None) -> list[str]:
@@ -59,13 +64,16 @@ def resolve_agents(agents: list[str] | None) -> list[str]:
 
 
 def plan_jobs(cfg: BenchmarkPreset, tasks: list[str], agents: list[str]) -> list[dict[str, Any]]:
-    """The jobs of a run, reference rows first (they are quick), then every training seed."""
+    """The jobs of a run: reference rows first (they are quick), then the trainings, every row's
+    first seed before any row's second and, within a seed, the cheapest trainings first, so an
+    interrupted run has filled as much of every table as its time allowed."""
     reference = [a for a in agents if a in AGENT_GROUPS["reference"]]
     learned = [a for a in agents if a not in AGENT_GROUPS["reference"]]
     jobs = [{"kind": "reference", "agent": a, "task": t} for t in tasks for a in reference]
-    jobs += [{"kind": "agent", "agent": a, "task": t, "seed": s}
-             for t in tasks for a in learned for s in cfg.seeds_for(a)]  # fmt: skip
-    return jobs
+    trainings = [(i, _train_minutes(a), t_i, a_i, {"kind": "agent", "agent": a, "task": t, "seed": s})
+                 for t_i, t in enumerate(tasks) for a_i, a in enumerate(learned)
+                 for i, s in enumerate(cfg.seeds_for(a))]  # fmt: skip
+    return jobs + [job for *_, job in sorted(trainings, key=lambda t: t[:4])]
 
 
 def expected_minutes(
@@ -81,7 +89,7 @@ def expected_minutes(
         modes = 1 + 2 * (agent in cfg.generalisation_agents and job["kind"] == "agent")
         evaluation += modes * cfg.episodes * episode_s / 60
         if job["kind"] == "agent":
-            train += CPU_COST["train_min"].get(agent, CPU_COST["train_min_vla"])
+            train += _train_minutes(agent)
     if any(a not in AGENT_GROUPS["reference"] for a in agents):
         train += len(tasks) * CPU_COST["collect_min"]
     return train / jobs + evaluation / (jobs if jobs > 1 else min(cfg.workers, 2))
