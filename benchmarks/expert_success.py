@@ -1,4 +1,4 @@
-"""Success rates of the scripted experts (force-using and open-loop) and of a random policy.
+"""Success rates of the scripted experts (force expert, strongest force-blind) and of random.
 
     python benchmarks/expert_success.py [--seeds 100] [--random-seeds 20] [--out outputs/benchmarks]
 
@@ -49,7 +49,7 @@ def main() -> None:
         row = {}
         for policy, count in (
             ("force", args.seeds),
-            ("open_loop", args.seeds),
+            ("blind", args.seeds),
             ("random", args.random_seeds),
         ):
             start = time.perf_counter()
@@ -62,12 +62,12 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "expert_success.json").write_text(json.dumps(results, indent=2))
-    print(f"{'env':30s} {'force expert':>14s} {'open loop':>12s} {'random':>8s}")
+    print(f"{'env':30s} {'force expert':>14s} {'strongest blind':>16s} {'random':>8s}")
     for env_id, row in results.items():
         cells = [
-            f"{row[p]['successes']}/{row[p]['episodes']}" for p in ("force", "open_loop", "random")
+            f"{row[p]['successes']}/{row[p]['episodes']}" for p in ("force", "blind", "random")
         ]
-        print(f"{env_id:30s} {cells[0]:>14s} {cells[1]:>12s} {cells[2]:>8s}")
+        print(f"{env_id:30s} {cells[0]:>14s} {cells[1]:>16s} {cells[2]:>8s}")
     print(f"wrote {out / 'expert_success.json'}")
 
 

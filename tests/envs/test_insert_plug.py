@@ -17,7 +17,7 @@ METRICS = ("insertion_depth_m", "max_insertion_depth_m", "lateral_error_m", "til
 
 def run_expert(env, seed, expert_seed=None, use_force=True, max_steps=200):
     obs, info = env.reset(seed=seed)
-    strategy = "force" if use_force else "open_loop"
+    strategy = "force" if use_force else "blind"  # blind: the plunge
     expert = env.make_expert(seed=seed if expert_seed is None else expert_seed, strategy=strategy)
     for _ in range(max_steps):
         obs, _, terminated, truncated, info = env.step(expert.act(obs))
@@ -120,7 +120,7 @@ def _rate(seeds, use_force=True, random=False):
 @pytest.mark.slow
 def test_statistical_rates():
     force = _rate(range(5000, 5100))
-    open_loop = _rate(range(5000, 5100), use_force=False)
+    blind = _rate(range(5000, 5100), use_force=False)
     assert force >= 0.95, force
-    assert open_loop <= 0.4, (force, open_loop)
+    assert blind <= 0.4, (force, blind)
     assert _rate(range(20), random=True) == 0.0

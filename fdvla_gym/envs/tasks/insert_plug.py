@@ -55,7 +55,9 @@ class InsertPlugTask(Task):
     name = "InsertPlug"
     instruction = "insert the plug into the socket"
     tool = "plug"
-    expert_strategies = ("force", "blind", "open_loop")
+    # "blind" (the strongest force-blind strategy) is the plunge: on the calibration seeds 0-39 it
+    # succeeds 10/40 where the encoder-only spiral ("blind_spiral") succeeds 0/40
+    expert_strategies = ("force", "blind", "blind_spiral")
 
     def build_scene(self) -> None:
         wall = SOCKET_HALF - HOLE_HALF
@@ -206,10 +208,12 @@ class InsertPlugExpert(Expert):
     the sensor above the socket, descend until the push force shows contact, run a spiral
     search holding a light force on the rim until the peg drops into the hole, push down,
     ramp the push until the contacts click in (the push force drops), then hold lightly.
-    ``blind`` (strongest force-blind): descend to a fixed depth below the estimated rim, run
-    the same spiral at that height and detect the hole from the measured TCP height (encoder
-    proprioception), then push to a fixed depth below the estimated hole bottom and hold.
-    ``open_loop``: plunge at the estimate to the estimated full depth and hold.
+    ``blind`` (the strongest force-blind strategy): plunge at the estimate to the estimated full
+    depth and hold; it succeeds when the estimate falls within the clearance. ``blind_spiral``:
+    descend to a fixed depth below the estimated rim, run the force strategy's spiral at that
+    height and detect the hole from the measured TCP height (encoder proprioception), then push
+    to a fixed depth below the estimated hole bottom and hold (it seated the plug in none of
+    the 40 calibration episodes, seeds 0-39).
     """
 
     BLIND_SEARCH_DEPTH_M = 0.003  # below the estimated rim
@@ -274,7 +278,7 @@ class InsertPlugExpert(Expert):
             if self.tare_steps >= 3:
                 if self.use_force:
                     self.baseline = float(-self.task.sensor.measured_window()[:, 2].mean())
-                self.phase = {"force": "descend", "blind": "blind_descend"}.get(
+                self.phase = {"force": "descend", "blind_spiral": "blind_descend"}.get(
                     self.strategy, "plunge"
                 )
         elif phase == "plunge":
