@@ -6,6 +6,8 @@ agent gives the same actions locally and remotely:
 1. the agent has ``act_chunk(obs)``: that chunk;
 2. the agent has ``predict_chunk(obs)`` (the VLA family): its first ``config.n_action_steps``
    actions, clipped to [-1, 1] (exactly the actions ``act`` would pop from its own queue);
+   with temporal ensembling (``config.temporal_ensemble_coeff`` set) ``act(obs)`` as a chunk of
+   one: the agent's own ensembler averages the overlapping chunks, as in evaluation;
 3. otherwise ``act(obs)`` as a chunk of one.
 """
 
@@ -28,7 +30,7 @@ def agent_chunk(agent: Any, obs: Mapping[str, Any]) -> np.ndarray:
     """The agent's next actions for ``obs`` as a ``(T, ACTION_DIM)`` float32 array, T >= 1."""
     if hasattr(agent, "act_chunk"):
         chunk = np.asarray(agent.act_chunk(obs), dtype=np.float32)
-    elif hasattr(agent, "predict_chunk"):
+    elif hasattr(agent, "predict_chunk") and not _ensembles(agent):
         chunk = np.asarray(agent.predict_chunk(obs), dtype=np.float32)
         n = chunk_length(agent)
         chunk = np.clip(chunk[:n], -1.0, 1.0)
@@ -42,9 +44,14 @@ def agent_chunk(agent: Any, obs: Mapping[str, Any]) -> np.ndarray:
     return chunk
 
 
+def _ensembles(agent: Any) -> bool:
+    return getattr(getattr(agent, "config", None), "temporal_ensemble_coeff", None) is not None
+
+
 def chunk_length(agent: Any) -> int:
-    """How many actions :func:`agent_chunk` returns per call (1 for one-step agents)."""
-    if not (hasattr(agent, "act_chunk") or hasattr(agent, "predict_chunk")):
+    """How many actions :func:`agent_chunk` returns per call (1 for one-step agents and for
+    temporal ensembling)."""
+    if not (hasattr(agent, "act_chunk") or hasattr(agent, "predict_chunk")) or _ensembles(agent):
         return 1
     config = getattr(agent, "config", None)
     n = getattr(config, "n_action_steps", None) or getattr(config, "chunk_size", None)

@@ -129,6 +129,25 @@ def test_agent_temporal_ensembling_queries_every_step_and_averages():
     assert agent.act(make_obs())[0] == pytest.approx(0.01 * 60.0)
 
 
+def test_deploy_executes_the_ensembled_actions_of_local_act():
+    """The deploy chunk rule gives an ensembling agent's averaged actions, one per query, the
+    same as ``act`` in evaluation (not the raw first rows of each chunk)."""
+    from fdvla_gym.deploy.policy import agent_chunk, chunk_length
+
+    local, served = (
+        agents.make("fdvla", preset="tiny", chunk_size=4, temporal_ensemble_coeff=0.2)
+        for _ in range(2)
+    )
+    for agent in (local, served):
+        agent.predict_chunk, _ = hand_chunks(4)
+        agent.reset()
+    assert chunk_length(served) == 1
+    want = np.stack([local.act(make_obs(i)) for i in range(5)])
+    got = np.concatenate([agent_chunk(served, make_obs(i)) for i in range(5)])
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    assert got[1, 0] == pytest.approx(0.01 * (1 + 10 * math.exp(-0.2)) / (1 + math.exp(-0.2)))
+
+
 def test_ensembling_config_rules():
     assert make_config("smolvla", preset="tiny").n_action_steps == 10  # whole chunk by default
     assert make_config("smolvla", preset="tiny").temporal_ensemble_coeff is None
