@@ -97,20 +97,22 @@ PRESETS: dict[str, BenchmarkPreset] = {
     # a pipeline check: tiny models, 2 demos, 2 short episodes per cell, one seed
     "smoke": BenchmarkPreset("smoke", demos=2, episodes=2, image_size=32, workers=1,
                              generalisation_agents=("fdvla",), max_episode_steps=40),
-    # sized for a 2-core machine (hours; resumable, --jobs 2): 100 episodes, 2 seeds, DP3 one
+    # sized for a 2-core machine (hours; resumable, --jobs 2): 100 episodes, 2 seeds; one for
+    # the families too slow for two (DP3 ~40 min, the 7x larger pi0 ~51 min per training)
     "cpu": BenchmarkPreset("cpu", demos=50, episodes=100, image_size=64, workers=2,
                            generalisation_agents=("fdvla", "smolvla"), train_seeds=(0, 1),
-                           family_seeds=(("dp3", (0,)),)),
+                           family_seeds=(("dp3", (0,)), ("pi0", (0,)), ("pi0_force", (0,)))),
     # the paper's protocol (50 demos, 30 episodes) at paper scale (GPU), 3 seeds, + 100 episodes
     "paper": BenchmarkPreset("paper", demos=50, episodes=100, image_size=128, workers=8,
                              generalisation_agents=("fdvla", "smolvla", "pi0"),
                              train_seeds=(0, 1, 2), headline_episodes=30),
 }  # fmt: skip
 
-# what makes two cells comparable (the worker and job counts, the agent lists and the bootstrap
-# size do not change a cell)
+# what makes two cells comparable (the worker and job counts, the agent lists, the bootstrap
+# size and the seed lists do not change a cell: the seeds say which cells a run plans and
+# reports, a cell of training seed s is the same whatever the others are)
 PROTOCOL_KEYS = ("train_preset", "demos", "episodes", "image_size", "max_episode_steps",
-                 "train_steps", "train_seeds", "family_seeds", "eval_seed_start")  # fmt: skip
+                 "train_steps", "eval_seed_start")  # fmt: skip
 
 
 def protocol_of(preset: str) -> dict[str, Any]:

@@ -102,8 +102,9 @@ def _sensor_free(summary: dict[str, Any]) -> str:
 
 def _header(summary: dict[str, Any]) -> list[str]:
     cfg = PRESETS[summary["preset"]]
-    seeds = f"{len(cfg.train_seeds)} training seed(s) per agent x task" + "".join(
-        f" ({agent}: {len(s)})" for agent, s in cfg.family_seeds
+    families = ", ".join(f"{agent}: {len(s)}" for agent, s in cfg.family_seeds)
+    seeds = f"{len(cfg.train_seeds)} training seed(s) per agent x task" + (
+        f" ({families})" if families else ""
     )
     return [
         f"# fdvla-gym benchmark — preset `{summary['preset']}`",

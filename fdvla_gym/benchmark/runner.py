@@ -240,7 +240,8 @@ def _summarise(
     preset: str, out: Path, tasks: list[str], agents: list[str], activity: dict
 ) -> dict[str, Any]:
     cfg = PRESETS[preset]
-    cells = load_cells(out / "cells", protocol_of(preset), "eval")
+    cells = [c for c in load_cells(out / "cells", protocol_of(preset), "eval")
+             if c.get("seed", 0) in cfg.seeds_for(c["agent"])]  # the preset's seeds only  # fmt: skip
     outcomes = report.Outcomes(cells)
     failures = [read_json(p) for p in sorted((out / "failures").glob("*.json"))]
     return {
