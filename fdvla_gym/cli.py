@@ -61,21 +61,6 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_rl_out(out: str, overwrite: bool) -> None:
-    from pathlib import Path
-
-    from fdvla_gym.agents.base import CONFIG_FILE
-
-    path = Path(out)
-    if path.exists() and not path.is_dir():
-        raise NotADirectoryError(f"--out {out} is a file, not a checkpoint directory")
-    if (path / CONFIG_FILE).exists() and not overwrite:
-        raise ValueError(
-            f"{out} already holds a trained agent; choose a new --out or pass --overwrite to "
-            "replace it (RL training does not resume)"
-        )
-
-
 def _cmd_train(args: argparse.Namespace) -> int:
     from fdvla_gym import agents
     from fdvla_gym.train import check_trainable
@@ -88,7 +73,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
         from fdvla_gym.agents.rl import train_rl
 
         out = args.out or f"outputs/train/{args.agent}_{args.task}"
-        _check_rl_out(out, args.overwrite)
         train_rl(
             args.agent,
             args.task,
@@ -97,6 +81,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             seed=args.seed,
             progress=not args.quiet,
             save_every=args.save_every,
+            overwrite=args.overwrite,
         )
         print(f"saved {args.agent} checkpoint to {out}")
         return 0

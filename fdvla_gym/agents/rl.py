@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from fdvla_gym.agents.base import (
+    CONFIG_FILE,
     WEIGHTS_FILE,
     check_required_keys,
     config_from_checkpoint,
@@ -209,16 +210,21 @@ def train_rl(
     seed: int = 0,
     progress: bool = True,
     save_every: int | None = 5000,
+    overwrite: bool = False,
     **overrides: Any,
 ) -> SB3Agent:
     """Train an SB3 agent on ``task`` for ``timesteps`` env steps and save it to ``out_dir``.
 
     ``out_dir`` also gets ``monitor.csv`` (one row per episode) and is rewritten every
-    ``save_every`` timesteps and on Ctrl-C.
+    ``save_every`` timesteps and on Ctrl-C. ``ValueError`` before any work when ``out_dir``
+    already holds a trained agent and ``overwrite`` is false (RL training does not resume);
+    ``NotADirectoryError`` when it is a file.
     """
     import os
 
     import torch
+
+    _check_out_dir(Path(out_dir), overwrite)
 
     if "OMP_NUM_THREADS" not in os.environ:
         torch.set_num_threads(1)  # small MLPs: one thread is faster on 2 cores (see train/loop.py)
@@ -226,6 +232,16 @@ def train_rl(
     agent.learn(timesteps, progress_bar=progress, out_dir=out_dir, save_every=save_every)
     agent.save(out_dir)
     return agent
+
+
+def _check_out_dir(path: Path, overwrite: bool) -> None:
+    if path.exists() and not path.is_dir():
+        raise NotADirectoryError(f"--out {path} is a file, not a checkpoint directory")
+    if (path / CONFIG_FILE).exists() and not overwrite:
+        raise ValueError(
+            f"{path} already holds a trained agent; choose a new --out or pass --overwrite to "
+            "replace it (RL training does not resume)"
+        )
 
 
 for _algorithm in ALGORITHMS:

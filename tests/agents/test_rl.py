@@ -102,3 +102,15 @@ def test_interrupted_training_keeps_a_loadable_checkpoint(tmp_path, monkeypatch)
     )
     saved, init = _weights(loaded), _weights(fresh)
     assert any(not np.array_equal(saved[k], init[k]) for k in saved)
+
+
+def test_training_into_a_trained_agent_is_refused_and_keeps_it(tmp_path):
+    out = tmp_path / "ppo"
+    kwargs = {"progress": False, "save_every": None, "n_steps": 16, "batch_size": 8}
+    train_rl("ppo", "PressButton", 16, out, seed=0, **kwargs)
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    with pytest.raises(ValueError, match="already holds a trained agent.*--overwrite"):
+        train_rl("ppo", "PressButton", 16, out, seed=1, **kwargs)
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    train_rl("ppo", "PressButton", 16, out, seed=1, overwrite=True, **kwargs)
+    assert agents.load(out).name == "ppo"
