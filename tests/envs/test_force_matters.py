@@ -287,7 +287,21 @@ def test_force_expert_succeeds_on_held_out_seeds(task):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", ["PressButton", "CleanWhiteboard", "InsertPlug"])
+@pytest.mark.parametrize(
+    "task",
+    [
+        pytest.param(
+            "PressButton",
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="PressButton-v1: a force-blind press that looks whether the cap stayed "
+                "down and presses deeper if not latches ~80 % (seeds 5000-5099: 79 %)",
+            ),
+        ),
+        "CleanWhiteboard",
+        "InsertPlug",
+    ],
+)
 def test_force_decides_success(task):
     seeds = range(5000, 5060)
     assert _success_rate(task, "force", seeds) >= 0.95

@@ -68,7 +68,10 @@ class PressButtonTask(Task):
     name = "PressButton"
     instruction = "press the emergency stop button"
     tool = "pusher"
-    expert_strategies = ("force", "blind", "deep_press")
+    # "blind" (the strongest force-blind strategy) presses, looks whether the cap stayed down
+    # and presses deeper if not: 32/40 on the calibration seeds 0-39, where one press at the
+    # prior's best depth ("blind_constant") latches 15/40
+    expert_strategies = ("force", "blind", "blind_constant", "deep_press")
 
     def build_scene(self) -> None:
         self.button = self.sim.create_slider_body(
@@ -210,11 +213,19 @@ class PressButtonExpert(Expert):
 
     ``force``: lower the target slowly (more slowly as the push force nears the protective
     stop) while watching the measured push force; the latch giving shows as a sudden force
-    drop, then let go. ``blind`` (strongest force-blind): press to the depth below the visible
-    cap top that latches the most buttons of the task's hidden-parameter distribution without
-    the stop (:func:`best_blind_press_depth`, computed from the prior), hold, let go.
-    ``deep_press``: press deep enough to latch the stiffest button and panel, then let go.
+    drop, then let go. ``blind`` (the strongest force-blind strategy): press to
+    :attr:`RETRY_FIRST_DEPTH_M` below the visible cap top, hold, lift clear and look: a cap
+    that stayed down has latched; one that came back up is pressed again
+    :attr:`RETRY_STEP_M` deeper (quickly down to the depth known not to latch), until it
+    latches or the episode ends. ``blind_constant``: one press to the depth that latches the
+    most buttons of the hidden-parameter prior without the stop (:func:`best_blind_press_depth`),
+    hold, let go. ``deep_press``: press deep enough to latch the stiffest button and panel.
     """
+
+    # calibrated on the training seeds 0-39 (first depth / step, mm): 15/4 31, 20/3 26, 12/5 32
+    # of 40 episodes
+    RETRY_FIRST_DEPTH_M = 0.012
+    RETRY_STEP_M = 0.005
 
     def reset(self) -> None:
         self.phase = "approach"
@@ -225,10 +236,10 @@ class PressButtonExpert(Expert):
         self.aim = self.rng.normal(0.0, 0.002, size=2)
         self.hold_steps = 0
         self.baseline = 0.0
-        if self.strategy == "blind":
-            self.goal_depth = best_blind_press_depth()
-        elif self.strategy == "deep_press":
-            self.goal_depth = deep_press_depth()
+        self.unlatched_depth = 0.0  # blind: the deepest press seen not to latch
+        self.goal_depth = {"blind": self.RETRY_FIRST_DEPTH_M,
+                           "blind_constant": best_blind_press_depth(),
+                           "deep_press": deep_press_depth()}.get(self.strategy, 0.0)  # fmt: skip
 
     def act(self, obs: dict) -> np.ndarray:
         task: PressButtonTask = self.task
@@ -253,11 +264,25 @@ class PressButtonExpert(Expert):
             target = above.copy()
             target[2] = top - self.press_offset
             action = self.move_toward(target, 0.01)
+        elif self.phase == "look":  # blind: lift clear of the cap, then see if it stayed down
+            target = above.copy()
+            target[2] = top + 0.012
+            action = self.move_toward(target, 0.01)
+            if robot.tcp_pose()[0][2] > top + 0.009:
+                self._look()
         else:  # release and stay clear
             target = above.copy()
             target[2] = top + 0.04
             action = self.move_toward(target, 0.01)
         return self.orientation_hold(action)
+
+    def _look(self) -> None:
+        if self.task.depth() >= 0.002:  # the cap stayed down (visible): latched
+            self.phase = "release"
+            return
+        self.unlatched_depth = self.goal_depth
+        self.goal_depth += self.RETRY_STEP_M
+        self.press_offset, self.hold_steps, self.phase = 0.0, 0, "press"
 
     def _press_step(self) -> None:
         if self.use_force:
@@ -272,11 +297,14 @@ class PressButtonExpert(Expert):
             if gave_way or self.press_offset > 0.06:
                 self.phase = "release"
             return
-        self.press_offset = min(self.press_offset + 0.0008, self.goal_depth)
+        retry = self.strategy == "blind"
+        # a retry goes quickly down to the depth already seen not to latch
+        fast = retry and self.press_offset < self.unlatched_depth - 0.002
+        self.press_offset = min(self.press_offset + (0.003 if fast else 0.0008), self.goal_depth)
         if self.press_offset >= self.goal_depth:
             self.hold_steps += 1
-            if self.hold_steps > 10:
-                self.phase = "release"
+            if self.hold_steps > (5 if retry else 10):
+                self.phase = "look" if retry else "release"
 
     def contact_force_z(self) -> float:
         # privileged access to the measured (noisy) sensor window; works in every sensor profile
