@@ -91,7 +91,10 @@ class CleanWhiteboardTask(Task):
     name = "CleanWhiteboard"
     instruction = "clean the whiteboard"
     tool = "eraser"
-    expert_strategies = ("force", "blind", "deep_wipe")
+    # "blind" (the strongest force-blind strategy found) re-wipes the marks it sees remain at
+    # other depths: 19/40 on the calibration seeds 0-39, where the constant depth
+    # ("blind_constant") erases every mark on 15/40 boards
+    expert_strategies = ("force", "blind", "blind_constant", "deep_wipe")
 
     def build_scene(self) -> None:
         sim = self.sim
@@ -383,11 +386,17 @@ class CleanWhiteboardExpert(Expert):
     law (its gain scaled by the compliance felt on touch-down) moves the target height to hold
     the push force at a target in the lower part of the erase band (8 + 1.5 +- 0.5 N: an
     excursion above the band streaks ink back); remaining marks are then crossed one by one
-    with short strokes. ``blind`` (strongest
-    force-blind): the same lanes at the constant press depth below the visible surface that
-    erases every mark on most boards of the hidden-mount prior (:func:`best_blind_wipe_depth`).
+    with short strokes. ``blind_constant`` (force-blind): the same lanes and revisits at the
+    constant press depth below the visible surface that erases every mark on most boards of
+    the hidden-mount prior (:func:`best_blind_wipe_depth`). ``blind`` (the strongest
+    force-blind strategy found): ``blind_constant``, but each revisit of a mark it sees remain
+    presses at the next depth of :attr:`RETRY_DEPTH_OFFSETS_M` (deeper, then shallower, ...).
     ``deep_wipe``: a press depth that reaches the band even on the softest mounts.
     """
+
+    # below the constant blind depth, per revisit of a mark (the lane pass is the first, 0);
+    # calibrated on the training seeds 0-39 among three schedules: 19 / 17 / 17 of 40 boards
+    RETRY_DEPTH_OFFSETS_M = (0.0, 0.001, -0.001, 0.002, 0.003)
 
     def reset(self) -> None:
         task: CleanWhiteboardTask = self.task
@@ -410,8 +419,10 @@ class CleanWhiteboardExpert(Expert):
         self.z_cmd = self.hover_z
         self.waypoints = self._plan_lanes(task.mark_pos[~task.erased])
         self.wp_index = 0
-        depth = {"blind": best_blind_wipe_depth, "deep_wipe": deep_wipe_depth}.get(self.strategy)
+        depth = {"blind": best_blind_wipe_depth, "blind_constant": best_blind_wipe_depth,
+                 "deep_wipe": deep_wipe_depth}.get(self.strategy)  # fmt: skip
         self.blind_press_z = task.surface_z - depth() if depth else task.surface_z
+        self.revisits: dict[int, int] = {}  # blind: revisits per mark index
 
     def _plan_lanes(self, marks: np.ndarray) -> list[np.ndarray]:
         """Boustrophedon over the marks: strokes along x, lanes along y (xy waypoints)."""
@@ -529,7 +540,14 @@ class CleanWhiteboardExpert(Expert):
         if len(remaining) == 0:
             return None
         pos = task.robot.target_pos[:2]
-        nearest = remaining[np.argmin(np.linalg.norm(remaining[:, :2] - pos, axis=1)), :2]
+        index = np.flatnonzero(~task.erased)[
+            np.argmin(np.linalg.norm(remaining[:, :2] - pos, axis=1))
+        ]
+        nearest = task.mark_pos[index, :2]
+        if self.strategy == "blind":  # the mark is still there (visible): another depth
+            self.revisits[index] = self.revisits.get(index, 0) + 1
+            offsets = self.RETRY_DEPTH_OFFSETS_M
+            self.z_cmd = self.blind_press_z - offsets[min(self.revisits[index], len(offsets) - 1)]
         # a short stroke across it (rubbing erases, standing on it does not), nearer end first
         offset = np.array([REVISIT_STROKE_HALF_M, 0.0])
         if pos[0] > nearest[0]:
