@@ -31,8 +31,20 @@ def is_privileged(agent_spec: str) -> bool:
     return agents.info(agent_spec).privileged
 
 
+def checkpoint_dir(path: str | Path) -> Path:
+    """``path``, or its latest checkpoint when it is a training run's directory (what
+    ``fdvla-gym train --out`` wrote: ``checkpoints/last/agent``)."""
+    from fdvla_gym.agents.base import CONFIG_FILE
+    from fdvla_gym.train.layout import AGENT_DIR, latest_checkpoint
+
+    path = Path(path)
+    last = None if (path / CONFIG_FILE).exists() else latest_checkpoint(path)
+    return last / AGENT_DIR if last is not None and (last / AGENT_DIR).is_dir() else path
+
+
 def build_agent(agent_spec: str, env: Any = None, **overrides: Any) -> Any:
-    """An agent from a checkpoint directory or a registered name.
+    """An agent from a checkpoint directory (or a training run's, :func:`checkpoint_dir`) or a
+    registered name.
 
     Privileged agents (``agents.info(name).privileged``, the scripted experts) get ``env``;
     ``overrides`` go to a registered agent's config. ``ValueError`` for an unknown name.
@@ -41,7 +53,7 @@ def build_agent(agent_spec: str, env: Any = None, **overrides: Any) -> Any:
 
     path = Path(agent_spec)
     if path.exists():
-        return agents.load(path)
+        return agents.load(checkpoint_dir(path))
     if agent_spec not in agents.available():
         raise ValueError(
             f"--agent {agent_spec!r} is neither a checkpoint directory nor a registered agent; "

@@ -237,3 +237,19 @@ def test_train_agent_builds_dataset_and_agent_from_preset(tmp_path, monkeypatch)
         res["step"] == 2
         and (tmp_path / "run" / "checkpoints" / "last" / "agent" / "model.safetensors").exists()
     )
+
+
+def test_a_training_run_directory_loads_as_its_latest_checkpoint(tmp_path):
+    """``fdvla-gym eval --agent <train --out>``: the run's ``checkpoints/last/agent``."""
+    from fdvla_gym.agent_env import build_agent, checkpoint_dir
+    from fdvla_gym.deploy.policy import agent_factory
+
+    agent = make_agent()
+    train(agent, SyntheticDemos(), steps=4, out_dir=tmp_path, seed=0, save_every=2, **KW)
+    last = checkpoint_dir(tmp_path)
+    assert last == (tmp_path / "checkpoints" / "000004" / "agent").resolve()
+    assert checkpoint_dir(last) == last  # a checkpoint is itself
+    loaded = build_agent(str(tmp_path))
+    assert all(torch.equal(v, weights(agent)[k]) for k, v in weights(loaded).items())
+    served = weights(agent_factory(str(tmp_path))())
+    assert all(torch.equal(v, weights(agent)[k]) for k, v in served.items())

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from fdvla_gym import spec
-from fdvla_gym.agent_env import agent_image_size, joint_torque_for, obs_mode_for
+from fdvla_gym.agent_env import agent_image_size, checkpoint_dir, joint_torque_for, obs_mode_for
 
 SCHEMA_VERSION = 1
 PRIVILEGED_ENV = "privileged:env"
@@ -107,6 +107,7 @@ def agent_factory(agent_spec: str, seed: int = 0, **overrides: Any) -> Callable[
 
     path = Path(agent_spec)
     if path.exists():
+        path = checkpoint_dir(path)  # a training run: its latest checkpoint
         agents.load(path)  # fail now, not on the first connection
         return lambda: agents.load(path)
     if agent_spec not in agents.available():
