@@ -83,33 +83,3 @@ def test_random_policy_never_succeeds(env_id):
                 break
         assert not info["is_success"], seed
     env.close()
-
-
-def _strategy_rate(env_id: str, seeds: range, strategy: str) -> float:
-    env = gym.make(env_id, obs_mode="state")
-    wins = []
-    for seed in seeds:
-        obs, _ = env.reset(seed=seed)
-        expert = env.unwrapped.make_expert(seed=seed, strategy=strategy)
-        while True:
-            obs, _, terminated, truncated, info = env.step(expert.act(obs))
-            if terminated or truncated:
-                break
-        wins.append(bool(info["is_success"]))
-    env.close()
-    return float(np.mean(wins))
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("env_id", ENV_IDS)
-def test_blind_is_the_strongest_force_blind_strategy(env_id):
-    """``strategy="blind"`` (the benchmark's "strongest force-blind expert" row) succeeds at
-    least as often as every other force-blind strategy of the task on the calibration seeds."""
-    env = gym.make(env_id, obs_mode="state")
-    others = [s for s in env.unwrapped.task.expert_strategies if s not in ("force", "blind")]
-    env.close()
-    seeds = range(40)
-    blind = _strategy_rate(env_id, seeds, "blind")
-    assert others
-    for strategy in others:
-        assert blind >= _strategy_rate(env_id, seeds, strategy), strategy

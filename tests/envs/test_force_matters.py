@@ -307,3 +307,17 @@ def test_force_decides_success(task):
     assert _success_rate(task, "force", seeds) >= 0.95
     for strategy in gym.make(env_id_for(task)).unwrapped.task.expert_strategies[1:]:
         assert _success_rate(task, strategy, seeds) <= 0.45, strategy
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["PressButton", "CleanWhiteboard", "InsertPlug"])
+def test_blind_is_the_strongest_force_blind_strategy(task):
+    """``strategy="blind"`` (the benchmark's "strongest force-blind expert" row) succeeds at
+    least as often as every other force-blind strategy of the task on the calibration seeds."""
+    strategies = gym.make(env_id_for(task)).unwrapped.task.expert_strategies
+    others = [s for s in strategies if s not in ("force", "blind")]
+    seeds = range(40)
+    blind = _success_rate(task, "blind", seeds)
+    assert others
+    for strategy in others:
+        assert blind >= _success_rate(task, strategy, seeds), strategy
