@@ -127,6 +127,24 @@ def test_stale_force_tracking_is_recomputed_by_the_next_run(small_run, tmp_path)
     assert not again["force_tracking"][0]["stale"]
 
 
+def test_a_reference_cell_of_other_expert_code_is_evaluated_again(small_run, tmp_path):
+    from fdvla_gym.benchmark.jobs import reference_code_version
+
+    out, _ = small_run
+    copy = tmp_path / "results"
+    shutil.copytree(out, copy)
+    path = copy / "cells" / "eval__scripted_blind__PressButton__default__s0.json"
+    current = json.loads(path.read_text())
+    assert current["reference_code_version"] == reference_code_version("PressButton")
+    path.write_text(json.dumps({**current, "reference_code_version": "0ld", "successes": 99}))
+    again = run_benchmark("smoke", copy, jobs=1, **SMALL)
+    assert again["activity"]["evaluated_again"] == ["scripted_blind/PressButton/default/s0"]
+    assert again["activity"]["trained"] == []
+    redone = json.loads(path.read_text())
+    assert redone["successes"] == current["successes"]
+    assert redone["reference_code_version"] == current["reference_code_version"]
+
+
 def test_banner_says_what_runs_and_what_the_full_comparison_costs():
     from fdvla_gym.benchmark import AGENT_GROUPS
 

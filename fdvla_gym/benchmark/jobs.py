@@ -53,6 +53,35 @@ def tracking_code_version() -> str:
     return hashlib.sha256(Path(ft.__file__).read_bytes()).hexdigest()[:12]
 
 
+def reference_code_version(task: str) -> str:
+    """A hash of what a reference row's cell depends on besides the protocol: the task's module
+    (its dynamics and experts), the task base class, the env and the scripted agents."""
+    import sys
+
+    import gymnasium as gym
+    from gymnasium.envs.registration import load_env_creator
+
+    import fdvla_gym.agents.scripted as scripted
+    import fdvla_gym.envs.env as env
+    import fdvla_gym.envs.tasks.base as base
+    from fdvla_gym.envs.registration import env_id_for
+
+    env_class = load_env_creator(gym.spec(env_id_for(task)).entry_point)
+    module = sys.modules[env_class.__module__]
+    digest = hashlib.sha256()
+    for source in (module, base, env, scripted):
+        digest.update(Path(source.__file__).read_bytes())
+    return digest.hexdigest()[:12]
+
+
+def reference_is_stale(cell: dict[str, Any]) -> bool:
+    """True for a reference cell computed by other task, env or expert code (or by a version
+    that did not record it)."""
+    return not cell.get("trained", True) and (
+        cell.get("reference_code_version") != reference_code_version(cell["task"])
+    )
+
+
 def tracking_is_stale(cell: dict[str, Any]) -> bool:
     """True for a cell whose force-token tracking was computed by other tracking code."""
     tracking = cell.get("force_tracking")
@@ -66,7 +95,8 @@ def run_job(job: dict[str, Any], ctx: dict[str, Any]) -> dict[str, list[str]]:
     processes). Raises whatever the step raises; the cells finished before stay on disk.
     """
     activity: dict[str, list[str]] = {"collected": [], "trained": [], "evaluated": [],
-                                      "retracked": [], "skipped": []}  # fmt: skip
+                                      "evaluated_again": [], "retracked": [],
+                                      "skipped": []}  # fmt: skip
     if job["kind"] == "collect":
         if _collect(job["task"], ctx):
             activity["collected"].append(job["task"])
@@ -148,6 +178,9 @@ def _evaluate(
     path = eval_cell_path(out, agent, task, mode, seed)
     name = f"{agent}/{task}/{mode}/s{seed}"
     cell = read_json(path)
+    if cell is not None and reference_is_stale(cell):
+        cell = None  # the experts or the task changed since: evaluate it again
+        activity["evaluated_again"].append(name)
     if cell is not None:
         if tracking_is_stale(cell):
             cell["force_tracking"] = _tracking(train["checkpoint"], task, cfg)
@@ -165,6 +198,8 @@ def _evaluate(
                       force_tracking_episodes=1 if tracked else 0)  # fmt: skip
     if result.get("force_tracking"):
         result["force_tracking"]["code_version"] = tracking_code_version()
+    if job["kind"] == "reference":
+        result["reference_code_version"] = reference_code_version(task)
     result.update(agent=agent, mode=mode, seed=seed, trained=job["kind"] == "agent",
                   train_wall_time_s=train["train_wall_time_s"], parameters=train.get("parameters"),
                   preset=ctx["preset"], benchmark_protocol=protocol_of(ctx["preset"]))  # fmt: skip

@@ -187,7 +187,7 @@ def _write_outputs(out: Path, summary: dict[str, Any], progress: bool) -> None:
         print(markdown)
 
 
-ACTIVITIES = ("collected", "trained", "evaluated", "retracked", "skipped")
+ACTIVITIES = ("collected", "trained", "evaluated", "evaluated_again", "retracked", "skipped")
 
 
 def _execute(
