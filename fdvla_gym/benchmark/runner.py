@@ -35,11 +35,12 @@ AGENT_GROUPS["all"] = (*AGENT_GROUPS["reference"], *AGENT_GROUPS["learned"])
 # measured on this 2-core machine, one core per job, the other core busy (cpu preset, the
 # benchmark's own train cells): minutes per training, seconds per evaluation episode. Training:
 # fdvla ~11 min, smolvla_force ~14, smolvla ~19, pi0 (1.2 M parameters) ~51, DP3 ~40. An episode
-# with replanning every 5 actions: 1-3.5 s for a VLA, scripted experts 0.2-0.7 s.
+# with replanning every 5 actions: 1-3.5 s for a VLA, scripted experts 0.2-0.7 s (the looking,
+# retrying blind ones 0.3-2.3 s).
 CPU_COST = {"train_min": {"dp3": 40.0, "pi0": 51.0, "pi0_force": 51.0, "smolvla": 19.0,
                           "smolvla_force": 14.0, "fdvla": 11.0, "fdvla_force_token": 11.0},
             "train_min_vla": 15.0,
-            "episode_s": {"dp3": 4.0, "scripted": 0.5, "scripted_blind": 0.5, "random": 0.8},
+            "episode_s": {"dp3": 4.0, "scripted": 0.5, "scripted_blind": 1.2, "random": 0.8},
             "episode_s_vla": 3.0, "collect_min": 2.0}  # fmt: skip
 
 
