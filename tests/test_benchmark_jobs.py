@@ -109,11 +109,15 @@ def test_a_dying_process_fails_only_its_own_job():
     assert [o.get("result") for o in in_process] == [0, None, 30]
 
 
-def test_stale_force_tracking_is_recomputed_by_the_next_run(small_run, tmp_path):
-    out, _ = small_run
+def _copy_of_cell(small_run, tmp_path, agent):
+    """A copy of the small run in ``tmp_path``; (its root, the agent's PressButton cell path)."""
     copy = tmp_path / "results"
-    shutil.copytree(out, copy)
-    path = copy / "cells" / "eval__fdvla__PressButton__default__s0.json"
+    shutil.copytree(small_run[0], copy)
+    return copy, copy / "cells" / f"eval__{agent}__PressButton__default__s0.json"
+
+
+def test_stale_force_tracking_is_recomputed_by_the_next_run(small_run, tmp_path):
+    copy, path = _copy_of_cell(small_run, tmp_path, "fdvla")
     cell = json.loads(path.read_text())
     current = cell["force_tracking"]
     assert current["code_version"] == tracking_code_version()
@@ -130,10 +134,7 @@ def test_stale_force_tracking_is_recomputed_by_the_next_run(small_run, tmp_path)
 def test_a_reference_cell_of_other_expert_code_is_evaluated_again(small_run, tmp_path):
     from fdvla_gym.benchmark.jobs import reference_code_version
 
-    out, _ = small_run
-    copy = tmp_path / "results"
-    shutil.copytree(out, copy)
-    path = copy / "cells" / "eval__scripted_blind__PressButton__default__s0.json"
+    copy, path = _copy_of_cell(small_run, tmp_path, "scripted_blind")
     current = json.loads(path.read_text())
     assert current["reference_code_version"] == reference_code_version("PressButton")
     path.write_text(json.dumps({**current, "reference_code_version": "0ld", "successes": 99}))
