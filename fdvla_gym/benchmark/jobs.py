@@ -46,11 +46,19 @@ def eval_cell_path(out: Path, agent: str, task: str, mode: str, seed: int) -> Pa
     return out / "cells" / f"eval__{agent}__{task}__{mode}__s{seed}.json"
 
 
+def _source_version(*modules: Any) -> str:
+    """A hash of the modules' source files: a result of other code is stale."""
+    digest = hashlib.sha256()
+    for module in modules:
+        digest.update(Path(module.__file__).read_bytes())
+    return digest.hexdigest()[:12]
+
+
 def tracking_code_version() -> str:
     """A hash of the force-token tracking code: a tracking result of other code is stale."""
     import fdvla_gym.force_tracking as ft
 
-    return hashlib.sha256(Path(ft.__file__).read_bytes()).hexdigest()[:12]
+    return _source_version(ft)
 
 
 def reference_code_version(task: str) -> str:
@@ -67,11 +75,7 @@ def reference_code_version(task: str) -> str:
     from fdvla_gym.envs.registration import env_id_for
 
     env_class = load_env_creator(gym.spec(env_id_for(task)).entry_point)
-    module = sys.modules[env_class.__module__]
-    digest = hashlib.sha256()
-    for source in (module, base, env, scripted):
-        digest.update(Path(source.__file__).read_bytes())
-    return digest.hexdigest()[:12]
+    return _source_version(sys.modules[env_class.__module__], base, env, scripted)
 
 
 def reference_is_stale(cell: dict[str, Any]) -> bool:

@@ -71,10 +71,15 @@ def plan_jobs(cfg: BenchmarkPreset, tasks: list[str], agents: list[str]) -> list
     reference = [a for a in agents if a in AGENT_GROUPS["reference"]]
     learned = [a for a in agents if a not in AGENT_GROUPS["reference"]]
     jobs = [{"kind": "reference", "agent": a, "task": t} for t in tasks for a in reference]
-    trainings = [(i, _train_minutes(a), t_i, a_i, {"kind": "agent", "agent": a, "task": t, "seed": s})
-                 for t_i, t in enumerate(tasks) for a_i, a in enumerate(learned)
-                 for i, s in enumerate(cfg.seeds_for(a))]  # fmt: skip
-    return jobs + [job for *_, job in sorted(trainings, key=lambda t: t[:4])]
+    trainings = [{"kind": "agent", "agent": a, "task": t, "seed": s}
+                 for t in tasks for a in learned for s in cfg.seeds_for(a)]  # fmt: skip
+
+    def order(job: dict[str, Any]) -> tuple:
+        agent = job["agent"]
+        return (cfg.seeds_for(agent).index(job["seed"]), _train_minutes(agent),
+                tasks.index(job["task"]), learned.index(agent))  # fmt: skip
+
+    return jobs + sorted(trainings, key=order)
 
 
 def expected_minutes(

@@ -536,13 +536,11 @@ class CleanWhiteboardExpert(Expert):
             return self.waypoints[self.wp_index]
         # lanes done: visit the nearest remaining mark (privileged), centred under the felt
         self.phase = "revisit"
-        remaining = task.mark_pos[~task.erased]
+        remaining = np.flatnonzero(~task.erased)
         if len(remaining) == 0:
             return None
         pos = task.robot.target_pos[:2]
-        index = np.flatnonzero(~task.erased)[
-            np.argmin(np.linalg.norm(remaining[:, :2] - pos, axis=1))
-        ]
+        index = remaining[np.argmin(np.linalg.norm(task.mark_pos[remaining, :2] - pos, axis=1))]
         nearest = task.mark_pos[index, :2]
         if self.strategy == "blind":  # the mark is still there (visible): another depth
             self.revisits[index] = self.revisits.get(index, 0) + 1
