@@ -138,7 +138,14 @@ def test_a_reference_cell_of_other_expert_code_is_evaluated_again(small_run, tmp
     current = json.loads(path.read_text())
     assert current["reference_code_version"] == reference_code_version("PressButton")
     path.write_text(json.dumps({**current, "reference_code_version": "0ld", "successes": 99}))
+    shown = run_benchmark("smoke", copy, report_only=True, **SMALL)
+    assert shown["stale_reference"] == ["scripted_blind/PressButton"]
+    assert all(c["agent"] != "scripted_blind" for c in shown["cells"])
+    blind_row = next(r for r in shown["tables"]["reference"] if r["agent"] == "scripted_blind")
+    assert blind_row["cells"]["PressButton"] is None  # not shown as this code's number
+    assert "Stale reference cells" in (copy / "benchmark.md").read_text()
     again = run_benchmark("smoke", copy, jobs=1, **SMALL)
+    assert again["stale_reference"] == []
     assert again["activity"]["evaluated_again"] == ["scripted_blind/PressButton/default/s0"]
     assert again["activity"]["trained"] == []
     redone = json.loads(path.read_text())

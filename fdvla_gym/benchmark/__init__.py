@@ -20,7 +20,8 @@ Every cell records the preset and the protocol (:data:`PROTOCOL_KEYS`) that prod
 or a ``--report-only`` refuses an output directory holding cells of another preset or protocol
 (:class:`BenchmarkError`), and ``--report-only`` on a directory without finished cells is an
 error, not an empty report. A force-token tracking result computed by other tracking code is
-marked stale in the tables and recomputed by the next run.
+marked stale in the tables and recomputed by the next run; a reference cell computed by other
+task, env or expert code is left out of the tables, listed as stale, and evaluated again.
 
 FD-VLA is evaluated in the sensor-free profile (``force_sensor="none"``): that is its
 deployment setting. Agents that read force are evaluated with the realistic ``ur5e`` sensor.

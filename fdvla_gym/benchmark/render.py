@@ -129,6 +129,15 @@ def _failures(summary: dict[str, Any]) -> list[str]:
     return lines + [""]
 
 
+def _stale_reference(summary: dict[str, Any]) -> list[str]:
+    stale = summary.get("stale_reference", [])
+    if not stale:
+        return []
+    names = ", ".join(f"`{name}`" for name in stale)
+    return [f"Stale reference cells, computed by older task, env or expert code and left out of "
+            f"the tables (the next run evaluates them again): {names}.", ""]  # fmt: skip
+
+
 def _tracking(summary: dict[str, Any]) -> list[str]:
     rows = summary.get("force_tracking", [])
     lines = ["## Force-token tracking (FDM agents, one rollout per task)", ""]
@@ -167,6 +176,7 @@ def render_markdown(summary: dict[str, Any]) -> str:
         *_failures(summary),
         *_section("Reference rows (scripted experts and random, same evaluation seeds)", summary,
                   "reference", full),
+        *_stale_reference(summary),
         *_section("Main results", summary, "main", full),
         *_section("Ablation of the Force Distillation Module", summary, "ablation", full),
         *_section("Generalisation", summary, "generalisation", full),

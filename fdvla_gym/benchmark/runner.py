@@ -8,7 +8,7 @@ from typing import Any
 
 from fdvla_gym._fs import atomic_write_text
 from fdvla_gym.benchmark import render, report
-from fdvla_gym.benchmark.jobs import job_key, run_job, run_jobs
+from fdvla_gym.benchmark.jobs import job_key, reference_is_stale, run_job, run_jobs
 from fdvla_gym.benchmark.protocol import (
     ABLATION,
     MAIN_AGENTS,
@@ -248,6 +248,9 @@ def _summarise(
     cfg = PRESETS[preset]
     cells = [c for c in load_cells(out / "cells", protocol_of(preset), "eval")
              if c.get("seed", 0) in cfg.seeds_for(c["agent"])]  # the preset's seeds only  # fmt: skip
+    # a reference cell of older task, env or expert code is not this code's number
+    stale = sorted(f"{c['agent']}/{c['task']}" for c in cells if reference_is_stale(c))
+    cells = [c for c in cells if not reference_is_stale(c)]
     outcomes = report.Outcomes(cells)
     failures = [read_json(p) for p in sorted((out / "failures").glob("*.json"))]
     return {
@@ -259,6 +262,7 @@ def _summarise(
         "tables": report.build_tables(outcomes, tasks, cfg),
         "comparisons": report.build_comparisons(outcomes, tasks, cfg),
         "force_tracking": report.tracking_rows(cells),
+        "stale_reference": stale,
         "failures": [{k: f[k] for k in ("job", "error")} for f in failures if f],
         "activity": activity,
     }  # fmt: skip
