@@ -73,6 +73,22 @@ class Agent(Protocol):
 
 
 @runtime_checkable
+class ChunkedAgent(Agent, Protocol):
+    """An agent that gives its next several actions at once (deploy sends them as one chunk).
+
+    ``act_chunk(obs)``: ``(actions_per_call, 7)`` float32 in [-1, 1], exactly the actions
+    ``act`` would return for ``obs`` and the ``actions_per_call - 1`` calls after it before
+    it looks again (the VLA family: the first ``n_action_steps`` of a predicted chunk; with
+    temporal ensembling a chunk of one, the ensembled action).
+    """
+
+    @property
+    def actions_per_call(self) -> int: ...
+
+    def act_chunk(self, obs: Mapping[str, Any]) -> np.ndarray: ...
+
+
+@runtime_checkable
 class TrainableConfig(Protocol):
     """What the trainer needs from an imitation agent's config (a dataclass).
 

@@ -91,7 +91,8 @@ class RemoteAgent:
         return frozenset(self.metadata.get("requires", ()))
 
     @property
-    def chunk_size(self) -> int:
+    def actions_per_call(self) -> int:
+        """Actions per :meth:`act_chunk` (the server's ``chunk_size``)."""
         return int(self.metadata.get("chunk_size", 1))
 
     def reset(self, seed: int | None = None) -> None:

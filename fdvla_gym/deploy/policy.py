@@ -3,12 +3,10 @@
 The chunk rule (:func:`agent_chunk`) is shared by the policy server and the local executor, so an
 agent gives the same actions locally and remotely:
 
-1. the agent has ``act_chunk(obs)``: that chunk;
-2. the agent has ``predict_chunk(obs)`` (the VLA family): its first ``config.n_action_steps``
-   actions, clipped to [-1, 1] (exactly the actions ``act`` would pop from its own queue);
-   with temporal ensembling (``config.temporal_ensemble_coeff`` set) ``act(obs)`` as a chunk of
-   one: the agent's own ensembler averages the overlapping chunks, as in evaluation;
-3. otherwise ``act(obs)`` as a chunk of one.
+a :class:`~fdvla_gym.agents.base.ChunkedAgent` (the VLA family, a remote agent) gives its
+``act_chunk(obs)`` (the VLA family: its first ``n_action_steps`` actions, exactly those ``act``
+would pop from its own queue; with temporal ensembling the ensembled action, a chunk of one);
+any other agent ``act(obs)`` as a chunk of one.
 """
 
 from __future__ import annotations
@@ -21,19 +19,18 @@ import numpy as np
 
 from fdvla_gym import spec
 from fdvla_gym.agent_env import agent_image_size, checkpoint_dir, joint_torque_for, obs_mode_for
+from fdvla_gym.agents.base import ChunkedAgent
 
 SCHEMA_VERSION = 1
 PRIVILEGED_ENV = "privileged:env"
 
 
 def agent_chunk(agent: Any, obs: Mapping[str, Any]) -> np.ndarray:
-    """The agent's next actions for ``obs`` as a ``(T, ACTION_DIM)`` float32 array, T >= 1."""
-    if hasattr(agent, "act_chunk"):
+    """The agent's next actions for ``obs`` as a ``(T, ACTION_DIM)`` float32 array, T >= 1:
+    ``act_chunk(obs)`` for a :class:`~fdvla_gym.agents.base.ChunkedAgent`, else ``act(obs)``
+    as a chunk of one."""
+    if isinstance(agent, ChunkedAgent):
         chunk = np.asarray(agent.act_chunk(obs), dtype=np.float32)
-    elif hasattr(agent, "predict_chunk") and not _ensembles(agent):
-        chunk = np.asarray(agent.predict_chunk(obs), dtype=np.float32)
-        n = chunk_length(agent)
-        chunk = np.clip(chunk[:n], -1.0, 1.0)
     else:
         chunk = np.asarray(agent.act(obs), dtype=np.float32)[None]
     if chunk.ndim != 2 or chunk.shape[0] < 1 or chunk.shape[1] != spec.ACTION_DIM:
@@ -44,18 +41,10 @@ def agent_chunk(agent: Any, obs: Mapping[str, Any]) -> np.ndarray:
     return chunk
 
 
-def _ensembles(agent: Any) -> bool:
-    return getattr(getattr(agent, "config", None), "temporal_ensemble_coeff", None) is not None
-
-
 def chunk_length(agent: Any) -> int:
     """How many actions :func:`agent_chunk` returns per call (1 for one-step agents and for
     temporal ensembling)."""
-    if not (hasattr(agent, "act_chunk") or hasattr(agent, "predict_chunk")) or _ensembles(agent):
-        return 1
-    config = getattr(agent, "config", None)
-    n = getattr(config, "n_action_steps", None) or getattr(config, "chunk_size", None)
-    return int(n) if n else 1
+    return int(agent.actions_per_call) if isinstance(agent, ChunkedAgent) else 1
 
 
 def observation_spec(agent: Any) -> dict[str, Any]:

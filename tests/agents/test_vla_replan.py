@@ -65,6 +65,22 @@ def test_receding_horizon_executes_the_first_k_actions_of_each_chunk():
     assert made == [0, 1, 2]
 
 
+def test_a_chunk_for_deploy_is_the_k_actions_act_would_execute():
+    """``act_chunk`` (what deploy sends) gives the same k actions, clipped, as k ``act`` calls."""
+    from fdvla_gym.agents.base import ChunkedAgent
+
+    local, served = (agents.make("smolvla", preset="tiny", chunk_size=6, n_action_steps=4)
+                     for _ in range(2))  # fmt: skip
+    for agent in (local, served):
+        agent.predict_chunk, _ = hand_chunks(6, scale=0.3)  # rows past 1 are clipped
+    assert isinstance(served, ChunkedAgent) and served.actions_per_call == 4
+    want = run(local, 8)
+    got = np.concatenate([served.act_chunk(make_obs(i)) for i in (0, 4)])
+    assert got.shape == (8, 7) and got.dtype == np.float32
+    np.testing.assert_array_equal(got, want)
+    assert got.max() == 1.0
+
+
 def test_temporal_ensembler_hand_computed():
     ens = TemporalEnsembler(coeff=0.5, chunk_size=3)
     chunks = [np.array([[10.0 * q + j] for j in range(3)]) for q in range(4)]

@@ -32,6 +32,13 @@ class ChunkPolicy:
     def reset(self, seed=None) -> None:
         pass
 
+    @property
+    def actions_per_call(self) -> int:
+        return self.n
+
+    def act(self, obs):
+        raise AssertionError("the executor asks a chunked agent for chunks")
+
     def act_chunk(self, obs):
         if self.gate is not None:
             self.gate.wait(5)

@@ -196,6 +196,8 @@ def test_deployed_episodes_are_recorded_as_a_lerobot_v3_dataset(tmp_path):
 
 
 class _SlowChunks(_Quick):
+    actions_per_call = 3
+
     def act_chunk(self, obs):
         time.sleep(0.3)
         return np.full((3, spec.ACTION_DIM), 0.1, np.float32)

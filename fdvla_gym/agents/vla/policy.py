@@ -498,6 +498,20 @@ class VLAAgent(ImitationAgent):
             self._queue.extend(chunk[: self.config.n_action_steps])
         return np.clip(self._queue.popleft(), -1.0, 1.0).astype(np.float32)
 
+    @property
+    def actions_per_call(self) -> int:
+        """Actions :meth:`act_chunk` returns: ``n_action_steps`` (1 with temporal ensembling)."""
+        return 1 if self._ensembler is not None else int(self.config.n_action_steps)
+
+    def act_chunk(self, obs: Mapping[str, Any]) -> np.ndarray:
+        """The next ``(actions_per_call, 7)`` actions in [-1, 1] for ``obs``: those ``act``
+        would queue from a fresh chunk (with temporal ensembling, ``act(obs)`` as a chunk of
+        one: the ensembler averages the overlapping chunks, as in evaluation)."""
+        if self._ensembler is not None:
+            return self.act(obs)[None]
+        chunk = self.predict_chunk(obs)[: self.actions_per_call]
+        return np.clip(chunk, -1.0, 1.0).astype(np.float32)
+
     # ------------------------------------------------------------------ checkpoints
     def save(self, directory: str | Path) -> Path:
         """Write model.safetensors, stats.json and config.json (:func:`save_checkpoint`)."""
