@@ -80,7 +80,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             out,
             seed=args.seed,
             progress=not args.quiet,
-            save_every=args.save_every,
+            save_every=args.save_every or 5000,
             overwrite=args.overwrite,
         )
         print(f"saved {args.agent} checkpoint to {out}")
@@ -103,7 +103,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
         seed=args.seed,
         progress=not args.quiet,
         overwrite=args.overwrite,
-        **{k: v for k in ("keep_last", "keep_every") if (v := getattr(args, k)) is not None},
+        **{
+            k: v
+            for k in ("save_every", "keep_last", "keep_every")
+            if (v := getattr(args, k)) is not None
+        },
     )
     result.pop("agent", None)  # the live object; the checkpoint path says where it is
     print(json.dumps(result, indent=2, default=str))
@@ -316,8 +320,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--save-every",
         type=POSITIVE,
-        default=5000,
-        help="RL agents: rewrite the checkpoint every N timesteps (it is also saved on Ctrl-C)",
+        default=None,
+        help="imitation agents: checkpoint every N optimizer steps (default: the preset's); "
+        "RL agents: rewrite the checkpoint every N timesteps (default 5000; it is also saved "
+        "on Ctrl-C)",
     )
     p.add_argument("--out", help="checkpoint directory")
     p.add_argument(

@@ -61,12 +61,15 @@ def test_collect_train_eval_round_trip(dataset, tmp_path):
         "smoke",
         "--steps",
         2,
+        "--save-every",
+        1,
         "--out",
         run,
         "--quiet",
     )
     checkpoints = sorted(p.parent for p in run.rglob("config.json"))
-    assert checkpoints, "training wrote no checkpoint"
+    # --save-every applies to imitation agents too (the smoke preset's own is every 5 steps)
+    assert [p.parent.name for p in checkpoints] == ["000001", "000002"]
     proc = run_cli("eval", "--agent", checkpoints[-1], "--task", "PressButton", "--episodes", 1,
                    "--image-size", 32, "--force-sensor", "none", "--out", tmp_path / "eval")  # fmt: skip
     assert "95% CI" in proc.stdout
