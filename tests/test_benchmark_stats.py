@@ -117,22 +117,22 @@ def test_report_of_two_seed_cells_and_paired_differences(tmp_path):
 
 
 def test_the_report_holds_the_presets_seeds_of_each_family(tmp_path):
-    """A family the preset trains on one seed (pi0 at cpu) is reported on that seed only, and
+    """A family the preset trains on one seed (dp3 at cpu) is reported on that seed only, and
     cells written under another seed list are still this preset's cells."""
-    assert PRESETS["cpu"].seeds_for("pi0") == (0,) and PRESETS["cpu"].seeds_for("fdvla") == (0, 1)
-    cells = [_cell("pi0", _exactly(20), seed=0), _cell("pi0", _exactly(90), seed=1)]
+    assert PRESETS["cpu"].seeds_for("dp3") == (0,) and PRESETS["cpu"].seeds_for("fdvla") == (0, 1)
+    cells = [_cell("dp3", _exactly(20), seed=0), _cell("dp3", _exactly(90), seed=1)]
     cells += [_cell("fdvla", _exactly(50), seed=s) for s in (0, 1)]
     for cell in cells:  # recorded by a version whose protocol listed the seeds
-        cell["benchmark_protocol"] |= {"train_seeds": [0, 1], "family_seeds": [["dp3", [0]]]}
+        cell["benchmark_protocol"] |= {"train_seeds": [0, 1], "family_seeds": [["dp3", [0]], ["pi0", [0]]]}
     _write_cells(tmp_path, cells)
     summary = run_benchmark(
         "cpu", tmp_path, tasks=["PressButton"], progress=False, report_only=True
     )
     rows = {r["agent"]: r for r in summary["tables"]["main"]}
-    assert rows["pi0"]["cells"]["PressButton"]["rate"] == pytest.approx(0.2)
+    assert rows["dp3"]["cells"]["PressButton"]["rate"] == pytest.approx(0.2)
     assert rows["fdvla"]["cells"]["PressButton"]["rate"] == pytest.approx(0.5)
     md = (tmp_path / "benchmark.md").read_text()
-    assert "| pi0 | – | 1 | 20/100 (20%" in md and "| fdvla | – | 2 | 50% (" in md
+    assert "| dp3 | – | 1 | 20/100 (20%" in md and "| fdvla | – | 2 | 50% (" in md
 
 
 def test_paper_preset_reports_the_papers_30_episodes_and_a_100_episode_column(tmp_path):
