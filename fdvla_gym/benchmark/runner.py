@@ -32,16 +32,18 @@ AGENT_GROUPS: dict[str, tuple[str, ...]] = {
 }
 AGENT_GROUPS["all"] = (*AGENT_GROUPS["reference"], *AGENT_GROUPS["learned"])
 
-# measured on this 2-core machine, one core per job, the other core busy (cpu preset, the
-# benchmark's own train cells): minutes per training, seconds per evaluation episode. Training:
-# fdvla ~11 min, smolvla_force ~14, smolvla ~19, pi0 (1.2 M parameters) ~51, DP3 ~40. An episode
-# with replanning every 5 actions: 1-3.5 s for a VLA, scripted experts 0.2-0.7 s (the looking,
-# retrying blind ones 0.3-2.3 s).
-CPU_COST = {"train_min": {"dp3": 40.0, "pi0": 51.0, "pi0_force": 51.0, "smolvla": 19.0,
-                          "smolvla_force": 14.0, "fdvla": 11.0, "fdvla_force_token": 11.0},
+# measured on this 2-core machine in the benchmark's own cells (cpu preset, one core per job,
+# the other core running a job too): minutes per training, seconds per evaluation episode.
+# Training: pi0 (1.2 M parameters) ~20 min, DP3 ~44, fdvla_force_token ~8; fdvla, smolvla and
+# smolvla_force were measured with a third process on the cores (~0.5x as long without: pi0
+# took 51 min then), so their costs here are upper bounds. An episode with replanning every 5
+# actions: 0.8-2.1 s for a VLA, 2.6-8.2 s for DP3, the experts and random 0.03-0.4 s; each
+# evaluation cell also starts its worker processes and envs (~10 s).
+CPU_COST = {"train_min": {"dp3": 44.0, "pi0": 20.0, "pi0_force": 20.0, "smolvla": 19.0,
+                          "smolvla_force": 14.0, "fdvla": 11.0, "fdvla_force_token": 8.0},
             "train_min_vla": 15.0,
-            "episode_s": {"dp3": 4.0, "scripted": 0.5, "scripted_blind": 1.2, "random": 0.8},
-            "episode_s_vla": 3.0, "collect_min": 2.0}  # fmt: skip
+            "episode_s": {"dp3": 4.7, "scripted": 0.15, "scripted_blind": 0.2, "random": 0.2},
+            "episode_s_vla": 1.5, "cell_s": 10.0, "collect_min": 2.0}  # fmt: skip
 
 
 def _train_minutes(agent: str) -> float:
@@ -93,7 +95,7 @@ def expected_minutes(
         agent = job["agent"]
         episode_s = CPU_COST["episode_s"].get(agent, CPU_COST["episode_s_vla"])
         modes = 1 + 2 * (agent in cfg.generalisation_agents and job["kind"] == "agent")
-        evaluation += modes * cfg.episodes * episode_s / 60
+        evaluation += modes * (cfg.episodes * episode_s + CPU_COST["cell_s"]) / 60
         if job["kind"] == "agent":
             train += _train_minutes(agent)
     if any(a not in AGENT_GROUPS["reference"] for a in agents):
