@@ -49,17 +49,19 @@ def summarise(log: dict[str, np.ndarray]) -> dict[str, Any] | None:
 
 
 def collect(results: Path) -> list[dict[str, Any]]:
-    """One row per training run under ``results/checkpoints`` (agent, task, seed, summary)."""
+    """One row per training run under ``results/checkpoints`` (agent, task, seed, summary;
+    ``"log"``: its columns, for the plot)."""
     rows = []
     for path in sorted((results / "checkpoints").glob("*/*/seed*/train_log.csv")):
         agent, task, seed = path.parts[-4], path.parts[-3], int(path.parts[-2][4:])
-        summary = summarise(read_log(path))
+        log = read_log(path)
+        summary = summarise(log)
         if summary:
-            rows.append({"agent": agent, "task": task, "seed": seed, **summary})
+            rows.append({"agent": agent, "task": task, "seed": seed, **summary, "log": log})
     return rows
 
 
-def plot(results: Path, rows: list[dict[str, Any]], path: Path) -> None:
+def plot(rows: list[dict[str, Any]], path: Path) -> None:
     """Loss (log scale) against step, one panel per task, one line per run."""
     import matplotlib
 
@@ -70,8 +72,7 @@ def plot(results: Path, rows: list[dict[str, Any]], path: Path) -> None:
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         for r in (r for r in rows if r["task"] == task):
-            log = read_log(results / "checkpoints" / r["agent"] / task / f"seed{r['seed']}" /
-                           "train_log.csv")  # fmt: skip
+            log = r["log"]
             ax.plot(
                 log["step"],
                 log.get("loss_flow", log["loss"]),
@@ -98,8 +99,9 @@ def main() -> None:
     if not rows:
         raise SystemExit(f"no train_log.csv under {args.results / 'checkpoints'}")
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "training_curves.json").write_text(json.dumps(rows, indent=1))
-    plot(args.results, rows, args.out / "training_curves.png")
+    table = [{k: v for k, v in r.items() if k != "log"} for r in rows]
+    (args.out / "training_curves.json").write_text(json.dumps(table, indent=1))
+    plot(rows, args.out / "training_curves.png")
     print(
         "| agent | task | seed | steps | action loss first 10% | last 10% | last/first | FDM explains | train s |"
     )

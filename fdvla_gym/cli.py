@@ -80,8 +80,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             out,
             seed=args.seed,
             progress=not args.quiet,
-            save_every=args.save_every or 5000,
             overwrite=args.overwrite,
+            **({"save_every": args.save_every} if args.save_every else {}),  # else train_rl's
         )
         print(f"saved {args.agent} checkpoint to {out}")
         return 0

@@ -123,7 +123,10 @@ def test_the_report_holds_the_presets_seeds_of_each_family(tmp_path):
     cells = [_cell("dp3", _exactly(20), seed=0), _cell("dp3", _exactly(90), seed=1)]
     cells += [_cell("fdvla", _exactly(50), seed=s) for s in (0, 1)]
     for cell in cells:  # recorded by a version whose protocol listed the seeds
-        cell["benchmark_protocol"] |= {"train_seeds": [0, 1], "family_seeds": [["dp3", [0]], ["pi0", [0]]]}
+        cell["benchmark_protocol"] |= {
+            "train_seeds": [0, 1],
+            "family_seeds": [["dp3", [0]], ["pi0", [0]]],
+        }
     _write_cells(tmp_path, cells)
     summary = run_benchmark(
         "cpu", tmp_path, tasks=["PressButton"], progress=False, report_only=True

@@ -251,8 +251,9 @@ def _summarise(
     cells = [c for c in load_cells(out / "cells", protocol_of(preset), "eval")
              if c.get("seed", 0) in cfg.seeds_for(c["agent"])]  # the preset's seeds only  # fmt: skip
     # a reference cell of older task, env or expert code is not this code's number
-    stale = sorted(f"{c['agent']}/{c['task']}" for c in cells if reference_is_stale(c))
-    cells = [c for c in cells if not reference_is_stale(c)]
+    is_stale = [reference_is_stale(c) for c in cells]
+    stale = sorted(f"{c['agent']}/{c['task']}" for c, s in zip(cells, is_stale) if s)
+    cells = [c for c, s in zip(cells, is_stale) if not s]
     outcomes = report.Outcomes(cells)
     failures = [read_json(p) for p in sorted((out / "failures").glob("*.json"))]
     return {
