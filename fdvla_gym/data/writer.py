@@ -315,9 +315,36 @@ class LeRobotV3Writer:
         return self
 
     def _resume(self) -> None:
+        """Reopen a committed dataset for appending: check it matches the requested recording,
+        drop whatever an interrupted save left past the commit point (``info.json``), and rewrite
+        the metadata from what is committed."""
         from fdvla_gym.data.reader import read_episode_rows, read_info, read_tasks
 
         info = read_info(self.root)
+        self._check_compatible(info)
+        self.extra_info = dict(info.get("fdvla_gym") or {})
+        total_eps = int(info["total_episodes"])
+        self._total_frames = int(info["total_frames"])
+        # Leftover temp files of an interrupted atomic write.
+        for tmp in self.root.rglob(f"*{TMP_SUFFIX}"):
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+        rows, ep_stats, n_rows_on_disk = read_episode_rows(self.root, self.features, total_eps)
+        self._episodes, self._episode_stats = rows, ep_stats
+        tasks = read_tasks(self.root, int(info.get("total_tasks", 0)))
+        self._tasks = {t: i for i, t in enumerate(tasks)}
+        self._drop_orphan_data_files()
+        if rows:
+            self._reopen_last_data_file()
+        # Rewrite the metadata without anything past the commit point.
+        if n_rows_on_disk != len(rows):
+            self._write_episodes_table()
+        self._write_tasks()
+        self._write_stats()
+        self._write_info()
+
+    def _check_compatible(self, info: Mapping[str, Any]) -> None:
+        """Raise :class:`DatasetError` naming every way ``info`` differs from this recording."""
         problems = []
         if info.get("fps") != self.fps:
             problems.append(f"fps {info.get('fps')} != {self.fps}")
@@ -341,56 +368,47 @@ class LeRobotV3Writer:
                 f"cannot append to {self.root}: incompatible with the requested recording: "
                 + "; ".join(problems)
             )
-        self.extra_info = dict(info.get("fdvla_gym") or {})
-        total_eps = int(info["total_episodes"])
-        total_frames = int(info["total_frames"])
 
-        # Leftover temp files of an interrupted atomic write.
-        for tmp in self.root.rglob(f"*{TMP_SUFFIX}"):
-            with contextlib.suppress(OSError):
-                tmp.unlink()
+    def _last_committed_file(self) -> tuple[int, int]:
+        """(chunk, file) of the last committed episode's data file; (-1, -1) when none."""
+        if not self._episodes:
+            return (-1, -1)
+        last = self._episodes[-1]
+        return (last["data/chunk_index"], last["data/file_index"])
 
-        rows, ep_stats, n_rows_on_disk = read_episode_rows(self.root, self.features, total_eps)
-        self._episodes, self._episode_stats = rows, ep_stats
-        self._total_frames = total_frames
-        tasks = read_tasks(self.root, int(info.get("total_tasks", 0)))
-        self._tasks = {t: i for i, t in enumerate(tasks)}
-
-        last_pos = (-1, -1)
-        if rows:
-            last_pos = (rows[-1]["data/chunk_index"], rows[-1]["data/file_index"])
-            self._chunk, self._file = last_pos
-        # Data files past the last committed one are orphans of an interrupted save.
+    def _drop_orphan_data_files(self) -> None:
+        """Delete data files past the last committed one: orphans of an interrupted save."""
+        last_pos = self._last_committed_file()
         pattern = re.compile(r"chunk-(\d{3})/file-(\d{3})\.parquet$")
         for path in sorted((self.root / "data").rglob("*.parquet")):
             m = pattern.search(path.relative_to(self.root).as_posix())
             if m and (int(m.group(1)), int(m.group(2))) > last_pos:
                 path.unlink()
-        if rows:
-            path = self.root / DATA_PATH.format(chunk_index=self._chunk, file_index=self._file)
-            table = pq.read_table(path)
-            keep = pc.less(table["index"], pa.scalar(total_frames, pa.int64()))
-            if not pc.all(keep).as_py():
-                table = table.filter(keep)
-                atomic_write(path, lambda tmp: pq.write_table(table, tmp))
-            self._file_tables = [table]
-            first = rows[-1]["dataset_from_index"]
-            for row in reversed(rows):
-                if (row["data/chunk_index"], row["data/file_index"]) != last_pos:
-                    break
-                first = row["dataset_from_index"]
-            idx = table["index"].to_numpy()
-            if idx.size == 0 or idx[0] != first or idx[-1] != total_frames - 1:
-                raise DatasetError(
-                    f"{path} does not hold the frames {first}..{total_frames - 1} that "
-                    f"{INFO_PATH} and the episodes table claim"
-                )
-        # Rewrite the metadata without anything past the commit point.
-        if n_rows_on_disk != len(rows):
-            self._write_episodes_table()
-        self._write_tasks()
-        self._write_stats()
-        self._write_info()
+
+    def _reopen_last_data_file(self) -> None:
+        """Load the last committed data file to append to, cut rows past ``total_frames``, and
+        check it holds exactly the frames the episodes table says it does."""
+        last_pos = self._last_committed_file()
+        self._chunk, self._file = last_pos
+        total_frames = self._total_frames
+        path = self.root / DATA_PATH.format(chunk_index=self._chunk, file_index=self._file)
+        table = pq.read_table(path)
+        keep = pc.less(table["index"], pa.scalar(total_frames, pa.int64()))
+        if not pc.all(keep).as_py():
+            table = table.filter(keep)
+            atomic_write(path, lambda tmp: pq.write_table(table, tmp))
+        self._file_tables = [table]
+        first = self._episodes[-1]["dataset_from_index"]
+        for row in reversed(self._episodes):
+            if (row["data/chunk_index"], row["data/file_index"]) != last_pos:
+                break
+            first = row["dataset_from_index"]
+        idx = table["index"].to_numpy()
+        if idx.size == 0 or idx[0] != first or idx[-1] != total_frames - 1:
+            raise DatasetError(
+                f"{path} does not hold the frames {first}..{total_frames - 1} that "
+                f"{INFO_PATH} and the episodes table claim"
+            )
 
     # -- state
 
