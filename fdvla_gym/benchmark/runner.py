@@ -33,15 +33,15 @@ AGENT_GROUPS: dict[str, tuple[str, ...]] = {
 AGENT_GROUPS["all"] = (*AGENT_GROUPS["reference"], *AGENT_GROUPS["learned"])
 
 # measured on this 2-core machine in the benchmark's own cells (cpu preset, one core per job,
-# the other core running a job too): minutes per training, seconds per evaluation episode.
-# Training: pi0 (1.2 M parameters) ~20 min, DP3 ~44, fdvla_force_token ~8; fdvla, smolvla and
-# smolvla_force were measured with a third process on the cores (~0.5x as long without: pi0
-# took 51 min then), so their costs here are upper bounds. An episode with replanning every 5
-# actions: 0.8-2.1 s for a VLA, 2.6-8.2 s for DP3, the experts and random 0.03-0.4 s; each
+# the other core running a job too; medians of the trainings run without a third process):
+# minutes per training, seconds per evaluation episode. Training: smolvla / smolvla_force
+# 7.4-7.6 min, fdvla 9.8-12.0, fdvla_force_token 8.0-12.8, pi0 (1.2 M parameters) 19.2-20.0,
+# pi0_force 20.2-25.9, DP3 44.5-52.2. An episode with replanning every 5 actions: 0.7-3.5 s
+# for a VLA (median ~1.5), 2.6-8.2 s for DP3, the experts and random 0.03-0.4 s; each
 # evaluation cell also starts its worker processes and envs (~10 s).
-CPU_COST = {"train_min": {"dp3": 44.0, "pi0": 20.0, "pi0_force": 20.0, "smolvla": 19.0,
-                          "smolvla_force": 14.0, "fdvla": 11.0, "fdvla_force_token": 8.0},
-            "train_min_vla": 15.0,
+CPU_COST = {"train_min": {"dp3": 48.0, "pi0": 20.0, "pi0_force": 22.0, "smolvla": 8.0,
+                          "smolvla_force": 8.0, "fdvla": 11.0, "fdvla_force_token": 10.0},
+            "train_min_vla": 10.0,
             "episode_s": {"dp3": 4.7, "scripted": 0.15, "scripted_blind": 0.2, "random": 0.2},
             "episode_s_vla": 1.5, "cell_s": 10.0, "collect_min": 2.0}  # fmt: skip
 
