@@ -148,6 +148,31 @@ class CleanWhiteboardTask(Task):
     # ------------------------------------------------------------------ randomisation
 
     def reset(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        # the draws' order is part of the seed -> episode contract: board, marks, start
+        self._place_board(rng)
+        n_strokes = int(rng.integers(2, 5))
+        self._draw_marks(rng, n_strokes)
+        self._reset_contact_state()
+        x, y = self.board_xy
+        self.params = {
+            "board_x": x,
+            "board_y": y,
+            "surface_z": self.surface_z,
+            "surface_offset": self.surface_z - NOMINAL_SURFACE_Z,
+            "n_strokes": float(n_strokes),
+            "mount_stiffness": 1.0 / self.mount_compliance,
+            "mount_gradient_x": float(self.mount_gradient[0]),
+            "mount_gradient_y": float(self.mount_gradient[1]),
+            "surface_slope_x": float(self.surface_slope[0]),
+            "surface_slope_y": float(self.surface_slope[1]),
+        }
+        start = np.array(
+            [x + rng.uniform(-0.08, 0.08), y + rng.uniform(-0.1, 0.1), rng.uniform(0.17, 0.24)]
+        )
+        return start, DOWN_QUAT.copy()
+
+    def _place_board(self, rng: np.random.Generator) -> None:
+        """Draw the board's pose, height, tilt and hidden mount, and put the board there."""
         x = rng.uniform(0.42, 0.48)
         y = rng.uniform(-0.06, 0.06)
         surface = NOMINAL_SURFACE_Z + rng.uniform(-SURFACE_Z_RANGE, SURFACE_Z_RANGE)
@@ -166,7 +191,10 @@ class CleanWhiteboardTask(Task):
         self.sim.release_joint(self.board, 0)
         self._set_stalled(False)
         self.board_deflection = 0.0
-        n_strokes = int(rng.integers(2, 5))
+
+    def _draw_marks(self, rng: np.random.Generator, n_strokes: int) -> None:
+        """Scribble ``n_strokes`` strokes of marks on the board, one colour per stroke, each mark
+        turned along its stroke and lying in the tilted board plane."""
         self.mark_pos = self._scribble(rng, n_strokes)
         self.erased = np.zeros(N_MARKS, dtype=bool)
         self.wiped_m = np.zeros(N_MARKS)
@@ -194,28 +222,15 @@ class CleanWhiteboardTask(Task):
         for i, body in enumerate(self.marks):
             # restoreState does not restore colours: set them every episode
             self.sim.set_color(body, -1, self.mark_rgba[i])
+
+    def _reset_contact_state(self) -> None:
+        """Zero the normal-force average, its peak and the cached mount stiffness."""
         self.normal_force = 0.0
         self.max_normal_force = 0.0
         self._physics_count = 0
         self._force_history = np.zeros(FORCE_AVERAGE_STEPS)
         self._force_sum = 0.0
         self._mount_stiffness = None
-        self.params = {
-            "board_x": x,
-            "board_y": y,
-            "surface_z": self.surface_z,
-            "surface_offset": self.surface_z - NOMINAL_SURFACE_Z,
-            "n_strokes": float(n_strokes),
-            "mount_stiffness": 1.0 / self.mount_compliance,
-            "mount_gradient_x": float(self.mount_gradient[0]),
-            "mount_gradient_y": float(self.mount_gradient[1]),
-            "surface_slope_x": float(self.surface_slope[0]),
-            "surface_slope_y": float(self.surface_slope[1]),
-        }
-        start = np.array(
-            [x + rng.uniform(-0.08, 0.08), y + rng.uniform(-0.1, 0.1), rng.uniform(0.17, 0.24)]
-        )
-        return start, DOWN_QUAT.copy()
 
     def _scribble(self, rng: np.random.Generator, n_strokes: int) -> np.ndarray:
         """(N_MARKS, 3) world positions of marks along ``n_strokes`` smooth random strokes."""
@@ -462,67 +477,84 @@ class CleanWhiteboardExpert(Expert):
 
     def act(self, obs: dict) -> np.ndarray:
         task: CleanWhiteboardTask = self.task
-        robot = task.robot
-        tcp, _ = robot.tcp_pose()
         if self.phase in ("wipe", "revisit") and task.is_success():
             self.phase = "lift"
-        if self.phase == "approach":
-            first = self.waypoints[0] if self.waypoints else task.board_xy
-            above = np.array([first[0], first[1], self.hover_z])
-            action = self.move_toward(above, self.speed)
-            if (
-                np.linalg.norm(robot.target_pos - above) < 0.002
-                and np.linalg.norm(tcp - above) < 0.004
-            ):
-                self.phase = "tare" if self.use_force else "descend"
-        elif self.phase == "tare":  # hold still and zero the sensor (UR's "zero F/T sensor")
-            action = self.move_toward(robot.target_pos, 0.0)
-            self.tare_steps += 1
-            if self.tare_steps >= 2:
-                self.tare = np.asarray(task.sensor.measured_window(), dtype=float).mean(axis=0)
-                self.phase = "descend"
-        elif self.phase == "descend":
-            goal = robot.target_pos.copy()
-            if self.use_force:
-                # fast down to just above the visible surface, then feel for it
-                near = task.surface_z + 0.005
-                goal[2] -= 0.006 if goal[2] > near else self.feel_speed
-                action = self.move_toward(goal, 0.006)
-                push = self.push_force()
-                if self._touch is None and push > 1.0:
-                    self._touch = (float(robot.target_pos[2]), push)
-                if push > 3.0:
-                    self._set_gain(float(robot.target_pos[2]), push)
-                    self.z_cmd = robot.target_pos[2]
-                    self.phase = "wipe"
-            else:
-                goal[2] = self.blind_press_z
-                action = self.move_toward(goal, 0.003)
-                if abs(robot.target_pos[2] - goal[2]) < 1e-3:
-                    self.z_cmd = self.blind_press_z
-                    self.phase = "wipe"
-        elif self.phase in ("wipe", "revisit"):
-            if self.use_force:
-                error = self.push_force() - self.force_target
-                step = np.clip(self.gain * error, -0.001, 0.001)
-                self.z_cmd += step
-            waypoint = self._current_waypoint()
-            if waypoint is None:
-                self.phase = "lift"
-                return self.orientation_hold(self.move_toward(robot.target_pos, 0.0))
-            goal = np.array([waypoint[0], waypoint[1], self.z_cmd])
-            lateral = goal[:2] - robot.target_pos[:2]
-            action = self.move_toward(np.array([*robot.target_pos[:2], goal[2]]), 0.004)
-            dist = np.linalg.norm(lateral)
-            if dist > 1e-9:
-                move = lateral * min(1.0, self.wipe_speed / dist)
-                action[:2] = move / robot.max_translation_m
-            if dist < 1e-3 and np.linalg.norm(tcp[:2] - waypoint) < 0.006:
-                self.wp_index += 1
-        else:  # lift off and stay clear
-            above = np.array([tcp[0], tcp[1], self.hover_z])
-            action = self.move_toward(above, self.speed)
-        return self.orientation_hold(np.clip(action, -1.0, 1.0))
+        step = {"approach": self._approach, "tare": self._tare, "descend": self._descend,
+                "wipe": self._wipe, "revisit": self._wipe}.get(self.phase, self._lift)  # fmt: skip
+        return self.orientation_hold(np.clip(step(), -1.0, 1.0))
+
+    def _approach(self) -> np.ndarray:
+        """Move above the first waypoint; then tare (force) or descend (blind)."""
+        robot = self.task.robot
+        tcp, _ = robot.tcp_pose()
+        first = self.waypoints[0] if self.waypoints else self.task.board_xy
+        above = np.array([first[0], first[1], self.hover_z])
+        action = self.move_toward(above, self.speed)
+        if np.linalg.norm(robot.target_pos - above) < 0.002 and np.linalg.norm(tcp - above) < 0.004:
+            self.phase = "tare" if self.use_force else "descend"
+        return action
+
+    def _tare(self) -> np.ndarray:
+        """Hold still and zero the sensor (UR's "zero F/T sensor")."""
+        robot = self.task.robot
+        action = self.move_toward(robot.target_pos, 0.0)
+        self.tare_steps += 1
+        if self.tare_steps >= 2:
+            self.tare = np.asarray(self.task.sensor.measured_window(), dtype=float).mean(axis=0)
+            self.phase = "descend"
+        return action
+
+    def _descend(self) -> np.ndarray:
+        """Force: fast down to just above the visible surface, then feel for it until the push
+        shows contact. Blind: straight down to the press depth."""
+        task, robot = self.task, self.task.robot
+        goal = robot.target_pos.copy()
+        if not self.use_force:
+            goal[2] = self.blind_press_z
+            action = self.move_toward(goal, 0.003)
+            if abs(robot.target_pos[2] - goal[2]) < 1e-3:
+                self.z_cmd = self.blind_press_z
+                self.phase = "wipe"
+            return action
+        near = task.surface_z + 0.005
+        goal[2] -= 0.006 if goal[2] > near else self.feel_speed
+        action = self.move_toward(goal, 0.006)
+        push = self.push_force()
+        if self._touch is None and push > 1.0:
+            self._touch = (float(robot.target_pos[2]), push)
+        if push > 3.0:
+            self._set_gain(float(robot.target_pos[2]), push)
+            self.z_cmd = robot.target_pos[2]
+            self.phase = "wipe"
+        return action
+
+    def _wipe(self) -> np.ndarray:
+        """Stroke toward the current waypoint at the commanded height (force: regulated by the
+        integral law); lift once no waypoint is left."""
+        robot = self.task.robot
+        tcp, _ = robot.tcp_pose()
+        if self.use_force:
+            error = self.push_force() - self.force_target
+            self.z_cmd += np.clip(self.gain * error, -0.001, 0.001)
+        waypoint = self._current_waypoint()
+        if waypoint is None:
+            self.phase = "lift"
+            return self.move_toward(robot.target_pos, 0.0)
+        goal = np.array([waypoint[0], waypoint[1], self.z_cmd])
+        lateral = goal[:2] - robot.target_pos[:2]
+        action = self.move_toward(np.array([*robot.target_pos[:2], goal[2]]), 0.004)
+        dist = np.linalg.norm(lateral)
+        if dist > 1e-9:
+            move = lateral * min(1.0, self.wipe_speed / dist)
+            action[:2] = move / robot.max_translation_m
+        if dist < 1e-3 and np.linalg.norm(tcp[:2] - waypoint) < 0.006:
+            self.wp_index += 1
+        return action
+
+    def _lift(self) -> np.ndarray:
+        """Lift off and stay clear."""
+        tcp, _ = self.task.robot.tcp_pose()
+        return self.move_toward(np.array([tcp[0], tcp[1], self.hover_z]), self.speed)
 
     def _set_gain(self, z: float, push: float) -> None:
         """Gain from the compliance between first contact and now (``dz / dF``)."""
