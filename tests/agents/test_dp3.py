@@ -171,6 +171,37 @@ def test_agent_crops_then_downsamples_the_cloud():
         assert kept == {tuple(p) for p in cloud[b][inside[b]].tolist()}
 
 
+def test_fps_cache_samples_each_distinct_training_cloud_once_with_the_same_result(monkeypatch):
+    import fdvla_gym.agents.dp3.policy as policy
+
+    agent = tiny_agent()
+    agent.set_stats(make_stats())
+    batch = make_batch(n=200)  # more points than num_points: FPS runs
+    points = batch["observation.point_cloud"]
+    points[1] = points[0]  # 8 clouds (4 samples x 2 steps), 6 distinct
+    state = batch["observation.state"]
+    sampled = []
+    real_fps = policy.farthest_point_sample_batch
+    monkeypatch.setattr(policy, "farthest_point_sample_batch",
+                        lambda p, *a, **k: sampled.append(len(p)) or real_fps(p, *a, **k))  # fmt: skip
+    first, _ = agent._encoder_inputs(points, state, training=True)
+    again, _ = agent._encoder_inputs(points.clone(), state, training=True)  # next epoch
+    assert sampled == [6]  # the repeat and the second call were served from the cache
+    plain, _ = agent._encoder_inputs(points, state)  # act's path: no cache
+    assert sampled == [6, 8]
+    assert torch.equal(first, plain) and torch.equal(again, plain)
+
+    # a full cache still returns every cloud's exact sample, and stores no more
+    monkeypatch.setattr(policy, "FPS_CACHE_MAX_CLOUDS", 2)
+    full = tiny_agent()
+    full.set_stats(make_stats())
+    capped, _ = full._encoder_inputs(points, state, training=True)
+    assert len(full._fps_cache) == 2 and torch.equal(capped, plain)
+    full.fps_cache = False
+    off, _ = full._encoder_inputs(points, state, training=True)
+    assert torch.equal(off, plain) and sampled[-1] == 8
+
+
 # ----------------------------------------------------------------------------- scheduler
 
 

@@ -21,6 +21,7 @@ cloud are min/max-normalised by the package's one :class:`~fdvla_gym.agents.norm
 
 from __future__ import annotations
 
+import hashlib
 import json
 import warnings
 from collections import deque
@@ -59,6 +60,8 @@ EMA_COUNT_KEY = "ema_meta.n_averaged"
 
 
 # min/max onto [-1, 1] for every feature DP3 reads (a constant dimension is only shifted)
+# sampled training clouds kept by the FPS cache (~6 kB each at 512 points: ~300 MB at most)
+FPS_CACHE_MAX_CLOUDS = 50_000
 NORM_MODES = {STATE_FEATURE: "min_max", ACTION_FEATURE: "min_max", POINT_CLOUD_FEATURE: "min_max"}
 
 
@@ -138,7 +141,13 @@ def make_noise_scheduler(config: DP3Config) -> DDIMScheduler:
 
 
 class DP3Agent(ImitationAgent):
-    """DP3-style point-cloud diffusion policy: an :class:`~fdvla_gym.agents.base.ImitationAgent`."""
+    """DP3-style point-cloud diffusion policy: an :class:`~fdvla_gym.agents.base.ImitationAgent`.
+
+    ``fps_cache`` (default True): ``compute_loss`` farthest-point samples each distinct training
+    cloud once and reuses that exact result when the cloud recurs (FPS is deterministic, so
+    training is bitwise the same; `benchmarks/dp3_train_step.py` measures the time saved).
+    ``act`` never caches: its clouds are new every step.
+    """
 
     name = "dp3"
     requires = frozenset({"point_cloud", "state"})
@@ -159,6 +168,9 @@ class DP3Agent(ImitationAgent):
         self._action_queue: deque[np.ndarray] = deque()
         self._generator = torch.Generator().manual_seed(0)
         self._warned_single_cloud = False
+        # FPS is deterministic: compute_loss samples each distinct training cloud once
+        self.fps_cache = True
+        self._fps_cache: dict[bytes, torch.Tensor] = {}
         self.num_replans = 0  # chunks sampled by ``act`` since construction (diagnostics)
 
     # ------------------------------------------------------------------ EMA
@@ -238,11 +250,11 @@ class DP3Agent(ImitationAgent):
         self.normalizer = Normalizer(kept, NORM_MODES)
         self._has_stats = True
 
-    def prepare_points(self, points: torch.Tensor) -> torch.Tensor:
-        """Raw clouds (B, N, C>=3) -> (B, num_points, 3): optional crop, FPS, optional normalisation.
+    def sample_points(self, points: torch.Tensor) -> torch.Tensor:
+        """Raw clouds (B, N, C>=3) -> (B, num_points, 3): optional crop, then FPS.
 
         Clouds that already have exactly ``num_points`` points (and no crop is configured) are
-        taken as already sampled. Used identically by ``act`` and ``compute_loss``.
+        taken as already sampled. Each cloud's result depends on that cloud alone.
         """
         cfg = self.config
         points = points[..., :3].float()
@@ -251,18 +263,48 @@ class DP3Agent(ImitationAgent):
             points = farthest_point_sample_batch(
                 points, cfg.num_points, mask=mask, start_index=cfg.fps_start_index
             )
-        return self.normalizer.normalize(POINT_CLOUD_FEATURE, points)
+        return points
+
+    def prepare_points(self, points: torch.Tensor) -> torch.Tensor:
+        """Raw clouds (B, N, C>=3) -> (B, num_points, 3): :meth:`sample_points`, then the
+        normaliser. Used identically by ``act`` and ``compute_loss``."""
+        return self.normalizer.normalize(POINT_CLOUD_FEATURE, self.sample_points(points))
+
+    def _sample_points_cached(self, points: torch.Tensor) -> torch.Tensor:
+        """:meth:`sample_points` for training batches, (B, N, C) -> (B, num_points, 3): a cloud
+        whose bytes were sampled before gets that exact result back (a demo frame recurs every
+        epoch), so FPS runs once per distinct cloud. Holds at most FPS_CACHE_MAX_CLOUDS."""
+        clouds = points[..., :3].float().contiguous()
+        keys = [hashlib.blake2b(c.cpu().numpy().tobytes(), digest_size=16).digest() for c in clouds]
+        first: dict[bytes, int] = {}  # each uncached cloud's first position in the batch
+        for i, k in enumerate(keys):
+            if k not in self._fps_cache:
+                first.setdefault(k, i)
+        missing = list(first.values())
+        fresh: dict[bytes, torch.Tensor] = {}
+        if missing:
+            for i, sampled in zip(missing, self.sample_points(clouds[missing])):
+                fresh[keys[i]] = sampled.clone()
+            room = FPS_CACHE_MAX_CLOUDS - len(self._fps_cache)
+            self._fps_cache.update(list(fresh.items())[: max(room, 0)])
+        return torch.stack([self._fps_cache.get(k, fresh.get(k)) for k in keys])
 
     def _encoder_inputs(
-        self, points: torch.Tensor, state: torch.Tensor
+        self, points: torch.Tensor, state: torch.Tensor, training: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Raw points (B, T or 1, N, C), raw state (B, T, D) -> the encoder's inputs: prepared
         points (B, T, num_points, 3) and normalised state (B, T, D).
 
         A single cloud (T = 1) is sampled once and shared by all T observation steps.
+        ``training``: sample through the FPS cache (same result, see :attr:`fps_cache`).
         """
         b, t, n, c = points.shape
-        pts = self.prepare_points(points.reshape(b * t, n, c)).reshape(b, t, -1, 3)
+        flat = points.reshape(b * t, n, c)
+        if training and self.fps_cache:
+            flat = self.normalizer.normalize(POINT_CLOUD_FEATURE, self._sample_points_cached(flat))
+        else:
+            flat = self.prepare_points(flat)
+        pts = flat.reshape(b, t, -1, 3)
         if t == 1 and state.shape[1] > 1:
             pts = pts.expand(-1, state.shape[1], -1, -1)
         return pts, self.normalizer.normalize(STATE_FEATURE, state.float())
@@ -329,7 +371,7 @@ class DP3Agent(ImitationAgent):
         else:
             valid = (~torch.as_tensor(pad).to(device).bool())[:, : cfg.horizon].float()
 
-        pts, norm_state = self._encoder_inputs(points, state)
+        pts, norm_state = self._encoder_inputs(points, state, training=True)
         target_sample = self.normalizer.normalize(ACTION_FEATURE, action)
         noise = torch.randn_like(target_sample)
         timesteps = torch.randint(0, cfg.num_train_timesteps, (action.shape[0],), device=device)
