@@ -29,34 +29,18 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 def _train(data: Path, episodes: int, steps: int, out: Path, cache: bool) -> list[dict]:
     import torch
 
-    from fdvla_gym import agents
     from fdvla_gym.agents.dp3.policy import DP3Agent
-    from fdvla_gym.data import DemoDataset
-    from fdvla_gym.train.entry import dataset_state_names
-    from fdvla_gym.train.loop import train
-    from fdvla_gym.train.presets import agent_kwargs, train_preset
-    from fdvla_gym.train.run_safety import seed_everything
+    from fdvla_gym.train import train_agent
 
     torch.set_num_threads(1)
-    p = train_preset("cpu")
-    kw = agent_kwargs("dp3", p, {})
-    names = dataset_state_names(data)
-    kw.setdefault("state_dim", len(names))
-    kw.setdefault("state_names", names)
-    seed_everything(0)
-    agent = agents.make("dp3", **kw)
-    assert isinstance(agent, DP3Agent)
-    agent.fps_cache = cache
-    request = agent.data_request()
-    dataset = DemoDataset(data, chunk_size=request.chunk_size, n_obs_steps=request.n_obs_steps,
-                          include_point_cloud=True, episodes=list(range(episodes)))  # fmt: skip
-    agent.set_stats(dataset.stats)
-    train(agent, dataset, steps=steps, out_dir=out, seed=0, batch_size=p.batch_size,
-          save_every=steps, log_every=10, progress=False)  # fmt: skip
-    with open(out / "train_log.csv") as f:
+    DP3Agent.fps_cache = cache  # this process trains one agent at a time
+    result = train_agent("dp3", data, preset="cpu", steps=steps, out_dir=out, seed=0,
+                         episodes=list(range(episodes)), save_every=steps, log_every=10,
+                         progress=False)  # fmt: skip
+    with open(result["log"]) as f:
         rows = list(csv.DictReader(f))
-    return [{"step": int(r["step"]), "loss": r["loss"], "samples_per_s": float(r["samples_per_s"]),
-             "frames": len(dataset), "batch_size": p.batch_size} for r in rows]  # fmt: skip
+    return [{"step": int(r["step"]), "loss": r["loss"], "samples_per_s": float(r["samples_per_s"])}
+            for r in rows]  # fmt: skip
 
 
 def main() -> None:
@@ -73,7 +57,11 @@ def main() -> None:
         for cache in (True, False):
             name = "cache" if cache else "no_cache"
             results[name] = _train(args.data, args.episodes, args.steps, Path(tmp) / name, cache)
-    frames, batch = results["cache"][0]["frames"], results["cache"][0]["batch_size"]
+    from fdvla_gym.data import LeRobotV3Dataset
+    from fdvla_gym.train.presets import train_preset
+
+    frames = int(LeRobotV3Dataset(args.data).episodes["length"].iloc[: args.episodes].sum())
+    batch = train_preset("cpu").batch_size
     first_epoch_steps = -(-frames // batch)
     summary = {"data": str(args.data), "episodes": args.episodes, "frames": frames,
                "batch_size": batch, "steps": args.steps, "losses_identical":

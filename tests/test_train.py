@@ -209,10 +209,12 @@ def test_train_agent_builds_dataset_and_agent_from_preset(tmp_path, monkeypatch)
     import fdvla_gym.data
 
     seen = {}
+    episodes_asked = []
 
     class FakeDemoDataset(SyntheticDemos):
         def __init__(self, data_dir, chunk_size, n_obs_steps, **kwargs):
             seen.update(data_dir=data_dir, chunk_size=chunk_size, n_obs_steps=n_obs_steps)
+            episodes_asked.append(kwargs.get("episodes"))
             assert not kwargs.get("include_point_cloud", False)  # VLA agents use no point cloud
             super().__init__(n=8, chunk=chunk_size)
 
@@ -237,6 +239,10 @@ def test_train_agent_builds_dataset_and_agent_from_preset(tmp_path, monkeypatch)
         res["step"] == 2
         and (tmp_path / "run" / "checkpoints" / "last" / "agent" / "model.safetensors").exists()
     )
+    # an episode subset reaches the dataset; the default is every episode
+    train_agent("smolvla_force", tmp_path / "demos", preset="smoke", steps=1, out_dir=tmp_path / "sub",
+                seed=0, progress=False, episodes=[0, 2])  # fmt: skip
+    assert episodes_asked[0] is None and episodes_asked[-1] == [0, 2]
 
 
 def test_a_training_run_directory_loads_as_its_latest_checkpoint(tmp_path):

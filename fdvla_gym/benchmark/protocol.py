@@ -98,7 +98,7 @@ PRESETS: dict[str, BenchmarkPreset] = {
     "smoke": BenchmarkPreset("smoke", demos=2, episodes=2, image_size=32, workers=1,
                              generalisation_agents=("fdvla",), max_episode_steps=40),
     # sized for a 2-core machine (hours; resumable, --jobs 2): 100 episodes, 2 seeds; one for
-    # DP3, too slow for two (~44 min per training in the run; the 7x larger pi0 takes ~20)
+    # DP3, too slow for two (44-52 min per training in the run; the 7x larger pi0 takes ~20)
     "cpu": BenchmarkPreset("cpu", demos=50, episodes=100, image_size=64, workers=2,
                            generalisation_agents=("fdvla", "smolvla"), train_seeds=(0, 1),
                            family_seeds=(("dp3", (0,)),)),

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -71,10 +72,11 @@ def train_agent(
     out_dir: str | Path | None = None,
     resume: bool = False,
     seed: int = 0,
+    episodes: Sequence[int] | None = None,
     **overrides: Any,
 ) -> dict[str, Any]:
-    """Build the dataset (``fdvla_gym.data.DemoDataset``) and the agent for a training preset and
-    train. ``overrides``: training arguments (batch_size, lr, save_every, overwrite, keep_last,
+    """Build the dataset (``fdvla_gym.data.DemoDataset``; ``episodes``: train on these episode
+    indices only, default all) and the agent for a training preset and train. ``overrides``: training arguments (batch_size, lr, save_every, overwrite, keep_last,
     keep_every, ...) or agent config fields (e.g. ``chunk_size``, ``image_size``,
     ``agent_preset`` for the model size). Every RNG is seeded with ``seed`` before the agent is
     built, so the same call gives bitwise identical checkpoints. Returns :func:`train`'s summary
@@ -99,7 +101,7 @@ def train_agent(
     check_trainable(agent_name, agent)
     request = agent.data_request()
     dataset = DemoDataset(data_dir, chunk_size=request.chunk_size, n_obs_steps=request.n_obs_steps,
-                          include_point_cloud=request.point_cloud)  # fmt: skip
+                          episodes=episodes, include_point_cloud=request.point_cloud)  # fmt: skip
     _check_dataset_has_force(agent, dataset, data_dir)
     agent.set_stats(dataset.stats)
     for key in ("batch_size", "save_every", "log_every", "keep_last", "keep_every"):

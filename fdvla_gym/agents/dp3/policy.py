@@ -59,9 +59,9 @@ EMA_PREFIX = "ema."
 EMA_COUNT_KEY = "ema_meta.n_averaged"
 
 
-# min/max onto [-1, 1] for every feature DP3 reads (a constant dimension is only shifted)
 # sampled training clouds kept by the FPS cache (~6 kB each at 512 points: ~300 MB at most)
 FPS_CACHE_MAX_CLOUDS = 50_000
+# min/max onto [-1, 1] for every feature DP3 reads (a constant dimension is only shifted)
 NORM_MODES = {STATE_FEATURE: "min_max", ACTION_FEATURE: "min_max", POINT_CLOUD_FEATURE: "min_max"}
 
 
@@ -151,6 +151,7 @@ class DP3Agent(ImitationAgent):
 
     name = "dp3"
     requires = frozenset({"point_cloud", "state"})
+    fps_cache = True
 
     def __init__(self, config: DP3Config | None = None):
         self.config = config if config is not None else DP3Config()
@@ -168,8 +169,6 @@ class DP3Agent(ImitationAgent):
         self._action_queue: deque[np.ndarray] = deque()
         self._generator = torch.Generator().manual_seed(0)
         self._warned_single_cloud = False
-        # FPS is deterministic: compute_loss samples each distinct training cloud once
-        self.fps_cache = True
         self._fps_cache: dict[bytes, torch.Tensor] = {}
         self.num_replans = 0  # chunks sampled by ``act`` since construction (diagnostics)
 
@@ -250,6 +249,11 @@ class DP3Agent(ImitationAgent):
         self.normalizer = Normalizer(kept, NORM_MODES)
         self._has_stats = True
 
+    def _crop_or_downsample(self, points: torch.Tensor) -> bool:
+        """Whether :meth:`sample_points` changes clouds of this shape (a crop is configured or
+        they do not have exactly ``num_points`` points)."""
+        return self.config.crop_bounds is not None or points.shape[1] != self.config.num_points
+
     def sample_points(self, points: torch.Tensor) -> torch.Tensor:
         """Raw clouds (B, N, C>=3) -> (B, num_points, 3): optional crop, then FPS.
 
@@ -258,8 +262,8 @@ class DP3Agent(ImitationAgent):
         """
         cfg = self.config
         points = points[..., :3].float()
-        mask = crop_mask(points, cfg.crop_bounds) if cfg.crop_bounds is not None else None
-        if mask is not None or points.shape[1] != cfg.num_points:
+        if self._crop_or_downsample(points):
+            mask = crop_mask(points, cfg.crop_bounds) if cfg.crop_bounds is not None else None
             points = farthest_point_sample_batch(
                 points, cfg.num_points, mask=mask, start_index=cfg.fps_start_index
             )
@@ -275,18 +279,19 @@ class DP3Agent(ImitationAgent):
         whose bytes were sampled before gets that exact result back (a demo frame recurs every
         epoch), so FPS runs once per distinct cloud. Holds at most FPS_CACHE_MAX_CLOUDS."""
         clouds = points[..., :3].float().contiguous()
-        keys = [hashlib.blake2b(c.cpu().numpy().tobytes(), digest_size=16).digest() for c in clouds]
+        if not self._crop_or_downsample(clouds):
+            return clouds  # already sampled: nothing to cache
+        keys = [hashlib.blake2b(c.tobytes(), digest_size=16).digest() for c in clouds.cpu().numpy()]
         first: dict[bytes, int] = {}  # each uncached cloud's first position in the batch
         for i, k in enumerate(keys):
             if k not in self._fps_cache:
                 first.setdefault(k, i)
-        missing = list(first.values())
         fresh: dict[bytes, torch.Tensor] = {}
-        if missing:
-            for i, sampled in zip(missing, self.sample_points(clouds[missing])):
-                fresh[keys[i]] = sampled.clone()
-            room = FPS_CACHE_MAX_CLOUDS - len(self._fps_cache)
-            self._fps_cache.update(list(fresh.items())[: max(room, 0)])
+        if first:
+            sampled = self.sample_points(clouds[list(first.values())])
+            fresh = {k: s.clone() for k, s in zip(first, sampled)}
+            room = max(FPS_CACHE_MAX_CLOUDS - len(self._fps_cache), 0)
+            self._fps_cache.update(list(fresh.items())[:room])
         return torch.stack([self._fps_cache.get(k, fresh.get(k)) for k in keys])
 
     def _encoder_inputs(
@@ -299,11 +304,8 @@ class DP3Agent(ImitationAgent):
         ``training``: sample through the FPS cache (same result, see :attr:`fps_cache`).
         """
         b, t, n, c = points.shape
-        flat = points.reshape(b * t, n, c)
-        if training and self.fps_cache:
-            flat = self.normalizer.normalize(POINT_CLOUD_FEATURE, self._sample_points_cached(flat))
-        else:
-            flat = self.prepare_points(flat)
+        sample = self._sample_points_cached if training and self.fps_cache else self.sample_points
+        flat = self.normalizer.normalize(POINT_CLOUD_FEATURE, sample(points.reshape(b * t, n, c)))
         pts = flat.reshape(b, t, -1, 3)
         if t == 1 and state.shape[1] > 1:
             pts = pts.expand(-1, state.shape[1], -1, -1)
