@@ -52,14 +52,17 @@ def main() -> None:
     args = ap.parse_args()
     if not (args.data / "meta" / "info.json").is_file():
         raise SystemExit(f"error: no dataset at {args.data} (run the cpu benchmark or collect one)")
+    from fdvla_gym.data import LeRobotV3Dataset
+    from fdvla_gym.train.presets import train_preset
+
+    total = LeRobotV3Dataset(args.data).total_episodes
+    if not 1 <= args.episodes <= total:
+        raise SystemExit(f"error: --episodes must be 1..{total} (the dataset's episodes)")
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         for cache in (True, False):
             name = "cache" if cache else "no_cache"
             results[name] = _train(args.data, args.episodes, args.steps, Path(tmp) / name, cache)
-    from fdvla_gym.data import LeRobotV3Dataset
-    from fdvla_gym.train.presets import train_preset
-
     frames = int(LeRobotV3Dataset(args.data).episodes["length"].iloc[: args.episodes].sum())
     batch = train_preset("cpu").batch_size
     first_epoch_steps = -(-frames // batch)

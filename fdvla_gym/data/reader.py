@@ -472,9 +472,14 @@ class DemoDataset(torch.utils.data.Dataset):
         """The selected episode indices (default: all); ``ValueError`` for one not stored."""
         total = self.meta.total_episodes
         selected = list(range(total)) if episodes is None else [int(e) for e in episodes]
+        if not selected:
+            raise ValueError("episodes is empty: select at least one episode (default: all)")
         bad = [e for e in selected if not 0 <= e < total]
         if bad:
-            raise ValueError(f"episodes {bad} not in the dataset (0..{total - 1})")
+            shown = ", ".join(map(str, bad[:5])) + (
+                f", ... ({len(bad)} in all)" if len(bad) > 5 else ""
+            )
+            raise ValueError(f"episodes [{shown}] not in the dataset (0..{total - 1})")
         return selected
 
     def _check_features(self, include_point_cloud: bool, include_force_true: bool) -> list[str]:

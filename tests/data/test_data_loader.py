@@ -98,6 +98,8 @@ def test_episode_subset_resize_and_lazy_equals_preloaded(dataset):
     assert sub[LENGTHS[2] - 1]["action_is_pad"].tolist() == [False, True, True]
     with pytest.raises(ValueError, match=r"episodes \[7\]"):
         DemoDataset(root, episodes=[7])
+    with pytest.raises(ValueError, match="episodes is empty"):
+        DemoDataset(root, episodes=[])
     small = DemoDataset(root, image_size=8, camera_names=("main",))
     s = small[0]
     assert s["observation.images.main"].shape == (3, 8, 8) and "observation.images.wrist" not in s
