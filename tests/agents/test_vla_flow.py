@@ -30,6 +30,37 @@ def test_flow_loss_ignores_padded_steps():
     assert float(flow_loss(v, u, pad)) == 1.0
 
 
+def _padded_batch(last_action: float) -> dict:
+    g = torch.Generator().manual_seed(3)
+    action = torch.randn(2, 10, 7, generator=g)
+    action[:, 6:] = last_action  # past the episode end: the repeated last action
+    pad = torch.zeros(2, 10, dtype=torch.bool)
+    pad[:, 6:] = True
+    return {
+        "observation.images.main": torch.rand(2, 3, 32, 32, generator=g),
+        "observation.images.wrist": torch.rand(2, 3, 32, 32, generator=g),
+        "observation.state": torch.randn(2, 26, generator=g),
+        "action": action,
+        "action_is_pad": pad,
+        "task": ["press the button"] * 2,
+    }
+
+
+def test_loss_on_padding_trains_on_the_repeated_last_action():
+    losses = {}
+    for on_padding in (False, True):
+        for last in (0.0, 5.0):
+            torch.manual_seed(0)
+            # causal actions: the real steps' velocities cannot see the padded steps' values
+            agent = agents.make(
+                "smolvla", preset="tiny", loss_on_padding=on_padding, causal_actions=True
+            )
+            torch.manual_seed(1)  # same noise and time draws in every call
+            losses[on_padding, last] = agent.compute_loss(_padded_batch(last))["loss_flow"]
+    assert torch.equal(losses[False, 0.0], losses[False, 5.0])  # padded steps ignored
+    assert float(losses[True, 5.0]) > float(losses[True, 0.0]) + 1.0  # padded steps count
+
+
 def test_euler_integrates_exact_velocity_field():
     a = torch.randn(2, 4, 7)
     noise = torch.randn(2, 4, 7)

@@ -30,6 +30,33 @@ def test_suffix_mask_state_then_bidirectional_actions():
     assert m[1:, 3:].all()  # actions: state + all actions of the chunk
 
 
+def test_suffix_mask_causal_actions():
+    m = suffix_mask(torch.tensor([[True, True]]), n_state=0, n_actions=3, causal_actions=True)[0]
+    assert m[:, :2].all()  # every action token still sees the whole prefix
+    assert m[:, 2:].tolist() == [[True, False, False], [True, True, False], [True, True, True]]
+
+
+@pytest.mark.parametrize("causal", [False, True])
+def test_causal_actions_hide_later_action_tokens(causal):
+    """With causal_actions, the velocity of action i depends on no noisy action j > i."""
+    torch.manual_seed(0)
+    cfg = make_config("smolvla", preset="tiny", causal_actions=causal)
+    model = VLAModel(cfg).eval()
+    images, ids, mask, state, _ = _inputs(cfg)
+    x = torch.randn(2, cfg.chunk_size, cfg.action_dim)
+    x_later = x.clone()
+    x_later[:, 5:] += 3.0
+    t = torch.full((2,), 0.5)
+    with torch.no_grad():
+        cache = model.percept(images, ids, mask)
+        control, _ = model.control_tokens(cache["f_v"], state, None)
+        kv, valid = model.prefix(cache, control)
+        v = model.velocity(kv, valid, state, x, t)
+        v_later = model.velocity(kv, valid, state, x_later, t)
+    assert torch.equal(v[:, :5], v_later[:, :5]) == causal
+    assert not torch.allclose(v[:, 5:], v_later[:, 5:])
+
+
 def _inputs(cfg, b=2, seed=0):
     g = torch.Generator().manual_seed(seed)
     s = cfg.image_size

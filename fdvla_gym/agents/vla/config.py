@@ -298,6 +298,14 @@ class VLAConfig:
     # weights exp(-m * i), i = 0 the oldest (ACT: m = 0.01). None: off. Needs n_action_steps 1
     temporal_ensemble_coeff: float | None = None
     num_steps: int = 10
+    # flow loss over the chunk's padded steps (past the episode end, where the dataset repeats
+    # the episode's last action): False masks them out; True trains on them, as LeRobot's
+    # SmolVLA does (it reads "actions_id_pad", a key no dataset has), so a demo's last action
+    # (letting go of the button, say) is learned from every chunk that reaches the end
+    loss_on_padding: bool = False
+    # attention among the chunk's action tokens: False bidirectional (pi0); True causal, as
+    # LeRobot's SmolVLA (its suffix attention mask starts a new block at every action token)
+    causal_actions: bool = False
     # None: freeze a pretrained (or paper-scale) VLM as the paper does; a randomly initialised
     # tiny VLM has nothing to preserve and must learn, so it trains
     freeze_vlm: bool | None = None

@@ -40,13 +40,16 @@ def positions(valid: torch.Tensor) -> torch.Tensor:
     return (valid.long().cumsum(-1) - 1).clamp_min(0)
 
 
-def suffix_mask(prefix_valid: torch.Tensor, n_state: int, n_actions: int) -> torch.Tensor:
+def suffix_mask(
+    prefix_valid: torch.Tensor, n_state: int, n_actions: int, causal_actions: bool = False
+) -> torch.Tensor:
     """Mask of the expert's suffix queries over [prefix, suffix] keys (pi0 / SmolVLA style).
 
     prefix_valid: (B, Lp) bool. The suffix is ``n_state`` state tokens (pi0 family: 1, else 0)
     followed by ``n_actions`` action tokens. Every suffix token attends all valid prefix tokens;
     state tokens attend themselves (causally); action tokens attend the state token(s) and every
-    action token of the chunk (bidirectional). Returns (B, n_state + n_actions, Lp + Ls) bool.
+    action token of the chunk (bidirectional, pi0), or with ``causal_actions`` only the action
+    tokens up to their own (LeRobot's SmolVLA). Returns (B, n_state + n_actions, Lp + Ls) bool.
     """
     b, lp = prefix_valid.shape
     ls = n_state + n_actions
@@ -55,5 +58,9 @@ def suffix_mask(prefix_valid: torch.Tensor, n_state: int, n_actions: int) -> tor
     if n_state:
         suf[:n_state, :n_state] = torch.ones(n_state, n_state, dtype=torch.bool, device=dev).tril()
     suf[n_state:, :] = True
+    if causal_actions:
+        suf[n_state:, n_state:] = torch.ones(
+            n_actions, n_actions, dtype=torch.bool, device=dev
+        ).tril()
     pre = prefix_valid[:, None, :].expand(b, ls, lp)
     return torch.cat([pre, suf[None].expand(b, ls, ls)], dim=-1)

@@ -235,7 +235,7 @@ class VLAModel(nn.Module):
             n_state = 1
         b, ls = a.shape[:2]
         pos = prefix_valid.sum(-1)[:, None] + torch.arange(ls, device=a.device)[None]
-        mask = suffix_mask(prefix_valid, n_state, x_t.shape[1])
+        mask = suffix_mask(prefix_valid, n_state, x_t.shape[1], cfg.causal_actions)
         out = self.expert(a, pos, prefix_kv, mask)
         return self.action_out_proj(out[:, n_state:])
 
@@ -270,7 +270,9 @@ class VLAModel(nn.Module):
             time = sample_time(actions.shape[0], actions.device)
         x_t, u_t = noisy_actions(actions, noise, time)
         v_t = self.velocity(kv, valid, state, x_t, time)
-        out = {"loss_flow": flow_loss(v_t, u_t, action_is_pad)}
+        # padded steps hold the episode's last action (the dataset repeats it)
+        pad = None if cfg.loss_on_padding else action_is_pad
+        out = {"loss_flow": flow_loss(v_t, u_t, pad)}
         loss = out["loss_flow"]
         if "f_pF" in aux and "f_aF" in aux:
             target = aux["f_aF"]

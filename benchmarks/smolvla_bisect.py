@@ -1,0 +1,107 @@
+"""One bisection step of our SmolVLA against LeRobot's: train with config overrides, evaluate.
+
+    python benchmarks/smolvla_bisect.py --name base --data data/pb64 --task PressButton
+    python benchmarks/smolvla_bisect.py --name pad --set loss_on_padding=true --data data/pb64
+
+Trains ``--agent`` (default ``smolvla``) at the ``cpu`` preset with the ``--set`` config
+overrides (JSON values: ``--set expert_intermediate=256 --set causal_actions=true``), one torch
+thread, into ``--out/<name>`` (an interrupted run resumes from its last checkpoint; a finished
+one is not trained again), then evaluates it on ``--episodes`` seeds from 100000 with
+``--force-sensor`` (default ``none``: the sensor-free profile). Writes ``<name>/bisect.json``
+(overrides, trainable parameters, train samples/s, successes, protective stops, the per-seed
+successes for paired comparisons) and prints one line. The same name and overrides give the
+same numbers (the training is seeded; evaluation seeds are fixed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    """``["key=json", ...]`` -> {key: value}; a value that is not JSON is kept as a string."""
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set takes key=value, got {pair!r}")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
+
+
+def train_run(args: argparse.Namespace, overrides: dict[str, Any], run: Path) -> dict[str, Any]:
+    """Train (or resume, or skip when finished); returns {"samples_per_s", "trainable"}."""
+    from fdvla_gym.train import train_agent
+    from fdvla_gym.train.layout import latest_checkpoint
+
+    done = run / "train_summary.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    resume = latest_checkpoint(run) is not None
+    result = train_agent(args.agent, args.data, preset="cpu", steps=args.steps, out_dir=run,
+                         resume=resume, seed=args.seed, progress=False, **overrides)  # fmt: skip
+    counts = result["agent"].parameter_counts()
+    summary = {
+        "step": result["step"],
+        "trainable": counts["trainable"],
+        "elapsed_s": result["elapsed_s"],
+        # over the whole run, resumed parts included (each part's own seconds are summed)
+        "samples_per_s": result["step"] * args.batch_size / result["elapsed_s"],
+    }
+    done.write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--name", required=True)
+    ap.add_argument("--agent", default="smolvla")
+    ap.add_argument("--data", default="data/pb64")
+    ap.add_argument("--task", default="PressButton")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--steps", type=int, default=6000)
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--force-sensor", default="none")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="outputs/bisect")
+    args = ap.parse_args(argv)
+    try:
+        overrides = parse_overrides(args.set)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    import torch
+
+    torch.set_num_threads(1)
+    from fdvla_gym.evaluate import evaluate
+
+    run = Path(args.out) / args.name
+    summary = train_run(args, {**overrides, "batch_size": args.batch_size}, run)
+    report = evaluate(str(run), args.task, episodes=args.episodes,
+                      force_sensor=args.force_sensor, out=run / "eval")  # fmt: skip
+    episodes = report["per_episode"]
+    result = {
+        "name": args.name, "agent": args.agent, "task": args.task, "overrides": overrides,
+        **summary, "successes": report["successes"], "episodes": report["episodes"],
+        "wilson_95": report["wilson_95"],
+        "protective_stops": sum(bool(e["metrics"].get("protective_stop")) for e in episodes),
+        "success_by_seed": {str(e["seed"]): bool(e["success"]) for e in episodes},
+    }  # fmt: skip
+    (run / "bisect.json").write_text(json.dumps(result, indent=2))
+    print(f"{args.name}: {result['successes']}/{result['episodes']} success, "
+          f"{result['protective_stops']} protective stops, "
+          f"{summary.get('samples_per_s') or float('nan'):.0f} samples/s, "
+          f"{summary['trainable'] / 1e6:.3f} M trainable, overrides {overrides}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
