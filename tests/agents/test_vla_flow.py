@@ -122,3 +122,13 @@ def test_overfits_one_batch_and_samples_reproduce_it():
     # each sample reproduces its own chunk, not the other one
     swapped = (sampled - target.flip(0)).abs().mean()
     assert float(swapped) > 3 * float(err)
+
+
+def test_padding_loss_is_the_default_and_older_configs_keep_the_mask():
+    from fdvla_gym.agents.vla import VLAConfig, make_config
+
+    cfg = make_config("smolvla", preset="tiny")
+    assert cfg.loss_on_padding is True
+    old = cfg.to_dict()
+    del old["loss_on_padding"]  # a config.json written before the field: trained masked
+    assert VLAConfig.from_dict(old).loss_on_padding is False

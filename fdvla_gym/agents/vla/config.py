@@ -299,10 +299,12 @@ class VLAConfig:
     temporal_ensemble_coeff: float | None = None
     num_steps: int = 10
     # flow loss over the chunk's padded steps (past the episode end, where the dataset repeats
-    # the episode's last action): False masks them out; True trains on them, as LeRobot's
-    # SmolVLA does (it reads "actions_id_pad", a key no dataset has), so a demo's last action
-    # (letting go of the button, say) is learned from every chunk that reaches the end
-    loss_on_padding: bool = False
+    # the episode's last action): True trains on them, as LeRobot's SmolVLA (it reads
+    # "actions_id_pad", a key no dataset has) and diffusion_policy do, so a demo's last action
+    # (letting go of the latched button) is learned from every chunk that reaches the end;
+    # False masks them out (every checkpoint written before this field: PressButton-v1 0/100
+    # against 23/100 with True, benchmarks/smolvla_bisect.py)
+    loss_on_padding: bool = True
     # attention among the chunk's action tokens: False bidirectional (pi0); True causal, as
     # LeRobot's SmolVLA (its suffix attention mask starts a new block at every action token)
     causal_actions: bool = False
@@ -508,6 +510,7 @@ class VLAConfig:
         if unknown:
             raise ValueError(f"unknown VLAConfig field(s) {unknown}")
         d = dict(d)
+        d.setdefault("loss_on_padding", False)  # written before it: trained masked
         if "fdm_dim" not in d:  # written before fdm_dim: FDM vlm_hidden wide, force MLPs 256
             if d.get("vlm_hidden") is not None:
                 d["fdm_dim"] = d["vlm_hidden"]
