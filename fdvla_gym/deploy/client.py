@@ -33,6 +33,11 @@ class DeployConnectionError(ConnectionError):
     """The policy server or the robot cannot be reached (the message names host and port)."""
 
 
+class RequestTimeout(DeployConnectionError):
+    """No reply within the request timeout: the runtime treats it as a lost link (hold still);
+    the late reply, when it comes, is dropped by its id."""
+
+
 class RemoteError(RuntimeError):
     """The server answered a request with an error reply."""
 
@@ -78,6 +83,7 @@ class RemoteAgent:
         self._ids = itertools.count(1)
         self._lock = threading.Lock()
         self._seed: int | None = None
+        self.late_replies = 0
         if connect_now:
             self.connect()
 
@@ -202,6 +208,11 @@ class RemoteAgent:
         self.close()
 
     def _request(self, payload: dict[str, Any], timed: bool = False) -> Any:
+        """Send one request and wait (at most ``timeout_s``) for the reply carrying its id.
+
+        Replies to earlier requests that timed out arrive late; they are dropped by id
+        (:attr:`late_replies` counts them), so a slow reply never answers a later request.
+        """
         with self._lock:
             ws = self._ws
             if ws is None:
@@ -211,22 +222,32 @@ class RemoteAgent:
             t0 = time.perf_counter()
             data = codec.packb(payload)
             t1 = time.perf_counter()
+            deadline = time.monotonic() + self.timeout_s
             try:
                 ws.send(data)
-                raw = ws.recv(timeout=self.timeout_s)
+                while True:
+                    raw = ws.recv(timeout=max(0.0, deadline - time.monotonic()))
+                    t2 = time.perf_counter()
+                    try:
+                        reply = codec.unpackb(raw)
+                    except codec.CodecError as err:
+                        raise RemoteError(f"policy server sent a bad reply: {err}") from err
+                    t3 = time.perf_counter()
+                    got = reply.get("id") if isinstance(reply, dict) else None
+                    if isinstance(got, int) and not isinstance(got, bool) and got < rid:
+                        self.late_replies += 1  # the reply to a request that timed out
+                        continue
+                    break
             except ConnectionClosed as err:
                 raise DeployConnectionError(f"lost the policy server at {self.url}: {err}") from err
             except TimeoutError as err:
-                raise DeployConnectionError(
+                raise RequestTimeout(
                     f"policy server at {self.url} did not answer within {self.timeout_s} s"
                 ) from err
-            t2 = time.perf_counter()
-            reply = codec.unpackb(raw)
-            t3 = time.perf_counter()
-        if not isinstance(reply, dict) or reply.get("id") != rid:
-            raise RemoteError(f"reply does not match request {rid}: {reply!r:.200}")
-        if reply.get("type") == "error":
+        if isinstance(reply, dict) and reply.get("type") == "error" and got in (rid, None):
             raise RemoteError(f"policy server error: {reply.get('error')}")
+        if not isinstance(reply, dict) or got != rid:
+            raise RemoteError(f"reply does not match request {rid}: {reply!r:.200}")
         return (reply, (t1 - t0) * 1e3, (t3 - t2) * 1e3) if timed else reply
 
 

@@ -115,12 +115,14 @@ class ChunkExecutor:
         )
         self.dropped_total = 0
         self.last_error: str | None = None
+        self.last_exception: BaseException | None = None  # async: what the last request raised
 
     def reset(self) -> None:
         """Forget queued actions and any request in flight (its reply is ignored)."""
         self.queue = []
         self._pending = None
         self.last_error = None
+        self.last_exception = None
 
     def close(self) -> None:
         if self._pool is not None:
@@ -182,6 +184,7 @@ class ChunkExecutor:
         try:
             chunk = pending.future.result(timeout=0)
         except Exception as err:  # noqa: BLE001 - reported; the loop decides what to do
+            self.last_exception = err
             self.last_error = f"{type(err).__name__}: {err}"
             return elapsed, self.last_error
         self._insert(chunk, pending.obs_tick, self._next_chunk_id())

@@ -229,22 +229,30 @@ class DeployRuntime:
         result.latched = None if latched is None else latched.kind
 
     def _policy_step(self, obs: dict[str, Any], tick: int, result: EpisodeResult) -> ExecutorStep:
-        from fdvla_gym.deploy.client import DeployConnectionError
+        from fdvla_gym.deploy.client import DeployConnectionError, RemoteError
 
         if self.link.up():
             if not self._link_up:
-                self.executor.reset()  # a fresh queue after a reconnect
+                self.executor.reset()  # a fresh queue after a reconnect (or a timed-out request)
                 self._link_up = True
             if self.executor.will_block() and isinstance(self.robot, SafetyLayer):
                 self.robot.idle()  # sync: the loop waits for the policy on purpose (robot holds)
+            self.executor.last_exception = None
             try:
                 step = self.executor.step(obs, tick)
-            except DeployConnectionError as err:
+            except DeployConnectionError as err:  # sync: the link closed or the request timed out
                 step = ExecutorStep(self.robot.hold_action(), tick, "hold", error=str(err))
-            if step.error is None or self.link.up():
+                lost = True
+            else:
+                failure = self.executor.last_exception  # async: what the request raised
+                if isinstance(failure, RemoteError):
+                    raise failure  # the server answered with an error: no action will come
+                lost = isinstance(failure, DeployConnectionError)
+            if not lost and (step.error is None or self.link.up()):
                 return step
-        self._link_lost(result)
-        self.link.retry()
+        self._link_lost(result)  # a timeout is a lost link too: stop, hold, ask again next tick
+        if not self.link.up():
+            self.link.retry()
         return ExecutorStep(self.robot.hold_action(), tick, "hold", error="policy link down")
 
     def _link_lost(self, result: EpisodeResult) -> None:
