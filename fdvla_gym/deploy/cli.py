@@ -108,15 +108,21 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 def cmd_deploy(args: argparse.Namespace) -> int:
     """Resolve policy and robot, run the episodes, print a summary; exit 3 after a latch."""
-    from fdvla_gym.deploy.client import DeployConnectionError
-    from fdvla_gym.deploy.runtime import SafetyLatchedError
+    from fdvla_gym.cli import one_line
+    from fdvla_gym.deploy.client import DeployConnectionError, RemoteError
+    from fdvla_gym.deploy.runtime import ObservationMismatchError, SafetyLatchedError
 
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     try:
         return _deploy(args)
-    except (DeployConnectionError, SafetyLatchedError) as err:
-        print(f"error: {err}", file=sys.stderr)
+    except (
+        DeployConnectionError,
+        SafetyLatchedError,
+        RemoteError,
+        ObservationMismatchError,
+    ) as err:
+        print(f"error: {one_line(err)}", file=sys.stderr)
         return 2
 
 

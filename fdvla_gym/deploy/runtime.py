@@ -41,6 +41,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from fdvla_gym.deploy.executor import ChunkExecutor, ExecutorStep
+from fdvla_gym.deploy.policy import PRIVILEGED_ENV
 from fdvla_gym.deploy.robots.base import Robot
 from fdvla_gym.deploy.safety import SafetyEvent, SafetyLayer
 from fdvla_gym.rollout import notify
@@ -48,6 +49,44 @@ from fdvla_gym.rollout import notify
 
 class SafetyLatchedError(RuntimeError):
     """An episode cannot start while the safety layer is latched (re-arm first)."""
+
+
+class ObservationMismatchError(ValueError):
+    """The robot's observation lacks what the policy needs (checked before the first action)."""
+
+
+def check_observation(policy: Any, obs: dict[str, Any]) -> None:
+    """Compare what ``policy`` needs (``requires``; a remote policy's metadata: cameras, image
+    size, state length) with the robot's first observation; raises
+    :class:`ObservationMismatchError` naming every difference."""
+    name = getattr(policy, "name", type(policy).__name__)
+    problems = []
+    need = set(getattr(policy, "requires", ()) or ()) - {PRIVILEGED_ENV}  # a sim's expert
+    missing = sorted(
+        k for k in need if obs.get(k) is None or (isinstance(obs[k], dict) and not obs[k])
+    )
+    if missing:
+        problems.append(f"needs observation key(s) {missing}; the robot gives {sorted(obs)}")
+    meta = getattr(policy, "metadata", None)
+    want = meta.get("observation") if isinstance(meta, dict) else None
+    if isinstance(want, dict):
+        images = obs.get("images") or {}
+        if want.get("obs_mode", "state") != "state" and images:
+            cams = sorted(set(want.get("cameras") or ()) - set(images))
+            if cams:
+                problems.append(f"needs camera(s) {cams}; the robot gives {sorted(images)}")
+            size = int(want.get("image_size") or 0)
+            shapes = {c: tuple(np.shape(v)) for c, v in images.items()}
+            bad = {c: s for c, s in shapes.items() if size and s[:2] != (size, size)}
+            if bad:
+                problems.append(f"needs {size}x{size} images; the robot gives {bad}")
+        names = want.get("state_names")
+        if names and obs.get("state") is not None and np.size(obs["state"]) != len(names):
+            problems.append(
+                f"needs a state of {len(names)} values; the robot gives {np.size(obs['state'])}"
+            )
+    if problems:
+        raise ObservationMismatchError(f"policy {name}: " + "; ".join(problems))
 
 
 @dataclass
@@ -202,6 +241,8 @@ class DeployRuntime:
         while True:
             tick_start = self.clock()
             obs = self.robot.get_observation()
+            if result.steps == 0:
+                check_observation(self.policy, obs)  # before the first action is sent
             n_events = len(getattr(self.robot, "events", ()))
             step = self._policy_step(obs, tick, result)
             sent = self.robot.send_action(step.action)

@@ -64,3 +64,67 @@ def test_a_reply_slower_than_the_timeout_is_a_lost_link_not_a_crash(mode):
     moving = [a for _, a in robot.sent if a[0] > 0]
     assert moving and all(a[0] > 0.01 for a in moving)  # never the timed-out request's action
     assert remote.late_replies >= 1  # the requests queued behind the slow one timed out too
+
+
+class FailsOnCall:
+    """Answers ``act`` until call ``n``, then raises (the server turns it into an error reply)."""
+
+    name, requires = "fails_on_call", frozenset()
+
+    def __init__(self, n: int = 3) -> None:
+        self.n, self.calls = n, 0
+
+    def reset(self, seed=None) -> None:
+        pass
+
+    def act(self, obs):
+        self.calls += 1
+        if self.calls >= self.n:
+            raise RuntimeError("the model fell over")
+        return np.zeros(spec.ACTION_DIM, np.float32)
+
+
+def _deploy_argv(url: str, *extra: str) -> list[str]:
+    return ["deploy", "--policy", url, "--robot", "sim:PressButton", "--max-steps", "6",
+            "--no-realtime", "--quiet", *extra]  # fmt: skip
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_a_server_error_reply_mid_run_is_one_line_and_exit_2(mode, capsys):
+    from fdvla_gym.cli import main
+
+    with PolicyServer(FailsOnCall, port=0) as server:
+        code = main(_deploy_argv(server.url, "--mode", mode))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert [line for line in err if line.startswith("error:")] == [
+        "error: policy server error: RuntimeError: the model fell over"
+    ]
+
+
+def test_the_servers_metadata_is_checked_against_the_robot_before_the_first_action(capsys):
+    from fdvla_gym.cli import main
+    from fdvla_gym.deploy.policy import agent_factory
+
+    factory = agent_factory("smolvla_force", preset="tiny")
+    with PolicyServer(factory, port=0) as server:
+        code = main(_deploy_argv(server.url, "--force-sensor", "none"))
+        assert server.requests_served == 1  # the reset; no observation was ever sent
+    err = capsys.readouterr().err
+    assert code == 2 and "needs observation key(s) ['force']" in err
+    assert len([line for line in err.splitlines() if line.startswith("error:")]) == 1
+
+
+def test_a_local_policy_needing_what_the_robot_lacks_sends_nothing():
+    from fdvla_gym.deploy.runtime import ObservationMismatchError
+
+    class NeedsImages(FailsOnCall):
+        requires = frozenset({"images", "state"})
+
+    robot = KinematicRobot()
+    safe = SafetyLayer(robot, SafetyLimits(cone_axis=(0, 0, -1)))
+    runtime = DeployRuntime(NeedsImages(), safe, realtime=False, max_steps=3)
+    with pytest.raises(ObservationMismatchError, match=r"\['images'\]"):
+        runtime.run_episode(seed=0)
+    assert robot.sent == [] and robot.stop_times
+    safe.close()
