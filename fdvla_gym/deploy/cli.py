@@ -64,6 +64,8 @@ def _add_deploy(sub: argparse._SubParsersAction) -> None:
         "--max-steps", type=int, default=None, help="per episode (ur5e default: the task's limit)"
     )
     p.add_argument("--api-key", default=None)
+    p.add_argument("--reconnect-timeout", type=float, default=30.0, metavar="S",
+                   help="wait this long for a lost policy server at an episode boundary")  # fmt: skip
     p.add_argument("--preset", default=None, help="named local agents: config preset, e.g. smoke")
     p.add_argument("--force-sensor", default="ur5e", choices=FORCE_SENSOR_PROFILES)
     p.add_argument("--observation-latency-ms", type=float, default=0.0, help="sim only")
@@ -127,8 +129,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
 
 
 def _deploy(args: argparse.Namespace) -> int:
-    from fdvla_gym.deploy.runtime import DeployRuntime, summarize
-    from fdvla_gym.rollout import EVAL_SEED_START
+    from fdvla_gym.deploy.runtime import DeployRuntime
 
     policy, obs_spec = resolve_policy(args)
     robot, max_steps = resolve_robot(args, obs_spec)
@@ -136,6 +137,7 @@ def _deploy(args: argparse.Namespace) -> int:
         policy = policy.bind(robot)
     subscribers = []
     recorder = None
+    seeds = _seeds(args)
     if args.record:
         from fdvla_gym.deploy.record import EpisodeRecorder
 
@@ -144,11 +146,10 @@ def _deploy(args: argparse.Namespace) -> int:
     runtime = DeployRuntime(
         policy, robot, mode=args.mode, merge=args.merge, rate_hz=args.rate,
         realtime=not args.no_realtime, max_steps=max_steps, subscribers=subscribers,
-        progress=not args.quiet,
+        progress=not args.quiet, reconnect_timeout_s=args.reconnect_timeout,
     )  # fmt: skip
-    seed_start = args.seed_start if args.seed_start is not None else EVAL_SEED_START
     try:
-        results = runtime.run(args.episodes, seed_start)
+        runtime.run(seeds=seeds)
     finally:
         runtime.close()
         if recorder is not None:
@@ -156,14 +157,8 @@ def _deploy(args: argparse.Namespace) -> int:
         robot.close()
         if hasattr(policy, "close"):
             policy.close()
-    summary = summarize(results)
-    for ep in summary["per_episode"]:
-        print(f"seed {ep['seed']}: {'success' if ep['success'] else 'failure'} in {ep['steps']} steps "
-              f"(hold {ep['holds']}, dropped {ep['dropped']}, safety events {len(ep['safety_events'])})")  # fmt: skip
-    print(json.dumps({k: v for k, v in summary.items() if k != "per_episode"}))
-    if args.record:
-        print(f"recorded {len(results)} episode(s) to {args.record}")
-    latched = next((r.latched for r in results if r.latched), None)
+        _print_summary(args, runtime.results, recorder)  # also when the run ended in an error
+    latched = next((r.latched for r in runtime.results if r.latched), None)
     if latched:
         print(
             f"safety stop latched ({latched}); the robot stays stopped until re-armed",
@@ -171,6 +166,46 @@ def _deploy(args: argparse.Namespace) -> int:
         )
         return EXIT_LATCHED
     return 0
+
+
+def _seeds(args: argparse.Namespace) -> list[int]:
+    """``--episodes`` seeds from ``--seed-start`` (default: the evaluation seeds), skipping those
+    whose episode ``--record`` already holds complete (a re-run resumes after them)."""
+    from fdvla_gym.rollout import EVAL_SEED_START
+
+    start = args.seed_start if args.seed_start is not None else EVAL_SEED_START
+    done: set[int] = set()
+    if args.record:
+        from fdvla_gym.deploy.record import recorded_seeds
+
+        done = recorded_seeds(args.record)
+    seeds, seed = [], start
+    while len(seeds) < args.episodes:
+        if seed not in done:
+            seeds.append(seed)
+        seed += 1
+    skipped = sorted(s for s in done if start <= s < seeds[-1])
+    if skipped:
+        print(
+            f"{args.record} already holds seed(s) {_span(skipped)}: running seed(s) {_span(seeds)}"
+        )
+    return seeds
+
+
+def _span(seeds: list[int]) -> str:
+    return str(seeds[0]) if len(seeds) == 1 else f"{seeds[0]}..{seeds[-1]} ({len(seeds)})"
+
+
+def _print_summary(args: argparse.Namespace, results: list[Any], recorder: Any) -> None:
+    from fdvla_gym.deploy.runtime import summarize
+
+    summary = summarize(results)
+    for ep in summary["per_episode"]:
+        print(f"seed {ep['seed']}: {'success' if ep['success'] else 'failure'} in {ep['steps']} steps "
+              f"(hold {ep['holds']}, dropped {ep['dropped']}, safety events {len(ep['safety_events'])})")  # fmt: skip
+    print(json.dumps({k: v for k, v in summary.items() if k != "per_episode"}), flush=True)
+    if recorder is not None:
+        print(f"recorded {len(recorder.saved)} episode(s) to {args.record}", flush=True)
 
 
 class PrivilegedAgent:

@@ -56,6 +56,21 @@ def observation_features(obs: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return {**feats, **DEPLOY_FEATURES}
 
 
+def recorded_seeds(root: str | Path) -> set[int]:
+    """Seeds of the complete (not aborted) episodes a deploy dataset at ``root`` holds."""
+    from fdvla_gym.data._io import INFO_PATH
+    from fdvla_gym.data.reader import LeRobotV3Dataset
+
+    if not (Path(root) / INFO_PATH).is_file():
+        return set()
+    episodes = LeRobotV3Dataset(root, load_data=False).episodes
+    if "seed" not in episodes:
+        return set()
+    if "aborted" in episodes:  # an aborted episode's seed runs again
+        episodes = episodes[~episodes["aborted"].fillna(False).astype(bool)]
+    return {int(s) for s in episodes["seed"] if s >= 0}
+
+
 class EpisodeRecorder:
     """Runtime subscriber writing each finished episode to ``root`` (created or appended)."""
 

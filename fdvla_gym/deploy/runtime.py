@@ -152,6 +152,11 @@ class _Link:
             self._thread = threading.Thread(target=self.policy.reconnect, daemon=True)
             self._thread.start()
 
+    def wait(self, timeout_s: float) -> None:
+        """Let a background reconnection attempt finish (before reconnecting in the foreground)."""
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
 
 class DeployRuntime:
     """Args:
@@ -160,6 +165,8 @@ class DeployRuntime:
     mode / merge / threshold: the :class:`ChunkExecutor` settings.
     rate_hz: control rate. realtime: pace ticks on the wall clock (False: as fast as possible).
     max_steps: per-episode cap (None: until the robot reports ``done``).
+    reconnect_timeout_s: at an episode boundary, how long to wait for a lost policy server
+        (reconnecting) before giving up with :class:`DeployConnectionError`.
     subscribers: objects with ``on_episode_start`` / ``on_step`` / ``on_episode_end``.
     progress: show a tqdm bar per episode.
     """
@@ -177,6 +184,7 @@ class DeployRuntime:
         threshold: float = 0.5,
         progress: bool = False,
         clock: Callable[[], float] = time.perf_counter,
+        reconnect_timeout_s: float = 30.0,
     ) -> None:
         if rate_hz <= 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
@@ -191,16 +199,45 @@ class DeployRuntime:
         )  # fmt: skip
         self.link = _Link(policy)
         self._link_up = True
+        self.reconnect_timeout_s = float(reconnect_timeout_s)
+        self.results: list[EpisodeResult] = []  # of the latest run(), also when it raised
 
-    def run(self, episodes: int, seed_start: int = 0) -> list[EpisodeResult]:
-        """``episodes`` episodes on seeds ``seed_start, seed_start + 1, ...``; stops after a latch."""
-        results = []
-        for i in range(episodes):
-            result = self.run_episode(seed_start + i)
+    def run(
+        self, episodes: int | None = None, seed_start: int = 0, seeds: Iterable[int] | None = None
+    ) -> list[EpisodeResult]:
+        """``episodes`` episodes on seeds ``seed_start, seed_start + 1, ...`` (or on ``seeds``);
+        stops after a latch. :attr:`results` holds the finished episodes even when it raises."""
+        if seeds is None:
+            seeds = range(seed_start, seed_start + int(episodes or 0))
+        self.results = results = []
+        for seed in seeds:
+            result = self.run_episode(seed)
             results.append(result)
             if result.latched:
                 break
         return results
+
+    def _reset_policy(self, seed: int | None) -> None:
+        """``policy.reset(seed)``; a lost remote policy is waited for (reconnecting) for up to
+        ``reconnect_timeout_s`` while the robot stands still between episodes."""
+        from fdvla_gym.deploy.client import DeployConnectionError
+
+        deadline = time.monotonic() + self.reconnect_timeout_s
+        while True:
+            try:
+                self.policy.reset(seed)
+                return
+            except DeployConnectionError as err:
+                if not self.link.remote or time.monotonic() >= deadline:
+                    raise DeployConnectionError(
+                        f"{err} (waited {self.reconnect_timeout_s:g} s at the start of the "
+                        f"episode on seed {seed})"
+                    ) from err
+            self.link.wait(max(0.0, deadline - time.monotonic()))
+            if not self.link.up():
+                self.policy.reconnect(timeout_s=min(1.0, max(0.1, deadline - time.monotonic())))
+            if not self.link.up():
+                time.sleep(min(0.25, max(0.0, deadline - time.monotonic())))
 
     def run_episode(self, seed: int | None = None) -> EpisodeResult:
         """One episode; the robot is stopped when it ends, however it ends."""
@@ -210,7 +247,7 @@ class DeployRuntime:
                 f"safety stop latched ({latched.kind}: {latched.detail}); re-arm first"
             )
         self.robot.reset(seed)
-        self.policy.reset(seed)
+        self._reset_policy(seed)
         self.executor.reset()
         result = EpisodeResult(seed=seed)
         self._emit(

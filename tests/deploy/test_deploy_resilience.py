@@ -128,3 +128,76 @@ def test_a_local_policy_needing_what_the_robot_lacks_sends_nothing():
         runtime.run_episode(seed=0)
     assert robot.sent == [] and robot.stop_times
     safe.close()
+
+
+class _Quick:
+    name, requires = "quick", frozenset()
+
+    def reset(self, seed=None) -> None:
+        pass
+
+    def act(self, obs):
+        return np.full(spec.ACTION_DIM, 0.1, np.float32)
+
+
+def test_an_outage_at_an_episode_boundary_is_waited_for():
+    import threading
+
+    server = PolicyServer(_Quick, port=0).start()
+    port, box = server.port, {}
+
+    class Outage:
+        def on_episode_end(self, result):  # the server goes away between the episodes
+            if "restart" not in box:
+                server.stop()
+                timer = threading.Timer(
+                    0.8, lambda: box.update(new=PolicyServer(_Quick, port=port).start())
+                )
+                box["restart"] = timer
+                timer.start()
+
+    robot = KinematicRobot()
+    safe = SafetyLayer(robot, SafetyLimits(cone_axis=(0, 0, -1)))
+    remote = RemoteAgent(server.url, timeout_s=1)
+    runtime = DeployRuntime(remote, safe, realtime=False, max_steps=4, subscribers=[Outage()],
+                            reconnect_timeout_s=10)  # fmt: skip
+    results = runtime.run(2, seed_start=5)
+    box["restart"].join()
+    remote.close()
+    box["new"].stop()
+    safe.close()
+    assert [r.seed for r in results] == [5, 6] and [r.steps for r in results] == [4, 4]
+
+
+def test_an_outage_at_a_boundary_prints_the_summary_and_a_rerun_resumes_after_recorded_seeds(
+    tmp_path, capsys, monkeypatch
+):
+    from fdvla_gym.cli import main
+    from fdvla_gym.data.reader import LeRobotV3Dataset
+    from fdvla_gym.deploy.record import EpisodeRecorder
+
+    out = str(tmp_path / "rec")
+    server = PolicyServer(_Quick, port=0)
+    save = EpisodeRecorder.on_episode_end
+
+    def save_then_outage(recorder, result):  # the server goes away after the first episode
+        save(recorder, result)
+        server.stop()
+
+    monkeypatch.setattr(EpisodeRecorder, "on_episode_end", save_then_outage)
+    with server:
+        code = main(_deploy_argv(server.url, "--episodes", "3", "--record", out,
+                                 "--reconnect-timeout", "1"))  # fmt: skip
+    text = capsys.readouterr()
+    assert code == 2
+    assert "seed 100000: " in text.out and f"recorded 1 episode(s) to {out}" in text.out
+    assert '"episodes": 1' in text.out
+    errors = [line for line in text.err.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "seed 100001" in errors[0], text.err
+    monkeypatch.setattr(EpisodeRecorder, "on_episode_end", save)
+    with PolicyServer(_Quick, port=0) as server:
+        assert main(_deploy_argv(server.url, "--episodes", "2", "--record", out)) == 0
+    text = capsys.readouterr().out
+    assert "already holds seed(s) 100000" in text and "seed 100002: " in text
+    seeds = list(LeRobotV3Dataset(out, load_data=False).episodes["seed"])
+    assert seeds == [100000, 100001, 100002]
