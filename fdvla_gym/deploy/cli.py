@@ -201,6 +201,9 @@ def _print_summary(args: argparse.Namespace, results: list[Any], recorder: Any) 
 
     summary = summarize(results)
     for ep in summary["per_episode"]:
+        if ep["aborted"]:
+            print(f"seed {ep['seed']}: aborted after {ep['steps']} steps ({ep['aborted']})")
+            continue
         print(f"seed {ep['seed']}: {'success' if ep['success'] else 'failure'} in {ep['steps']} steps "
               f"(hold {ep['holds']}, dropped {ep['dropped']}, safety events {len(ep['safety_events'])})")  # fmt: skip
     print(json.dumps({k: v for k, v in summary.items() if k != "per_episode"}), flush=True)

@@ -11,8 +11,9 @@ and deploy columns::
     deploy.safety         (K,)  per safety event kind (fdvla_gym.deploy.safety.EVENT_KINDS),
                                 how many fired this tick
 
-Per episode (extra columns of the episodes table): ``seed``, ``success``, ``latched`` and
-``safety_events`` (a JSON list of ``{kind, time, latched, detail}``). Deployments can be
+Per episode (extra columns of the episodes table): ``seed``, ``success``, ``latched``,
+``safety_events`` (a JSON list of ``{kind, time, latched, detail}``), ``aborted`` and
+``abort_reason`` (an episode cut short by Ctrl-C, a server error or a crash is kept, marked). Deployments can be
 replayed and used as training data like any collected demo set.
 """
 
@@ -123,6 +124,8 @@ class EpisodeRecorder:
             "success": bool(result.success),
             "latched": result.latched or "",
             "safety_events": json.dumps(events),
+            "aborted": result.aborted is not None,
+            "abort_reason": result.aborted or "",
         }
         self.saved.append(self.writer.save_episode(extra=extra))
 

@@ -26,7 +26,9 @@ re-armed by the next action.
 Losing the policy server (the websocket closes, or a request fails) stops the robot at once,
 holds still, and retries the connection in the background; the queue restarts on reconnect.
 An episode ends when the robot says ``done``, after ``max_steps``, or when the safety layer
-latches (the latch survives until a person re-arms it).
+latches (the latch survives until a person re-arms it). An episode cut short by an exception
+(Ctrl-C, a server error, a crash) stops the robot and still reaches ``on_episode_end``, with
+``EpisodeResult.aborted`` naming why, before the exception propagates.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -125,6 +128,7 @@ class EpisodeResult:
     link_losses: int = 0
     stop_times: list[float] = field(default_factory=list)
     wall_time_s: float = 0.0
+    aborted: str | None = None  # why the episode ended early (Ctrl-C, a server error, a crash)
 
 
 class Subscriber(Protocol):
@@ -200,6 +204,7 @@ class DeployRuntime:
         self.link = _Link(policy)
         self._link_up = True
         self.reconnect_timeout_s = float(reconnect_timeout_s)
+        self._aborted: EpisodeResult | None = None
         self.results: list[EpisodeResult] = []  # of the latest run(), also when it raised
 
     def run(
@@ -211,7 +216,13 @@ class DeployRuntime:
             seeds = range(seed_start, seed_start + int(episodes or 0))
         self.results = results = []
         for seed in seeds:
-            result = self.run_episode(seed)
+            self._aborted = None
+            try:
+                result = self.run_episode(seed)
+            except BaseException:
+                if self._aborted is not None:
+                    results.append(self._aborted)
+                raise
             results.append(result)
             if result.latched:
                 break
@@ -259,8 +270,17 @@ class DeployRuntime:
         n_events = len(getattr(self.robot, "events", ()))
         try:
             self._loop(result, bar)
-        except BaseException:
+        except BaseException as err:
             self.robot.stop()
+            if result.steps:  # the episode in progress is kept (recorded), marked as aborted
+                result.aborted = _reason(err)
+                result.wall_time_s = self.clock() - started
+                result.events = list(getattr(self.robot, "events", ())[n_events:])
+                self._aborted = result
+                try:
+                    self._emit("on_episode_end", result)
+                except Exception as sub_err:  # noqa: BLE001 - the abort's cause is what counts
+                    warnings.warn(f"saving the aborted episode failed: {sub_err}", stacklevel=2)
             raise
         finally:
             if bar is not None:
@@ -397,6 +417,11 @@ class DeployRuntime:
         self.executor.close()
 
 
+def _reason(err: BaseException) -> str:
+    text = " ".join(str(err).split())
+    return f"{type(err).__name__}: {text}"[:300] if text else type(err).__name__
+
+
 def _progress_bar(total: int | None, seed: int | None) -> Any:
     from tqdm import tqdm
 
@@ -404,17 +429,20 @@ def _progress_bar(total: int | None, seed: int | None) -> Any:
 
 
 def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
-    """JSON-able summary: success rate, per-episode outcome, interventions."""
+    """JSON-able summary: success rate (of the episodes that ran to their end), per-episode
+    outcome, interventions, aborted episodes."""
+    done = [r for r in results if r.aborted is None]
     return {
-        "episodes": len(results),
-        "successes": sum(r.success for r in results),
-        "success_rate": (sum(r.success for r in results) / len(results)) if results else 0.0,
+        "episodes": len(done),
+        "successes": sum(r.success for r in done),
+        "success_rate": (sum(r.success for r in done) / len(done)) if done else 0.0,
+        "aborted": len(results) - len(done),
         "per_episode": [
             {
                 "seed": r.seed, "success": r.success, "steps": r.steps, "return": r.episode_return,
                 "latched": r.latched, "holds": r.holds, "dropped": r.dropped, "overruns": r.overruns,
                 "link_losses": r.link_losses, "safety_events": [e.kind for e in r.events],
-                "wall_time_s": r.wall_time_s,
+                "wall_time_s": r.wall_time_s, "aborted": r.aborted,
             }
             for r in results
         ],

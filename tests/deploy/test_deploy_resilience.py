@@ -201,3 +201,46 @@ def test_an_outage_at_a_boundary_prints_the_summary_and_a_rerun_resumes_after_re
     assert "already holds seed(s) 100000" in text and "seed 100002: " in text
     seeds = list(LeRobotV3Dataset(out, load_data=False).episodes["seed"])
     assert seeds == [100000, 100001, 100002]
+
+
+def test_a_server_error_keeps_the_episode_in_progress_marked_aborted(tmp_path, capsys):
+    from fdvla_gym.cli import main
+    from fdvla_gym.data.reader import LeRobotV3Dataset
+
+    out = str(tmp_path / "rec")
+    with PolicyServer(FailsOnCall, port=0) as server:
+        code = main(_deploy_argv(server.url, "--record", out))
+    text = capsys.readouterr().out
+    assert code == 2
+    assert "seed 100000: aborted after 2 steps (RemoteError: policy server error" in text
+    assert f"recorded 1 episode(s) to {out}" in text
+    ds = LeRobotV3Dataset(out)
+    row = ds.episodes.iloc[0]
+    assert len(ds) == 2 and bool(row["aborted"]) and "fell over" in row["abort_reason"]
+
+
+def test_ctrl_c_keeps_the_episode_in_progress_marked_aborted(tmp_path):
+    from fdvla_gym.data.reader import LeRobotV3Dataset
+    from fdvla_gym.deploy.record import EpisodeRecorder, recorded_seeds
+    from fdvla_gym.deploy.robots.sim import SimRobot
+
+    class CtrlC(_Quick):
+        calls = 0
+
+        def act(self, obs):
+            CtrlC.calls += 1
+            if CtrlC.calls == 9:  # the 4th step of the second episode
+                raise KeyboardInterrupt
+            return np.zeros(spec.ACTION_DIM, np.float32)
+
+    robot = SafetyLayer(SimRobot("PressButton", obs_mode="state", max_episode_steps=5))
+    recorder = EpisodeRecorder(tmp_path / "ds")
+    runtime = DeployRuntime(CtrlC(), robot, realtime=False, subscribers=[recorder])
+    with pytest.raises(KeyboardInterrupt):
+        runtime.run(3, seed_start=7)
+    recorder.close()
+    robot.close()
+    assert [r.aborted for r in runtime.results] == [None, "KeyboardInterrupt"]
+    ds = LeRobotV3Dataset(tmp_path / "ds")
+    assert len(ds) == 5 + 3 and list(ds.episodes["aborted"]) == [False, True]
+    assert recorded_seeds(tmp_path / "ds") == {7}  # the aborted seed runs again on a re-run
