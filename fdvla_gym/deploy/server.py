@@ -266,7 +266,7 @@ class PolicyServer:
             raise RequestError("an 'infer' request needs an 'obs' map")
         started = time.perf_counter()
         fn = agent_chunk if request.get("chunk") else _act_as_chunk
-        actions = await loop.run_in_executor(self._pool, fn, agent, obs)
+        actions = await loop.run_in_executor(self._pool, self._infer, fn, agent, obs)
         done = time.perf_counter()
         return {
             "type": "actions",
@@ -279,6 +279,76 @@ class PolicyServer:
                 "total_ms": (time.perf_counter() - received) * 1e3,
             },
         }
+
+    def _infer(self, fn: Callable[[Any, dict], np.ndarray], agent: Any, obs: dict) -> np.ndarray:
+        """Validate ``obs`` against the metadata, run the agent, check its actions (worker pool)."""
+        validate_observation(obs, self.metadata)
+        actions = np.asarray(fn(agent, obs), dtype=np.float32)
+        if not np.isfinite(actions).all():
+            raise RequestError("the agent returned non-finite actions for this observation")
+        return actions
+
+
+def validate_observation(obs: dict, metadata: dict) -> None:
+    """Raise :class:`RequestError` (one line naming the key) for an observation the agent of
+    ``metadata`` cannot use: a required key missing, non-finite or boolean numbers, a state of
+    the wrong length, images that are not ``(S, S, 3)`` uint8 at the agent's size ``S`` (or
+    lack one of its cameras), a force window that is not ``(W, 6)``."""
+    requires = set(metadata.get("requires") or ())
+    want = metadata.get("observation") or {}
+    for key in sorted(requires & {"state", "images", "force", "instruction"}):
+        if obs.get(key) is None:
+            raise RequestError(f"observation lacks {key!r}, which the agent requires")
+    if "instruction" in requires and not isinstance(obs["instruction"], str):
+        raise RequestError("observation 'instruction' must be a string")
+    state = obs.get("state")
+    if state is not None:
+        _check_numeric("state", state, ndim=1)
+        names = want.get("state_names") or ()
+        if "state" in requires and names and state.shape != (len(names),):
+            raise RequestError(
+                f"observation 'state' must have shape ({len(names)},), got {state.shape}"
+            )
+    force = obs.get("force")
+    if force is not None:
+        _check_numeric("force", force, ndim=2)
+        if force.shape[0] < 1 or force.shape[1] != 6:
+            raise RequestError(f"observation 'force' must have shape (W, 6), got {force.shape}")
+    images = obs.get("images")
+    if images is not None:
+        if not isinstance(images, dict):
+            raise RequestError("observation 'images' must be a map of camera name -> image")
+        missing = (
+            sorted(set(want.get("cameras") or ()) - set(images)) if "images" in requires else []
+        )
+        if missing:
+            raise RequestError(f"observation 'images' lacks camera(s) {missing}")
+        size = int(want.get("image_size") or 0)
+        for cam, img in images.items():
+            if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3:
+                raise RequestError(f"image {cam!r} must be a uint8 (H, W, 3) array")
+            expected = (size, size, 3) if size else (img.shape[0], img.shape[1], 3)
+            if img.shape != expected or not min(img.shape):
+                raise RequestError(
+                    f"image {cam!r} must have shape {expected} (the agent's size), got {img.shape}"
+                )
+    for key, value in obs.items():
+        if (
+            isinstance(value, np.ndarray)
+            and value.dtype.kind == "f"
+            and not np.isfinite(value).all()
+        ):
+            raise RequestError(f"observation {key!r} has non-finite values (NaN or inf)")
+
+
+def _check_numeric(key: str, value: Any, ndim: int) -> None:
+    if not isinstance(value, np.ndarray) or value.dtype.kind not in "fiu":
+        kind = value.dtype if isinstance(value, np.ndarray) else type(value).__name__
+        raise RequestError(f"observation {key!r} must be a numeric array, got {kind}")
+    if value.ndim != ndim:
+        raise RequestError(f"observation {key!r} must have {ndim} dimension(s), got {value.shape}")
+    if value.dtype.kind == "f" and not np.isfinite(value).all():
+        raise RequestError(f"observation {key!r} has non-finite values (NaN or inf)")
 
 
 def _act_as_chunk(agent: Any, obs: dict) -> np.ndarray:

@@ -244,3 +244,58 @@ def test_ctrl_c_keeps_the_episode_in_progress_marked_aborted(tmp_path):
     ds = LeRobotV3Dataset(tmp_path / "ds")
     assert len(ds) == 5 + 3 and list(ds.episodes["aborted"]) == [False, True]
     assert recorded_seeds(tmp_path / "ds") == {7}  # the aborted seed runs again on a re-run
+
+
+def _vla_obs(size: int = 32, **changes) -> dict:
+    rng = np.random.default_rng(0)
+    obs = {
+        "images": {c: rng.integers(0, 255, (size, size, 3), dtype=np.uint8) for c in spec.CAMERA_NAMES},
+        "state": np.zeros(spec.STATE_DIM, np.float32),
+        "instruction": "press the button",
+    }  # fmt: skip
+    obs.update(changes)
+    return obs
+
+
+def test_observations_are_validated_against_the_servers_metadata(tiny_checkpoint):
+    from fdvla_gym.deploy.client import RemoteError
+    from fdvla_gym.deploy.policy import agent_factory
+
+    nan_state = np.zeros(spec.STATE_DIM, np.float32)
+    nan_state[3] = np.nan
+    inf_force = np.zeros((spec.DEFAULT_FORCE_WINDOW, 6), np.float32)
+    inf_force[0, 2] = np.inf
+    empty = np.zeros((0, 0, 3), np.uint8)
+    cases = {
+        "nan state": (_vla_obs(state=nan_state), "'state' has non-finite values"),
+        "inf force": (_vla_obs(force=inf_force), "'force' has non-finite values"),
+        "short state": (_vla_obs(state=np.zeros(25, np.float32)), f"shape ({spec.STATE_DIM},), got (25,)"),
+        "bool state": (_vla_obs(state=np.zeros(spec.STATE_DIM, bool)), "'state' must be a numeric array"),
+        "0x0 image": (_vla_obs(images={"main": empty, "wrist": empty}), "got (0, 0, 3)"),
+        "1024 image": (_vla_obs(1024), "(32, 32, 3) (the agent's size), got (1024, 1024, 3)"),
+        "missing camera": (_vla_obs(images={"main": _vla_obs()["images"]["main"]}), "lacks camera(s) ['wrist']"),
+        "float image": (_vla_obs(images={c: np.zeros((32, 32, 3), np.float32) for c in spec.CAMERA_NAMES}),
+                        "must be a uint8"),
+    }  # fmt: skip
+    factory = agent_factory(tiny_checkpoint)
+    with PolicyServer(factory, port=0, max_message_bytes=16 * 2**20) as server:
+        assert server.metadata["observation"]["image_size"] == 32
+        with RemoteAgent(server.url) as remote:
+            for name, (obs, message) in cases.items():
+                with pytest.raises(RemoteError) as info:
+                    remote.act(obs)
+                assert message in str(info.value), (name, str(info.value))
+                assert "\n" not in str(info.value)
+            assert np.isfinite(remote.act(_vla_obs())).all()  # and the connection still serves
+
+
+def test_non_finite_actions_are_an_error_reply_not_actions():
+    from fdvla_gym.deploy.client import RemoteError
+
+    class NaNAgent(_Quick):
+        def act(self, obs):
+            return np.full(spec.ACTION_DIM, np.nan, np.float32)
+
+    with PolicyServer(NaNAgent, port=0) as server, RemoteAgent(server.url) as remote:
+        with pytest.raises(RemoteError, match="non-finite actions"):
+            remote.act({})
