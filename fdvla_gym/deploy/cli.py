@@ -37,6 +37,8 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key <key>'")
     p.add_argument("--max-clients", type=int, default=8)
     p.add_argument("--max-message-mb", type=float, default=8.0)
+    p.add_argument("--idle-timeout", type=float, default=120.0, metavar="S",
+                   help="close a connection that completes no request for S seconds")  # fmt: skip
     p.set_defaults(func=cmd_serve)
 
 
@@ -98,7 +100,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     server = PolicyServer(
         factory, host=args.host, port=args.port, api_key=args.api_key,
         max_message_bytes=int(args.max_message_mb * 2**20), max_clients=args.max_clients,
-        agent_spec=args.agent,
+        agent_spec=args.agent, idle_timeout_s=args.idle_timeout,
     )  # fmt: skip
     server.start()
     meta = server.metadata

@@ -15,6 +15,8 @@ Protocol (every frame is one binary msgpack map, see :mod:`fdvla_gym.deploy.code
 Each connection gets its own agent (built by the factory, pooled for later connections), so
 stateful agents (action queues, seeds) never mix clients. Inference runs in a thread pool, off the
 event loop: a slow client never stalls the others' pings or replies. ``GET /healthz`` answers 200.
+Connections are reaped: no complete request for ``idle_timeout_s`` (idle, or stuck in a half-sent
+frame) closes it; an unanswered keepalive ping (a half-open TCP connection) drops it.
 Loopback (127.0.0.1) by default; ``api_key`` requires ``Authorization: Api-Key <key>``.
 """
 
@@ -60,6 +62,12 @@ class PolicyServer:
             refused by the websocket layer (close code 1009).
         max_clients: concurrent connections (and inference threads); more are refused.
         agent_spec: what the agent was built from (goes into the metadata).
+        idle_timeout_s: a connection that completes no request for this long (idle, or stuck
+            in a half-sent frame) is closed, freeing its slot.
+        ping_interval_s / ping_timeout_s: keepalive pings; a peer that does not answer one within
+            ``ping_timeout_s`` (a half-open TCP connection) is dropped.
+        open_timeout_s: the opening handshake must finish within this.
+        close_timeout_s: how long a closing handshake may take.
     """
 
     def __init__(
@@ -71,6 +79,11 @@ class PolicyServer:
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         max_clients: int = 8,
         agent_spec: str = "",
+        idle_timeout_s: float = 120.0,
+        ping_interval_s: float = 5.0,
+        ping_timeout_s: float = 10.0,
+        open_timeout_s: float = 5.0,
+        close_timeout_s: float = 2.0,
     ) -> None:
         if max_message_bytes < 1024:
             raise ValueError(f"max_message_bytes must be >= 1024, got {max_message_bytes}")
@@ -81,6 +94,10 @@ class PolicyServer:
         self.api_key = api_key
         self.max_message_bytes = int(max_message_bytes)
         self.max_clients = int(max_clients)
+        self.idle_timeout_s, self.open_timeout_s = float(idle_timeout_s), float(open_timeout_s)
+        self.ping_interval_s, self.ping_timeout_s = float(ping_interval_s), float(ping_timeout_s)
+        self.close_timeout_s = float(close_timeout_s)
+        self.idle_closed = 0  # connections closed by the idle timeout
         self._idle: list[Any] = [agent_factory()]  # one agent now: metadata + a fast first client
         self.metadata = agent_metadata(self._idle[0], agent_spec)
         self.metadata["max_message_bytes"] = self.max_message_bytes
@@ -163,7 +180,10 @@ class PolicyServer:
             max_size=2 * self.max_message_bytes,
             compression=None,
             process_request=self._process_request,
-            ping_interval=None,
+            ping_interval=self.ping_interval_s,
+            ping_timeout=self.ping_timeout_s,
+            open_timeout=self.open_timeout_s,
+            close_timeout=self.close_timeout_s,
         ) as server:
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()
@@ -209,7 +229,13 @@ class PolicyServer:
         try:
             await loop.run_in_executor(self._pool, agent.reset, None)
             await ws.send(codec.packb(self.metadata))
-            async for message in ws:
+            while True:
+                try:  # cancelling recv is safe (websockets): nothing half-read is lost
+                    message = await asyncio.wait_for(ws.recv(), self.idle_timeout_s)
+                except TimeoutError:
+                    self.idle_closed += 1
+                    await ws.close(1000, f"no request for {self.idle_timeout_s:g} s")
+                    return
                 reply = await self._reply(agent, message, loop)
                 await ws.send(reply)
         except ConnectionClosed:

@@ -299,3 +299,55 @@ def test_non_finite_actions_are_an_error_reply_not_actions():
     with PolicyServer(NaNAgent, port=0) as server, RemoteAgent(server.url) as remote:
         with pytest.raises(RemoteError, match="non-finite actions"):
             remote.act({})
+
+
+def _raw_ws(server: PolicyServer):
+    from websockets.sync.client import connect
+
+    from fdvla_gym.deploy import codec
+    from fdvla_gym.deploy.client import DIRECT_CONNECT
+
+    ws = connect(server.url, proxy=None, open_timeout=5, compression=None, **DIRECT_CONNECT)
+    assert codec.unpackb(ws.recv(timeout=5))["type"] == "metadata"
+    return ws
+
+
+def test_idle_and_half_sent_connections_are_reaped_and_free_their_slots():
+    from websockets.exceptions import ConnectionClosed
+
+    from fdvla_gym.deploy.client import DeployConnectionError
+
+    with PolicyServer(_Quick, port=0, max_clients=2, idle_timeout_s=0.6) as server:
+        idle, stuck = _raw_ws(server), _raw_ws(server)
+        # a masked binary frame announcing 4096 bytes, of which only 10 ever come
+        stuck.socket.sendall(b"\x82\xfe\x10\x00" + b"\x01\x02\x03\x04" + b"\0" * 10)
+        with pytest.raises(DeployConnectionError, match="HTTP 503"):
+            RemoteAgent(server.url, timeout_s=2)  # both slots are held now
+        for ws in (idle, stuck):
+            with pytest.raises(ConnectionClosed):
+                ws.recv(timeout=5)
+        time.sleep(0.2)
+        with RemoteAgent(server.url, timeout_s=2) as remote:  # a slot is free again
+            assert remote.act({}).shape == (spec.ACTION_DIM,)
+        assert server.idle_closed == 2
+
+
+def test_a_peer_that_never_answers_pings_is_dropped():
+    import socket
+
+    with PolicyServer(_Quick, port=0, idle_timeout_s=60, ping_interval_s=0.2,
+                      ping_timeout_s=0.3) as server:  # fmt: skip
+        sock = socket.create_connection(("127.0.0.1", server.port), timeout=5)
+        sock.sendall(
+            b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+            b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n"
+        )
+        assert sock.recv(4096).startswith(b"HTTP/1.1 101")
+        deadline = time.monotonic() + 5
+        while not server._clients and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert server._clients == 1  # connected; it reads nothing and answers no ping (half-open)
+        while server._clients and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert server._clients == 0 and server.idle_closed == 0
+        sock.close()
