@@ -8,6 +8,11 @@ Wire format (the same as openpi-client's ``msgpack_numpy``, so either side may b
 Object, void and complex dtypes are refused on both sides (``dtype.kind`` in ``"OVc"``): an
 object array cannot be sent without pickle, and a decoded message never builds one. A decoded
 array is a writable copy whose byte count is checked against ``dtype`` and ``shape``.
+
+Decoding is bounded in time and memory per frame whatever the frame holds: msgpack's
+``max_*_len`` limits (a header claiming more is refused before anything is built), at most
+:data:`MAX_ELEMENTS` list items and map entries in all, :data:`MAX_DEPTH` levels of nesting, no
+msgpack extension types; binary data up to the frame's own size.
 """
 
 from __future__ import annotations
@@ -19,6 +24,11 @@ import msgpack
 import numpy as np
 
 REFUSED_KINDS = ("O", "V", "c")
+MAX_ELEMENTS = 100_000  # list items + map entries per message (an observation has ~50)
+MAX_ARRAY_LEN = 4096  # one list
+MAX_MAP_LEN = 1024  # one map
+MAX_STR_LEN = 2**16  # one string (an instruction, a dtype, a name)
+MAX_DEPTH = 32
 NDARRAY_KEY = b"__ndarray__"
 NPGENERIC_KEY = b"__npgeneric__"
 
@@ -101,14 +111,49 @@ def packb(obj: Any) -> bytes:
 
 
 def unpackb(data: bytes, max_bytes: int | None = None) -> Any:
-    """Decode msgpack bytes; raises :class:`CodecError` (never anything else) on bad input."""
+    """Decode msgpack bytes; raises :class:`CodecError` (never anything else) on bad input,
+    including frames past the size, element-count or nesting limits (see the module doc)."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise CodecError(f"expected a binary frame, got {type(data).__name__}")
     if max_bytes is not None and len(data) > max_bytes:
         raise CodecError(f"message of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
+    budget = [MAX_ELEMENTS]
+
+    def spend(n: int) -> None:
+        budget[0] -= n
+        if budget[0] < 0:
+            raise CodecError(f"message holds more than {MAX_ELEMENTS} list items and map entries")
+
+    def on_list(items: list) -> list:
+        spend(len(items))
+        return items
+
+    def on_map(obj: dict) -> Any:
+        spend(len(obj))
+        return unpack_array(obj)
+
     try:
-        return msgpack.unpackb(bytes(data), object_hook=unpack_array, raw=False)
+        out = msgpack.unpackb(
+            bytes(data), object_hook=on_map, list_hook=on_list, raw=False,
+            max_bin_len=len(data), max_str_len=MAX_STR_LEN, max_array_len=MAX_ARRAY_LEN,
+            max_map_len=MAX_MAP_LEN, max_ext_len=0,
+        )  # fmt: skip
     except CodecError:
         raise
     except Exception as err:  # msgpack raises many types (ExtraData, FormatError, ValueError...)
         raise CodecError(f"malformed msgpack message: {type(err).__name__}: {err}") from err
+    _check_depth(out)
+    return out
+
+
+def _check_depth(obj: Any) -> None:
+    """Refuse more than :data:`MAX_DEPTH` levels of lists and maps (walks at most
+    :data:`MAX_ELEMENTS` items: the element limit bounds it)."""
+    stack = [(obj, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, (list, dict)):
+            if depth > MAX_DEPTH:
+                raise CodecError(f"message nests lists and maps deeper than {MAX_DEPTH} levels")
+            values = item.values() if isinstance(item, dict) else item
+            stack.extend((v, depth + 1) for v in values)

@@ -249,7 +249,9 @@ class PolicyServer:
         try:
             if isinstance(message, str):
                 raise RequestError("text frame received; send binary msgpack frames")
-            request = codec.unpackb(message, max_bytes=self.max_message_bytes)
+            request = await loop.run_in_executor(  # decoding is bounded, but off the loop too
+                self._pool, codec.unpackb, message, self.max_message_bytes
+            )
             if not isinstance(request, dict):
                 raise RequestError(f"a request must be a map, got {type(request).__name__}")
             request_id = request.get("id")

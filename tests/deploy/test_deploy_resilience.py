@@ -351,3 +351,49 @@ def test_a_peer_that_never_answers_pings_is_dropped():
             time.sleep(0.05)
         assert server._clients == 0 and server.idle_closed == 0
         sock.close()
+
+
+@pytest.mark.parametrize(
+    "frame, message",
+    [
+        (b"\xdd" + (7_000_000).to_bytes(4, "big") + b"\x80" * 7_000_000, "max_array_len"),
+        (b"\xdc\x10\x00" + (b"\xdc\x00\x40" + b"\xc0" * 64) * 4096, "more than 100000"),
+        (b"\x91" * 40 + b"\xc0", "deeper than 32"),
+        (b"\xde\xff\xff" + b"\x00\xc0" * 0xFFFF, "max_map_len"),
+        (b"\xc7\x05\x01hello", "malformed"),  # an extension type
+    ],
+    ids=["7M empty maps", "4096 x 64 items", "depth 40", "65535-entry map", "ext type"],
+)
+def test_decoding_is_bounded_in_time_and_memory(frame, message):
+    import resource
+
+    from fdvla_gym.deploy import codec
+
+    assert len(frame) < 8 * 2**20
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    with pytest.raises(codec.CodecError, match=message):
+        codec.unpackb(frame, max_bytes=8 * 2**20)
+    assert time.perf_counter() - t0 < 0.2
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss < 50 * 1024  # kB: < 50 MB
+
+
+def test_decoding_runs_off_the_event_loop(monkeypatch):
+    from fdvla_gym.deploy import codec
+
+    real = codec.unpackb
+
+    def slow_unpackb(data, max_bytes=None):
+        if b"slow-decode" in bytes(data):
+            time.sleep(0.8)  # stands for any slow frame
+        return real(data, max_bytes)
+
+    monkeypatch.setattr(codec, "unpackb", slow_unpackb)
+    with PolicyServer(_Quick, port=0) as server, RemoteAgent(server.url) as fast:
+        slow = _raw_ws(server)
+        slow.send(codec.packb({"type": "ping", "id": 1, "timestamp": 0.0, "pad": "slow-decode"}))
+        time.sleep(0.1)
+        pings = [fast.ping() for _ in range(5)]
+        assert real(slow.recv(timeout=5))["type"] == "pong"
+        slow.close()
+    assert max(pings) < 300, pings
