@@ -7,7 +7,8 @@
                      [--episodes N] [--record DIR] [--mode sync|async] [--merge latest|blend]
 
 The safety layer always wraps the robot (see :mod:`fdvla_gym.deploy.safety`); a latched stop
-ends the run (exit code 3) and stays latched until a person re-arms it.
+ends the run (exit code 3) and stays latched, across runs (:mod:`fdvla_gym.deploy.latch`), until
+a person runs ``fdvla-gym deploy --rearm --robot <robot>``.
 """
 
 from __future__ import annotations
@@ -49,11 +50,11 @@ def _add_deploy(sub: argparse._SubParsersAction) -> None:
         "deploy", help="run a policy on a robot (sim or UR5e) behind the safety layer"
     )
     p.add_argument(
-        "--policy", required=True, help="ws://host:port, a checkpoint directory or an agent name"
+        "--policy", default=None, help="ws://host:port, a checkpoint directory or an agent name"
     )
-    p.add_argument(
-        "--robot", required=True, help="sim:<Task> (e.g. sim:PressButton) or ur5e:<HOST>"
-    )
+    p.add_argument("--robot", default=None, help="sim:<Task> (e.g. sim:PressButton) or ur5e:<HOST>")
+    p.add_argument("--rearm", action="store_true",
+                   help="clear the latched stop kept from an earlier run (of --robot, else all); moves nothing")  # fmt: skip
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--seed-start", type=int, default=None, help="default: the evaluation seeds")
     p.add_argument(
@@ -113,11 +114,24 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_deploy(args: argparse.Namespace) -> int:
     """Resolve policy and robot, run the episodes, print a summary; exit 3 after a latch."""
     from fdvla_gym.cli import one_line
+    from fdvla_gym.deploy import latch
     from fdvla_gym.deploy.client import DeployConnectionError, RemoteError
     from fdvla_gym.deploy.runtime import ObservationMismatchError, SafetyLatchedError
 
+    if args.rearm:
+        cleared = latch.rearm(args.robot)
+        print(f"re-armed {', '.join(cleared)}" if cleared else "nothing was latched")
+        return 0
+    if not args.policy or not args.robot:
+        raise ValueError("deploy needs --policy and --robot (or --rearm)")
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    held = latch.latch_for(args.robot)
+    if held:
+        print(f"error: {args.robot} is latched since {held.get('time')} ({held.get('kind')}: "
+              f"{held.get('detail')}); check the robot, then run: fdvla-gym deploy --rearm "
+              f"--robot {args.robot}", file=sys.stderr)  # fmt: skip
+        return EXIT_LATCHED
     try:
         return _deploy(args)
     except (
@@ -131,6 +145,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
 
 
 def _deploy(args: argparse.Namespace) -> int:
+    from fdvla_gym.deploy import latch
     from fdvla_gym.deploy.runtime import DeployRuntime
 
     policy, obs_spec = resolve_policy(args)
@@ -153,6 +168,8 @@ def _deploy(args: argparse.Namespace) -> int:
     try:
         runtime.run(seeds=seeds)
     finally:
+        if getattr(robot, "latched", None) is not None:  # kept until `deploy --rearm`
+            latch.persist(args.robot, robot.latched.kind, robot.latched.detail)
         runtime.close()
         if recorder is not None:
             recorder.close()
@@ -162,10 +179,8 @@ def _deploy(args: argparse.Namespace) -> int:
         _print_summary(args, runtime.results, recorder)  # also when the run ended in an error
     latched = next((r.latched for r in runtime.results if r.latched), None)
     if latched:
-        print(
-            f"safety stop latched ({latched}); the robot stays stopped until re-armed",
-            file=sys.stderr,
-        )
+        print(f"safety stop latched ({latched}); the robot stays stopped until: "
+              f"fdvla-gym deploy --rearm --robot {args.robot}", file=sys.stderr)  # fmt: skip
         return EXIT_LATCHED
     return 0
 

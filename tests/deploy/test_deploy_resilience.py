@@ -397,3 +397,45 @@ def test_decoding_runs_off_the_event_loop(monkeypatch):
         assert real(slow.recv(timeout=5))["type"] == "pong"
         slow.close()
     assert max(pings) < 300, pings
+
+
+def test_a_latch_outlives_the_process_until_an_explicit_rearm(monkeypatch, capsys):
+    import json
+    import os
+
+    from fdvla_gym.cli import main
+
+    real_send = SafetyLayer.send_action
+
+    def estop_on_third(self, action):
+        self.sent_count = getattr(self, "sent_count", 0) + 1
+        if self.sent_count == 3:
+            self.estop("test e-stop")
+        return real_send(self, action)
+
+    with PolicyServer(_Quick, port=0) as server:
+        argv = _deploy_argv(server.url)
+        monkeypatch.setattr(SafetyLayer, "send_action", estop_on_third)
+        assert main(argv) == 3
+        monkeypatch.setattr(SafetyLayer, "send_action", real_send)
+        state = json.loads(open(os.environ["FDVLA_GYM_DEPLOY_STATE"]).read())
+        assert state["latches"]["sim:PressButton"]["kind"] == "estop"
+        capsys.readouterr()
+        served = server.requests_served
+        assert main(argv) == 3  # the same command again: refused, nothing moves
+        assert server.requests_served == served
+        err = capsys.readouterr().err
+        assert "latched since" in err and "fdvla-gym deploy --rearm --robot sim:PressButton" in err
+        assert main(["deploy", "--rearm", "--robot", "sim:PressButton"]) == 0
+        assert "re-armed sim:PressButton" in capsys.readouterr().out
+        assert main(argv) == 0
+
+
+def test_an_unreadable_latch_state_counts_as_latched(tmp_path, monkeypatch):
+    from fdvla_gym.deploy import latch
+
+    path = tmp_path / "state.json"
+    path.write_text("{not json")
+    monkeypatch.setenv(latch.STATE_ENV, str(path))
+    assert latch.latch_for("sim:PressButton")["kind"] == "unreadable_state"
+    assert latch.rearm() == ["*"] and latch.latch_for("sim:PressButton") is None
