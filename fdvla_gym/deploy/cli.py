@@ -69,6 +69,8 @@ def _add_deploy(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--api-key", default=None)
     p.add_argument("--reconnect-timeout", type=float, default=30.0, metavar="S",
                    help="wait this long for a lost policy server at an episode boundary")  # fmt: skip
+    p.add_argument("--policy-timeout", type=float, default=10.0, metavar="S",
+                   help="sync mode, local policy: latch the watchdog when a chunk takes longer")  # fmt: skip
     p.add_argument("--preset", default=None, help="named local agents: config preset, e.g. smoke")
     p.add_argument("--force-sensor", default="ur5e", choices=FORCE_SENSOR_PROFILES)
     p.add_argument("--observation-latency-ms", type=float, default=0.0, help="sim only")
@@ -164,6 +166,7 @@ def _deploy(args: argparse.Namespace) -> int:
         policy, robot, mode=args.mode, merge=args.merge, rate_hz=args.rate,
         realtime=not args.no_realtime, max_steps=max_steps, subscribers=subscribers,
         progress=not args.quiet, reconnect_timeout_s=args.reconnect_timeout,
+        policy_timeout_s=args.policy_timeout,
     )  # fmt: skip
     try:
         runtime.run(seeds=seeds)

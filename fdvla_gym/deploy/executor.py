@@ -36,6 +36,12 @@ import numpy as np
 from fdvla_gym.deploy.policy import agent_chunk
 
 MODES = ("sync", "async")
+
+
+class PolicyTimeoutError(TimeoutError):
+    """A local policy gave no chunk within the executor's ``policy_timeout_s`` (sync mode)."""
+
+
 MERGE_RULES = ("latest", "blend")
 
 
@@ -82,6 +88,9 @@ class ChunkExecutor:
     wait_budget_s: async only; when nothing is due this tick, wait at most this long for the
         request in flight (a policy faster than that acts on the tick it saw; default 20 ms,
         under half a 20 Hz period).
+    policy_timeout_s: sync only, local policies only (a remote one has its request timeout):
+        a chunk that takes longer raises :class:`PolicyTimeoutError` (the call is left running
+        in its thread; the runtime latches the watchdog). None: wait for ever.
     """
 
     def __init__(
@@ -93,6 +102,7 @@ class ChunkExecutor:
         merge: str = "latest",
         clock: Callable[[], float] | None = None,
         wait_budget_s: float = 0.02,
+        policy_timeout_s: float | None = None,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"executor mode must be one of {MODES}, got {mode!r}")
@@ -113,6 +123,9 @@ class ChunkExecutor:
             if mode == "async"
             else None
         )
+        remote = hasattr(policy, "connected")  # RemoteAgent: bounded by its request timeout
+        self.policy_timeout_s = None if remote else policy_timeout_s
+        self._sync_pool: ThreadPoolExecutor | None = None
         self.dropped_total = 0
         self.last_error: str | None = None
         self.last_exception: BaseException | None = None  # async: what the last request raised
@@ -125,8 +138,9 @@ class ChunkExecutor:
         self.last_exception = None
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+        for pool in (self._pool, self._sync_pool):
+            if pool is not None:
+                pool.shutdown(wait=False, cancel_futures=True)
 
     def will_block(self) -> bool:
         """True when the next :meth:`step` waits for the policy (sync mode, queue used up)."""
@@ -143,11 +157,26 @@ class ChunkExecutor:
         inference_ms = None
         if not self.queue:
             started = self.clock()
-            chunk = agent_chunk(self.policy, obs)
+            chunk = self._bounded_chunk(obs)
             inference_ms = (self.clock() - started) * 1e3
             self._insert(chunk, tick, self._next_chunk_id())
         item = self.queue.pop(0)
         return ExecutorStep(item.action, tick, "policy", item.due, item.chunk_id, 0, inference_ms)
+
+    def _bounded_chunk(self, obs: Mapping[str, Any]) -> np.ndarray:
+        if self.policy_timeout_s is None:
+            return agent_chunk(self.policy, obs)
+        if self._sync_pool is None:
+            self._sync_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy")
+        future = self._sync_pool.submit(agent_chunk, self.policy, obs)
+        try:
+            return future.result(timeout=self.policy_timeout_s)
+        except TimeoutError:
+            self._sync_pool.shutdown(wait=False)  # its thread is stuck in the policy: a new one
+            self._sync_pool = None
+            raise PolicyTimeoutError(
+                f"the policy gave no action within {self.policy_timeout_s:g} s"
+            ) from None
 
     def _step_async(self, obs: Mapping[str, Any], tick: int) -> ExecutorStep:
         inference_ms, error = self._collect(tick)

@@ -20,8 +20,9 @@ the robot at once; the safety layer can latch mid-episode. The events carry what
 knows (raw vs sent action, latencies, safety events), so they are deploy's own types.
 
 The safety watchdog watches this loop. In ``sync`` mode it is paused while the loop waits for a
-chunk on purpose (the robot holds still; the client's request timeout bounds the wait) and
-re-armed by the next action.
+chunk on purpose (the robot holds still; the client's request timeout bounds a remote wait,
+``policy_timeout_s`` a local one, whose expiry latches the watchdog) and re-armed by the next
+action.
 
 Losing the policy server (the websocket closes, or a request fails) stops the robot at once,
 holds still, and retries the connection in the background; the queue restarts on reconnect.
@@ -43,7 +44,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from fdvla_gym.deploy.executor import ChunkExecutor, ExecutorStep
+from fdvla_gym.deploy.executor import ChunkExecutor, ExecutorStep, PolicyTimeoutError
 from fdvla_gym.deploy.policy import PRIVILEGED_ENV
 from fdvla_gym.deploy.robots.base import Robot
 from fdvla_gym.deploy.safety import SafetyEvent, SafetyLayer
@@ -169,6 +170,8 @@ class DeployRuntime:
     mode / merge / threshold: the :class:`ChunkExecutor` settings.
     rate_hz: control rate. realtime: pace ticks on the wall clock (False: as fast as possible).
     max_steps: per-episode cap (None: until the robot reports ``done``).
+    policy_timeout_s: sync mode, local policy: a chunk that takes longer latches the watchdog
+        (a remote policy is bounded by its request timeout instead).
     reconnect_timeout_s: at an episode boundary, how long to wait for a lost policy server
         (reconnecting) before giving up with :class:`DeployConnectionError`.
     subscribers: objects with ``on_episode_start`` / ``on_step`` / ``on_episode_end``.
@@ -189,6 +192,7 @@ class DeployRuntime:
         progress: bool = False,
         clock: Callable[[], float] = time.perf_counter,
         reconnect_timeout_s: float = 30.0,
+        policy_timeout_s: float | None = 10.0,
     ) -> None:
         if rate_hz <= 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
@@ -199,7 +203,7 @@ class DeployRuntime:
         self.clock = clock
         self.executor = ChunkExecutor(
             policy, robot.hold_action, mode=mode, threshold=threshold, merge=merge, clock=clock,
-            wait_budget_s=min(0.02, 0.4 * self.period),
+            wait_budget_s=min(0.02, 0.4 * self.period), policy_timeout_s=policy_timeout_s,
         )  # fmt: skip
         self.link = _Link(policy)
         self._link_up = True
@@ -341,6 +345,11 @@ class DeployRuntime:
             except DeployConnectionError as err:  # sync: the link closed or the request timed out
                 step = ExecutorStep(self.robot.hold_action(), tick, "hold", error=str(err))
                 lost = True
+            except PolicyTimeoutError as err:  # sync: a local policy hangs
+                if not isinstance(self.robot, SafetyLayer):
+                    raise
+                self.robot.trip_watchdog(str(err))
+                return ExecutorStep(self.robot.hold_action(), tick, "hold", error=str(err))
             else:
                 failure = self.executor.last_exception  # async: what the request raised
                 if isinstance(failure, RemoteError):

@@ -20,7 +20,8 @@ Per action, in this order (every change is a :class:`SafetyEvent`):
 
 A watchdog thread stops and latches when no action arrives for ``watchdog_timeout_s`` while
 armed (it is armed by the first action after :meth:`reset` / :meth:`rearm` and disarmed by
-:meth:`idle`). :meth:`estop` is a latched software e-stop. Limits are on by default.
+:meth:`idle`). :meth:`estop` is a latched software e-stop; :meth:`trip_watchdog` latches the
+watchdog from outside (the runtime, when a local policy hangs). Limits are on by default.
 """
 
 from __future__ import annotations
@@ -154,6 +155,10 @@ class SafetyLayer(Robot):
     def estop(self, detail: str = "software e-stop") -> None:
         """Latched software e-stop: stop now; nothing moves until :meth:`rearm`."""
         self._latch("estop", detail)
+
+    def trip_watchdog(self, detail: str) -> None:
+        """Stop and latch as the watchdog (e.g. the policy did not answer in time)."""
+        self._latch("watchdog", detail)
 
     def rearm(self) -> None:
         """Clear a latched stop (explicit, by a person). Refused while the robot reports a fault."""

@@ -439,3 +439,27 @@ def test_an_unreadable_latch_state_counts_as_latched(tmp_path, monkeypatch):
     monkeypatch.setenv(latch.STATE_ENV, str(path))
     assert latch.latch_for("sim:PressButton")["kind"] == "unreadable_state"
     assert latch.rearm() == ["*"] and latch.latch_for("sim:PressButton") is None
+
+
+def test_a_hanging_local_policy_in_sync_mode_latches_the_watchdog():
+    class Hangs(_Quick):
+        calls = 0
+
+        def act(self, obs):
+            Hangs.calls += 1
+            if Hangs.calls == 3:
+                time.sleep(3.0)  # stands for a policy that never returns
+            return super().act(obs)
+
+    robot = KinematicRobot()
+    safe = SafetyLayer(robot, SafetyLimits(cone_axis=(0, 0, -1), watchdog_timeout_s=0.2))
+    runtime = DeployRuntime(Hangs(), safe, mode="sync", realtime=True, max_steps=20,
+                            policy_timeout_s=0.4)  # fmt: skip
+    t0 = time.monotonic()
+    result = runtime.run_episode(seed=0)
+    elapsed = time.monotonic() - t0
+    runtime.close()
+    safe.close()
+    assert result.latched == "watchdog" and elapsed < 2.0
+    assert len(robot.sent) == 2 and robot.stop_times
+    assert "no action within 0.4 s" in safe.latched.detail
