@@ -71,6 +71,8 @@ def _add_deploy(sub: argparse._SubParsersAction) -> None:
                    help="wait this long for a lost policy server at an episode boundary")  # fmt: skip
     p.add_argument("--policy-timeout", type=float, default=10.0, metavar="S",
                    help="sync mode, local policy: latch the watchdog when a chunk takes longer")  # fmt: skip
+    p.add_argument("--surface-z", type=float, default=None, metavar="M",
+                   help="base z of a surface the TCP approaches: slow descent within 2 cm above it")  # fmt: skip
     p.add_argument("--preset", default=None, help="named local agents: config preset, e.g. smoke")
     p.add_argument("--force-sensor", default="ur5e", choices=FORCE_SENSOR_PROFILES)
     p.add_argument("--observation-latency-ms", type=float, default=0.0, help="sim only")
@@ -275,8 +277,9 @@ def resolve_policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
 
 def resolve_robot(args: argparse.Namespace, obs_spec: dict[str, Any]) -> tuple[Any, int | None]:
     """``--robot`` -> (SafetyLayer-wrapped robot, per-episode step cap)."""
-    from fdvla_gym.deploy.safety import SafetyLayer
+    from fdvla_gym.deploy.safety import SafetyLayer, SafetyLimits
 
+    limits = SafetyLimits(surface_z=getattr(args, "surface_z", None))
     kind, _, target = args.robot.partition(":")
     if kind == "sim" and target:
         from fdvla_gym.deploy.robots.sim import SimRobot
@@ -288,9 +291,9 @@ def resolve_robot(args: argparse.Namespace, obs_spec: dict[str, Any]) -> tuple[A
             observation_latency_s=args.observation_latency_ms / 1e3,
             action_delay_s=args.action_delay_ms / 1e3, frame_drop_prob=args.frame_drop,
         )  # fmt: skip
-        return SafetyLayer(robot), args.max_steps
+        return SafetyLayer(robot, limits), args.max_steps
     if kind == "ur5e" and target:
-        return SafetyLayer(_ur5e(args, target, obs_spec)), _ur5e_steps(args)
+        return SafetyLayer(_ur5e(args, target, obs_spec), limits), _ur5e_steps(args)
     raise ValueError(f"--robot must be sim:<Task> or ur5e:<HOST>, got {args.robot!r}")
 
 

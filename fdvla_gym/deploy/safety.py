@@ -59,7 +59,14 @@ def _default_high() -> np.ndarray:
 @dataclass
 class SafetyLimits:
     """Limits (base frame, SI units). Defaults: the env's workspace and per-step limits, the
-    UR5e F/T range (50 N / 10 Nm) for the hard limits, a 45 degree cone, a 1 s watchdog."""
+    UR5e F/T range (50 N / 10 Nm) for the hard limits, a 45 degree cone, a 1 s watchdog.
+
+    Contact approach: the downward (base -z, the tool's approach direction) motion per step is
+    capped at ``contact_step_m`` while the measured |F| is at least ``contact_force_n``, when |F|
+    rose by ``contact_force_rate_n`` or more since the previous step, and within
+    ``surface_distance_m`` above a declared surface at base height ``surface_z`` (TCP z; None:
+    none declared). Against a stiff arm (8 kN/m) 1 mm per step adds about 8 N, so the force
+    limits see the force coming instead of one step jumping past them."""
 
     max_step_translation_m: float = 0.015
     max_step_rotation_rad: float = 0.05
@@ -72,13 +79,19 @@ class SafetyLimits:
     torque_soft_nm: float = 4.0
     torque_hard_nm: float = 8.0
     watchdog_timeout_s: float = 1.0
+    contact_force_n: float = 8.0
+    contact_force_rate_n: float = 6.0
+    contact_step_m: float = 0.001
+    surface_z: float | None = None
+    surface_distance_m: float = 0.02
 
     def __post_init__(self) -> None:
         self.workspace_low = np.asarray(self.workspace_low, float).reshape(3)
         self.workspace_high = np.asarray(self.workspace_high, float).reshape(3)
         if not (self.workspace_low < self.workspace_high).all():
             raise ValueError("workspace_low must be below workspace_high on every axis")
-        for name in ("max_step_translation_m", "max_step_rotation_rad", "watchdog_timeout_s"):
+        for name in ("max_step_translation_m", "max_step_rotation_rad", "watchdog_timeout_s",
+                     "contact_step_m", "contact_force_rate_n"):  # fmt: skip
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if not (
@@ -115,6 +128,8 @@ class SafetyLayer(Robot):
         self._armed = False
         self._closing = threading.Event()
         self._watchdog: threading.Thread | None = None  # started by the first action
+        self._force_n: float | None = None  # |F| at this step and the previous one
+        self._prev_force_n: float | None = None
 
     # ------------------------------------------------------------------ pass-through
     def connect(self) -> None:
@@ -124,6 +139,7 @@ class SafetyLayer(Robot):
         """Start an episode on the robot. A latched stop stays latched."""
         with self._lock:
             self._armed = False
+            self._force_n = self._prev_force_n = None
             self.robot.reset(seed)
             if self.limits.cone_axis is None:
                 _, quat = self.robot.reference_pose()
@@ -252,6 +268,7 @@ class SafetyLayer(Robot):
         rot = arr[3:6] * self.action_scale.rotation_rad * scale
         delta, rot = self._cap(delta, rot)
         pos, quat = self.robot.reference_pose()
+        delta = self._approach(np.asarray(pos, float), delta)
         delta = self._workspace(np.asarray(pos, float), delta)
         rot = self._orientation(np.asarray(quat, float), rot)
         out = arr.copy()
@@ -261,11 +278,13 @@ class SafetyLayer(Robot):
 
     def _force_scale(self) -> float | None:
         w = self.robot.wrench()
+        self._prev_force_n, self._force_n = self._force_n, None
         if w is None:
             return 1.0
         w = np.asarray(w, float)
         lim = self.limits
         force, torque = float(np.linalg.norm(w[:3])), float(np.linalg.norm(w[3:6]))
+        self._force_n = force
         if not np.isfinite([force, torque]).all() or force >= lim.force_hard_n:
             self._latch("force_limit", f"|F| = {force:.1f} N >= {lim.force_hard_n} N")
             return None
@@ -294,6 +313,24 @@ class SafetyLayer(Robot):
         if capped:
             self._event("motion_capped", False)
         return delta, rot
+
+    def _approach(self, pos: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        """Cap the downward motion near contact (see :class:`SafetyLimits`)."""
+        lim = self.limits
+        force, prev = self._force_n, self._prev_force_n
+        floor, why = None, ""
+        if force is not None and force >= lim.contact_force_n:
+            floor, why = pos[2] - lim.contact_step_m, f"in contact, |F| {force:.1f} N"
+        elif force is not None and prev is not None and force - prev >= lim.contact_force_rate_n:
+            floor, why = pos[2] - lim.contact_step_m, f"|F| rising {force - prev:.1f} N/step"
+        elif lim.surface_z is not None:
+            band_top = lim.surface_z + lim.surface_distance_m
+            floor, why = min(pos[2], band_top) - lim.contact_step_m, "near the declared surface"
+        if floor is not None and pos[2] + delta[2] < floor:
+            delta = delta.copy()
+            delta[2] = floor - pos[2]
+            self._event("motion_capped", False, f"contact approach ({why})")
+        return delta
 
     def _workspace(self, pos: np.ndarray, delta: np.ndarray) -> np.ndarray:
         lo = np.minimum(self.limits.workspace_low, pos)

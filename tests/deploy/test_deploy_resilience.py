@@ -463,3 +463,73 @@ def test_a_hanging_local_policy_in_sync_mode_latches_the_watchdog():
     assert result.latched == "watchdog" and elapsed < 2.0
     assert len(robot.sent) == 2 and robot.stop_times
     assert "no action within 0.4 s" in safe.latched.detail
+
+
+class SpringWallRobot(KinematicRobot):
+    """A kinematic robot pressing on a horizontal wall at ``wall_z`` through an 8 kN/m arm:
+    the measured force is the true one, ``k * penetration`` (upwards)."""
+
+    def __init__(self, wall_z: float, start_z: float, k: float = 8000.0) -> None:
+        super().__init__(pos=(0.45, 0.0, start_z))
+        self.wall_z, self.k, self.forces = wall_z, k, []
+
+    def true_force(self) -> float:
+        return self.k * max(0.0, self.wall_z - float(self.pos[2]))
+
+    def send_action(self, action):
+        out = super().send_action(action)
+        self.forces.append(self.true_force())
+        return out
+
+    def wrench(self):
+        return np.array([0.0, 0.0, self.true_force(), 0.0, 0.0, 0.0])
+
+
+def _press_down(robot: SpringWallRobot, limits: SafetyLimits, ticks: int = 80) -> SafetyLayer:
+    safe = SafetyLayer(robot, limits)
+    safe.reset(0)
+    down = np.array([0, 0, -1.0, 0, 0, 0, 0], np.float32)  # 15 mm per tick, the per-step cap
+    for _ in range(ticks):
+        safe.send_action(down)
+        if safe.latched:
+            break
+    safe.close()
+    return safe
+
+
+@pytest.mark.parametrize(
+    "start_above_mm, surface",
+    [(-1.5, False), (30.0, True)],
+    ids=["in contact at 12 N", "approaching a declared surface"],
+)
+def test_pressing_down_fast_is_slowed_before_the_force_overshoots(start_above_mm, surface):
+    wall = 0.10
+    robot = SpringWallRobot(wall, wall + start_above_mm / 1e3)
+    limits = SafetyLimits(cone_axis=(0, 0, -1), surface_z=wall if surface else None,
+                          workspace_low=(-1, -1, -1), workspace_high=(1, 1, 1))  # fmt: skip
+    safe = _press_down(robot, limits)
+    assert safe.latched is not None and safe.latched.kind == "force_limit"  # it still stops
+    start = 8000 * max(0.0, -start_above_mm / 1e3)
+    jumps = np.diff([start, *robot.forces])
+    assert max(robot.forces) < 60.0, max(robot.forces)  # was 132 N (in contact) / 120 N (surface)
+    assert jumps.max() <= 8000 * 0.001 + 1e-6
+    assert any("contact approach" in e.detail for e in safe.events)
+
+
+def test_a_fast_dive_onto_a_declared_table_is_slowed_on_the_sim_robot():
+    from fdvla_gym.deploy.robots.sim import SimRobot
+
+    robot = SimRobot("PressButton", obs_mode="state", max_episode_steps=120)
+    safe = SafetyLayer(robot, SafetyLimits(surface_z=0.0, surface_distance_m=0.03))
+    safe.reset(100000)
+    peak = 0.0
+    for _ in range(110):
+        safe.get_observation()
+        safe.send_action(np.array([0, 0, -1.0, 0, 0, 0, 0], np.float32))
+        true = np.asarray(robot._status["info"]["force_true"])[:, :3]
+        peak = max(peak, float(np.linalg.norm(true, axis=1).max()))
+        if safe.latched:
+            break
+    robot.close()
+    assert safe.latched is not None and safe.latched.kind == "force_limit"  # not a protective stop
+    assert peak < 100.0, peak  # without the approach limit: ~970 N and the robot's protective stop
