@@ -2,7 +2,7 @@
 
 ::
 
-    fdvla-gym serve --agent <checkpoint|name> [--preset tiny] [--host 127.0.0.1] [--port 8765] [--api-key KEY]
+    fdvla-gym serve --agent <checkpoint|name> [--preset tiny] [--host 127.0.0.1] [--port 8765] [--api-key-file FILE] [--tls-cert PEM [--tls-key PEM]]
     fdvla-gym deploy --policy <ws://host:port | checkpoint | agent name> --robot <sim:PressButton | ur5e:HOST>
                      [--episodes N] [--record DIR] [--mode sync|async] [--merge latest|blend]
 
@@ -21,6 +21,20 @@ from typing import Any
 from fdvla_gym.spec import DEFAULT_IMAGE_SIZE, FORCE_SENSOR_PROFILES
 
 EXIT_LATCHED = 3
+API_KEY_ENV = "FDVLA_GYM_API_KEY"
+
+
+def api_key(args: argparse.Namespace) -> str | None:
+    """The API key: ``--api-key-file`` (first line), else ``--api-key``, else ``$FDVLA_GYM_API_KEY``."""
+    import os
+
+    if getattr(args, "api_key_file", None):
+        with open(args.api_key_file, encoding="utf-8") as f:
+            key = f.readline().strip()
+        if not key:
+            raise ValueError(f"--api-key-file {args.api_key_file} holds no key")
+        return key
+    return getattr(args, "api_key", None) or os.environ.get(API_KEY_ENV) or None
 
 
 def add_deploy_commands(sub: argparse._SubParsersAction) -> None:
@@ -35,7 +49,20 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", default=None, help="named agents: config preset, e.g. smoke")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
     p.add_argument("--port", type=int, default=8765)
-    p.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key <key>'")
+    p.add_argument("--api-key", default=None,
+                   help="require 'Authorization: Api-Key <key>' (visible in the process list: "
+                   f"prefer --api-key-file or ${API_KEY_ENV})")  # fmt: skip
+    p.add_argument(
+        "--api-key-file", default=None, metavar="FILE", help="read the API key from FILE"
+    )
+    p.add_argument(
+        "--tls-cert", default=None, metavar="PEM", help="serve wss:// with this certificate chain"
+    )
+    p.add_argument(
+        "--tls-key", default=None, metavar="PEM", help="its private key (default: in --tls-cert)"
+    )
+    p.add_argument("--allow-unauthenticated", action="store_true",
+                   help="allow a non-loopback --host without an API key (refused otherwise)")  # fmt: skip
     p.add_argument("--max-clients", type=int, default=8)
     p.add_argument("--max-message-mb", type=float, default=8.0)
     p.add_argument("--idle-timeout", type=float, default=120.0, metavar="S",
@@ -66,7 +93,12 @@ def _add_deploy(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--max-steps", type=int, default=None, help="per episode (ur5e default: the task's limit)"
     )
-    p.add_argument("--api-key", default=None)
+    p.add_argument("--api-key", default=None, help=f"prefer --api-key-file or ${API_KEY_ENV}")
+    p.add_argument(
+        "--api-key-file", default=None, metavar="FILE", help="read the API key from FILE"
+    )
+    p.add_argument("--tls-ca", default=None, metavar="PEM",
+                   help="wss://: trust this CA / self-signed server certificate")  # fmt: skip
     p.add_argument("--reconnect-timeout", type=float, default=30.0, metavar="S",
                    help="wait this long for a lost policy server at an episode boundary")  # fmt: skip
     p.add_argument("--policy-timeout", type=float, default=10.0, metavar="S",
@@ -102,8 +134,20 @@ def cmd_serve(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     overrides = {"preset": args.preset} if args.preset else {}
     factory = agent_factory(args.agent, **overrides)
+    if args.api_key:
+        print(f"warning: --api-key is visible in the process list; prefer --api-key-file or "
+              f"${API_KEY_ENV}", file=sys.stderr)  # fmt: skip
+    tls = None
+    if args.tls_cert:
+        import ssl
+
+        tls = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+        tls.load_cert_chain(args.tls_cert, args.tls_key)
+    elif args.tls_key:
+        raise ValueError("--tls-key needs --tls-cert")
     server = PolicyServer(
-        factory, host=args.host, port=args.port, api_key=args.api_key,
+        factory, host=args.host, port=args.port, api_key=api_key(args), ssl_context=tls,
+        allow_unauthenticated=args.allow_unauthenticated,
         max_message_bytes=int(args.max_message_mb * 2**20), max_clients=args.max_clients,
         agent_spec=args.agent, idle_timeout_s=args.idle_timeout,
     )  # fmt: skip
@@ -258,7 +302,12 @@ def resolve_policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
     if args.policy.startswith(("ws://", "wss://")):
         from fdvla_gym.deploy.client import RemoteAgent
 
-        remote = RemoteAgent(args.policy, api_key=args.api_key)
+        tls = None
+        if args.tls_ca:
+            import ssl
+
+            tls = ssl.create_default_context(cafile=args.tls_ca)
+        remote = RemoteAgent(args.policy, api_key=api_key(args), ssl_context=tls)
         return remote, dict(remote.metadata["observation"])
     if is_privileged(args.policy):
         if not args.robot.startswith("sim:"):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import inspect
 import itertools
+import ssl
 import threading
 import time
 from collections.abc import Mapping
@@ -62,6 +63,8 @@ class RemoteAgent:
         api_key: sent as ``Authorization: Api-Key <key>``.
         timeout_s: connect and per-request timeout.
         connect_now: connect in the constructor (reads the metadata frame).
+        ssl_context: for ``wss://`` (e.g. one trusting a self-signed server certificate);
+            None: the system's default verification.
     """
 
     def __init__(
@@ -71,6 +74,7 @@ class RemoteAgent:
         timeout_s: float = 5.0,
         connect_now: bool = True,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        ssl_context: ssl.SSLContext | None = None,
     ) -> None:
         if not url.startswith(("ws://", "wss://")):
             raise ValueError(f"policy URL must start with ws:// or wss://, got {url!r}")
@@ -78,6 +82,7 @@ class RemoteAgent:
         self.api_key = api_key
         self.timeout_s = float(timeout_s)
         self.max_message_bytes = int(max_message_bytes)
+        self.ssl_context = ssl_context
         self.metadata: dict[str, Any] = {}
         self._ws: ClientConnection | None = None
         self._ids = itertools.count(1)
@@ -165,6 +170,11 @@ class RemoteAgent:
                 compression=None,
                 proxy=None,  # never route the robot's policy traffic through a proxy
                 ping_interval=None,
+                **(
+                    {"ssl": self.ssl_context}
+                    if self.url.startswith("wss://") and self.ssl_context
+                    else {}
+                ),
                 **DIRECT_CONNECT,
             )
         except InvalidStatus as err:

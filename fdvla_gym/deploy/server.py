@@ -17,7 +17,10 @@ stateful agents (action queues, seeds) never mix clients. Inference runs in a th
 event loop: a slow client never stalls the others' pings or replies. ``GET /healthz`` answers 200.
 Connections are reaped: no complete request for ``idle_timeout_s`` (idle, or stuck in a half-sent
 frame) closes it; an unanswered keepalive ping (a half-open TCP connection) drops it.
-Loopback (127.0.0.1) by default; ``api_key`` requires ``Authorization: Api-Key <key>``.
+Loopback (127.0.0.1) by default; ``api_key`` requires ``Authorization: Api-Key <key>``; a
+non-loopback bind without a key is refused unless ``allow_unauthenticated``; ``ssl_context``
+serves ``wss://`` (TLS), so the key and the observations do not cross the network in clear text;
+an address that sent ``max_auth_failures`` wrong keys within ``auth_window_s`` gets HTTP 429.
 """
 
 from __future__ import annotations
@@ -25,8 +28,10 @@ from __future__ import annotations
 import asyncio
 import hmac
 import logging
+import ssl
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from http import HTTPStatus
@@ -68,6 +73,11 @@ class PolicyServer:
             ``ping_timeout_s`` (a half-open TCP connection) is dropped.
         open_timeout_s: the opening handshake must finish within this.
         close_timeout_s: how long a closing handshake may take.
+        ssl_context: serve ``wss://`` with it (``ssl.Purpose.CLIENT_AUTH`` context holding the
+            certificate chain); None: plain ``ws://``.
+        allow_unauthenticated: allow a non-loopback ``host`` without ``api_key`` (refused
+            otherwise: anyone on the network could drive the robot).
+        max_auth_failures / auth_window_s: wrong keys per client address before HTTP 429.
     """
 
     def __init__(
@@ -84,11 +94,20 @@ class PolicyServer:
         ping_timeout_s: float = 10.0,
         open_timeout_s: float = 5.0,
         close_timeout_s: float = 2.0,
+        ssl_context: ssl.SSLContext | None = None,
+        allow_unauthenticated: bool = False,
+        max_auth_failures: int = 5,
+        auth_window_s: float = 60.0,
     ) -> None:
         if max_message_bytes < 1024:
             raise ValueError(f"max_message_bytes must be >= 1024, got {max_message_bytes}")
         if max_clients < 1:
             raise ValueError(f"max_clients must be >= 1, got {max_clients}")
+        if host not in LOOPBACK_HOSTS and not api_key and not allow_unauthenticated:
+            raise ValueError(
+                f"refusing to serve on {host} without an API key (anyone on the network could "
+                "drive the robot): set one, or allow it explicitly (--allow-unauthenticated)"
+            )
         self.factory = agent_factory
         self.host, self.port = host, int(port)
         self.api_key = api_key
@@ -97,6 +116,9 @@ class PolicyServer:
         self.idle_timeout_s, self.open_timeout_s = float(idle_timeout_s), float(open_timeout_s)
         self.ping_interval_s, self.ping_timeout_s = float(ping_interval_s), float(ping_timeout_s)
         self.close_timeout_s = float(close_timeout_s)
+        self.ssl_context = ssl_context
+        self.max_auth_failures, self.auth_window_s = int(max_auth_failures), float(auth_window_s)
+        self._auth_failures: dict[str, deque[float]] = {}
         self.idle_closed = 0  # connections closed by the idle timeout
         self._idle: list[Any] = [agent_factory()]  # one agent now: metadata + a fast first client
         self.metadata = agent_metadata(self._idle[0], agent_spec)
@@ -119,6 +141,12 @@ class PolicyServer:
         if self.host not in LOOPBACK_HOSTS and not self.api_key:
             log.warning(
                 "serving on %s without an API key: anyone on the network can drive it", self.host
+            )
+        if self.host not in LOOPBACK_HOSTS and self.ssl_context is None:
+            log.warning(
+                "serving on %s without TLS: the API key and the observations cross the network "
+                "in clear text (pass a certificate: --tls-cert / --tls-key)",
+                self.host,
             )
         self._thread = threading.Thread(target=self._run, name="policy-server", daemon=True)
         self._thread.start()
@@ -152,7 +180,7 @@ class PolicyServer:
 
     @property
     def url(self) -> str:
-        return f"ws://{self.host}:{self.port}"
+        return f"{'wss' if self.ssl_context is not None else 'ws'}://{self.host}:{self.port}"
 
     def __enter__(self) -> PolicyServer:
         return self.start()
@@ -184,6 +212,7 @@ class PolicyServer:
             ping_timeout=self.ping_timeout_s,
             open_timeout=self.open_timeout_s,
             close_timeout=self.close_timeout_s,
+            ssl=self.ssl_context,
         ) as server:
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()
@@ -194,8 +223,20 @@ class PolicyServer:
         if request.path == "/healthz":
             return connection.respond(HTTPStatus.OK, "OK\n")
         if self.api_key is not None:
+            peer = str((connection.remote_address or ("?",))[0])
+            now = time.monotonic()
+            failures = self._auth_failures.setdefault(peer, deque())
+            while failures and now - failures[0] > self.auth_window_s:
+                failures.popleft()
+            if len(failures) >= self.max_auth_failures:
+                retry = self.auth_window_s - (now - failures[0])
+                return connection.respond(
+                    HTTPStatus.TOO_MANY_REQUESTS,
+                    f"too many wrong API keys from {peer}; retry in {retry:.0f} s\n",
+                )
             got = request.headers.get("Authorization", "")
             if not hmac.compare_digest(got.encode(), f"Api-Key {self.api_key}".encode()):
+                failures.append(now)
                 return connection.respond(HTTPStatus.UNAUTHORIZED, "missing or wrong API key\n")
         with self._lock:
             if self._clients >= self.max_clients:

@@ -533,3 +533,89 @@ def test_a_fast_dive_onto_a_declared_table_is_slowed_on_the_sim_robot():
     robot.close()
     assert safe.latched is not None and safe.latched.kind == "force_limit"  # not a protective stop
     assert peak < 100.0, peak  # without the approach limit: ~970 N and the robot's protective stop
+
+
+def _self_signed(tmp_path):
+    """A self-signed certificate for 127.0.0.1 (cert.pem, key.pem)."""
+    pytest.importorskip("cryptography")
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "127.0.0.1")])
+    now = datetime.datetime.now(datetime.timezone.utc)
+    cert = (
+        x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
+        .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(minutes=1))
+        .not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]), False)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), True)
+        .sign(key, hashes.SHA256())
+    )  # fmt: skip
+    cert_pem, key_pem = tmp_path / "cert.pem", tmp_path / "key.pem"
+    cert_pem.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    key_pem.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                          serialization.NoEncryption()))  # fmt: skip
+    return str(cert_pem), str(key_pem)
+
+
+def test_wss_with_a_key_from_a_file_and_a_trusted_certificate(tmp_path, capsys):
+    import ssl
+
+    from fdvla_gym.cli import build_parser, main
+    from fdvla_gym.deploy.cli import api_key
+    from fdvla_gym.deploy.client import DeployConnectionError
+
+    cert, key = _self_signed(tmp_path)
+    tls = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+    tls.load_cert_chain(cert, key)
+    (tmp_path / "key.txt").write_text("s3cret\n")
+    args = build_parser().parse_args(
+        ["serve", "--agent", "random", "--api-key-file", str(tmp_path / "key.txt")]
+    )
+    with PolicyServer(_Quick, port=0, api_key=api_key(args), ssl_context=tls) as server:
+        assert server.url.startswith("wss://127.0.0.1:")
+        trusted = ssl.create_default_context(cafile=cert)
+        with RemoteAgent(server.url, api_key="s3cret", ssl_context=trusted) as remote:
+            assert remote.act({}).shape == (spec.ACTION_DIM,)
+        with pytest.raises(DeployConnectionError):  # the system CAs do not trust it
+            RemoteAgent(server.url, api_key="s3cret", timeout_s=2)
+        with pytest.raises(DeployConnectionError):  # no clear-text websocket on a TLS port
+            RemoteAgent(server.url.replace("wss://", "ws://"), api_key="s3cret", timeout_s=2)
+        code = main(["deploy", "--policy", server.url, "--robot", "sim:PressButton", "--max-steps", "3",
+                     "--no-realtime", "--quiet", "--tls-ca", cert, "--api-key-file", str(tmp_path / "key.txt")])  # fmt: skip
+    assert code == 0 and "in 3 steps" in capsys.readouterr().out
+
+
+def test_api_key_from_the_environment(monkeypatch):
+    from fdvla_gym.cli import build_parser
+    from fdvla_gym.deploy.cli import API_KEY_ENV, api_key
+
+    monkeypatch.setenv(API_KEY_ENV, "from-env")
+    args = build_parser().parse_args(
+        ["deploy", "--policy", "ws://127.0.0.1:1", "--robot", "sim:PressButton"]
+    )
+    assert api_key(args) == "from-env"
+
+
+def test_wrong_keys_are_rate_limited():
+    from fdvla_gym.deploy.client import DeployConnectionError
+
+    with PolicyServer(_Quick, port=0, api_key="s3cret", max_auth_failures=3) as server:
+        for _ in range(3):
+            with pytest.raises(DeployConnectionError, match="HTTP 401"):
+                RemoteAgent(server.url, api_key="guess", timeout_s=2)
+        with pytest.raises(DeployConnectionError, match="HTTP 429"):
+            RemoteAgent(server.url, api_key="s3cret", timeout_s=2)  # even the right key, for now
+
+
+def test_a_non_loopback_bind_without_a_key_is_refused_before_binding():
+    with pytest.raises(ValueError, match="without an API key"):
+        PolicyServer(_Quick, host="0.0.0.0")  # refused in the constructor: nothing is bound
+    server = PolicyServer(_Quick, host="0.0.0.0", allow_unauthenticated=True)  # never started
+    assert server._thread is None
