@@ -196,13 +196,17 @@ def _deploy(args: argparse.Namespace) -> int:
     from fdvla_gym.deploy import latch
     from fdvla_gym.deploy.runtime import DeployRuntime
 
+    if args.record:
+        from fdvla_gym.deploy.record import check_record_target
+
+        check_record_target(args.record)  # refused before anything connects or moves
+    seeds = _seeds(args)
     policy, obs_spec = resolve_policy(args)
     robot, max_steps = resolve_robot(args, obs_spec)
     if isinstance(policy, PrivilegedAgent):
         policy = policy.bind(robot)
     subscribers = []
     recorder = None
-    seeds = _seeds(args)
     if args.record:
         from fdvla_gym.deploy.record import EpisodeRecorder
 
@@ -271,7 +275,8 @@ def _print_summary(args: argparse.Namespace, results: list[Any], recorder: Any) 
             print(f"seed {ep['seed']}: aborted after {ep['steps']} steps ({ep['aborted']})")
             continue
         print(f"seed {ep['seed']}: {'success' if ep['success'] else 'failure'} in {ep['steps']} steps "
-              f"(hold {ep['holds']}, dropped {ep['dropped']}, safety events {len(ep['safety_events'])})")  # fmt: skip
+              f"(hold {ep['holds']}, dropped {ep['dropped']}, safety events {len(ep['safety_events'])})"
+              + (f", latched {ep['latched']}" if ep["latched"] else ""))  # fmt: skip
     print(json.dumps({k: v for k, v in summary.items() if k != "per_episode"}), flush=True)
     if recorder is not None:
         print(f"recorded {len(recorder.saved)} episode(s) to {args.record}", flush=True)

@@ -1,6 +1,8 @@
 """msgpack with numpy arrays, in openpi's ``msgpack_numpy`` encoding; never pickle.
 
-Wire format (the same as openpi-client's ``msgpack_numpy``, so either side may be openpi)::
+Array encoding (the same as openpi-client's ``msgpack_numpy``; the request and reply envelopes
+of :mod:`fdvla_gym.deploy.server` are this project's own, so an openpi client or server is not
+a drop-in peer)::
 
     np.ndarray -> {b"__ndarray__": True, b"data": <raw bytes>, b"dtype": dtype.str, b"shape": shape}
     np.generic -> {b"__npgeneric__": True, b"data": <python scalar>, b"dtype": dtype.str}

@@ -57,6 +57,30 @@ def observation_features(obs: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return {**feats, **DEPLOY_FEATURES}
 
 
+def check_record_target(root: str | Path) -> None:
+    """Refuse (``DatasetError``, naming ``--record``) a target that cannot take deploy episodes:
+    a file, a non-empty directory that is not a dataset, a dataset another process writes."""
+    from fdvla_gym.data._io import INFO_PATH
+    from fdvla_gym.data.errors import DatasetError, DatasetLockedError
+    from fdvla_gym.data.writer import check_not_locked
+
+    root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise DatasetError(f"--record {root} is a file, not a dataset directory")
+    if root.is_dir() and any(root.iterdir()) and not (root / INFO_PATH).is_file():
+        raise DatasetError(
+            f"--record {root} is not empty and is not a LeRobot dataset; pass a new directory "
+            "or an earlier --record dataset to append to"
+        )
+    try:
+        check_not_locked(root)
+    except DatasetLockedError as err:
+        raise DatasetLockedError(
+            f"--record {root} is being written by another process (another deploy or collect "
+            "holds its lock); wait for it to finish or pass another --record"
+        ) from err
+
+
 def recorded_seeds(root: str | Path) -> set[int]:
     """Seeds of the complete (not aborted) episodes a deploy dataset at ``root`` holds."""
     from fdvla_gym.data._io import INFO_PATH
@@ -89,15 +113,22 @@ class EpisodeRecorder:
         if self.writer is not None:
             self.writer.discard_episode()
 
-    def on_step(self, record: StepRecord) -> None:
-        from fdvla_gym.data.collect import frame_from_observation
+    def before_first_action(self, obs: dict[str, Any]) -> None:
+        """Open the dataset from the first observation, before the robot moves, so that a
+        dataset that cannot take these episodes (other features, fps) is refused up front."""
         from fdvla_gym.data.writer import LeRobotV3Writer
 
         if self.writer is None:
-            self.features = observation_features(record.obs)
+            self.features = observation_features(obs)
             self.writer = LeRobotV3Writer.open_or_create(
                 self.root, self.fps, self.robot_type, self.features
             )
+
+    def on_step(self, record: StepRecord) -> None:
+        from fdvla_gym.data.collect import frame_from_observation
+
+        if self.writer is None:
+            self.before_first_action(record.obs)
         base = {k: v for k, v in self.features.items() if k not in DEPLOY_FEATURES}
         frame = frame_from_observation(record.obs, {}, record.sent_action, base)
         frame["action.raw"] = record.raw_action

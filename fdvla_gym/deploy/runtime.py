@@ -7,7 +7,8 @@ One tick (20 Hz by default)::
     sent = robot.send_action(step.action)    # what the robot actually got (after safety)
     subscribers.on_step(record)
 
-Subscribers (``on_episode_start(info)``, ``on_step(record)``, ``on_episode_end(result)``) see
+Subscribers (``on_episode_start(info)``, ``on_step(record)``, ``on_episode_end(result)``; also
+``before_first_action(obs)``, the episode's first observation before anything moves) see
 everything; :class:`~fdvla_gym.deploy.record.EpisodeRecorder` is the one that writes a LeRobot v3
 dataset. They are notified through :func:`fdvla_gym.rollout.notify`, with the same three hooks as
 the simulation episode loop (:func:`fdvla_gym.rollout.run_episode`).
@@ -302,8 +303,9 @@ class DeployRuntime:
         while True:
             tick_start = self.clock()
             obs = self.robot.get_observation()
-            if result.steps == 0:
-                check_observation(self.policy, obs)  # before the first action is sent
+            if result.steps == 0:  # before the first action is sent
+                check_observation(self.policy, obs)
+                self._emit("before_first_action", obs)
             n_events = len(getattr(self.robot, "events", ()))
             step = self._policy_step(obs, tick, result)
             sent = self.robot.send_action(step.action)

@@ -619,3 +619,29 @@ def test_a_non_loopback_bind_without_a_key_is_refused_before_binding():
         PolicyServer(_Quick, host="0.0.0.0")  # refused in the constructor: nothing is bound
     server = PolicyServer(_Quick, host="0.0.0.0", allow_unauthenticated=True)  # never started
     assert server._thread is None
+
+
+def test_a_locked_record_target_is_refused_before_anything_moves(tmp_path, capsys):
+    from fdvla_gym.cli import main
+    from fdvla_gym.data.writer import LeRobotV3Writer
+
+    out = tmp_path / "rec"
+    feats = {"observation.state": {"dtype": "float32", "shape": [3]}}
+    with LeRobotV3Writer(out, 20, "ur5e", feats), PolicyServer(_Quick, port=0) as server:
+        code = main(_deploy_argv(server.url, "--record", str(out)))
+        assert server.requests_served == 0
+    err = capsys.readouterr().err
+    assert code == 2 and f"--record {out} is being written by another process" in err
+    assert "--out" not in err
+
+
+def test_a_record_dataset_of_another_rate_is_refused_before_the_first_action(tmp_path, capsys):
+    from fdvla_gym.cli import main
+
+    out = str(tmp_path / "rec")
+    with PolicyServer(_Quick, port=0) as server:
+        assert main(_deploy_argv(server.url, "--record", out, "--max-steps", "2")) == 0
+        served = server.requests_served
+        code = main(_deploy_argv(server.url, "--record", out, "--rate", "10"))
+        assert server.requests_served - served <= 1  # the reset at most: no observation sent
+    assert code == 2 and "fps" in capsys.readouterr().err
