@@ -161,7 +161,6 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 def cmd_deploy(args: argparse.Namespace) -> int:
     """Resolve policy and robot, run the episodes, print a summary; exit 3 after a latch."""
-    from fdvla_gym.cli import one_line
     from fdvla_gym.deploy import latch
     from fdvla_gym.deploy.client import DeployConnectionError, RemoteError
     from fdvla_gym.deploy.runtime import ObservationMismatchError, SafetyLatchedError
@@ -188,8 +187,13 @@ def cmd_deploy(args: argparse.Namespace) -> int:
         RemoteError,
         ObservationMismatchError,
     ) as err:
-        print(f"error: {one_line(err)}", file=sys.stderr)
+        print(f"error: {_one_line(err)}", file=sys.stderr)
         return 2
+
+
+def _one_line(err: BaseException) -> str:
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    return "; ".join(lines) or type(err).__name__
 
 
 def _deploy(args: argparse.Namespace) -> int:
