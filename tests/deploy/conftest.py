@@ -33,12 +33,6 @@ def tiny_checkpoint(tmp_path_factory) -> str:
     return str(out)
 
 
-@pytest.fixture(autouse=True)
-def _latch_state_in_tmp(tmp_path, monkeypatch):
-    """Persisted latches (``fdvla_gym.deploy.latch``) go to a per-test file, never the user's."""
-    monkeypatch.setenv("FDVLA_GYM_DEPLOY_STATE", str(tmp_path / "deploy-latch.json"))
-
-
 @pytest.fixture
 def kinematic_robot() -> KinematicRobot:
     return KinematicRobot()
