@@ -48,6 +48,7 @@ DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 DEFAULT_MAX_MESSAGE_BYTES = 8 * 2**20  # two 128^2 cameras are ~100 kB; a 512^2 pair ~1.6 MB
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+MAX_IMAGE_SIDE = 512  # pixels; or 4x the agent's image size when that is larger
 log = logging.getLogger(__name__)
 
 
@@ -361,8 +362,9 @@ class PolicyServer:
 def validate_observation(obs: dict, metadata: dict) -> None:
     """Raise :class:`RequestError` (one line naming the key) for an observation the agent of
     ``metadata`` cannot use: a required key missing, non-finite or boolean numbers, a state of
-    the wrong length, images that are not ``(S, S, 3)`` uint8 at the agent's size ``S`` (or
-    lack one of its cameras), a force window that is not ``(W, 6)``."""
+    the wrong length, images that are not ``(H, W, 3)`` uint8 with sides from 1 to
+    ``max(4 S, 512)`` (``S``: the agent's size, which it resizes to) or lack one of its cameras,
+    a force window that is not ``(W, 6)``."""
     requires = set(metadata.get("requires") or ())
     want = metadata.get("observation") or {}
     for key in sorted(requires & {"state", "images", "force", "instruction"}):
@@ -392,14 +394,13 @@ def validate_observation(obs: dict, metadata: dict) -> None:
         )
         if missing:
             raise RequestError(f"observation 'images' lacks camera(s) {missing}")
-        size = int(want.get("image_size") or 0)
+        side = max(4 * int(want.get("image_size") or 0), MAX_IMAGE_SIDE)
         for cam, img in images.items():
             if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3:
                 raise RequestError(f"image {cam!r} must be a uint8 (H, W, 3) array")
-            expected = (size, size, 3) if size else (img.shape[0], img.shape[1], 3)
-            if img.shape != expected or not min(img.shape):
+            if img.shape[2] != 3 or not 1 <= min(img.shape[:2]) <= max(img.shape[:2]) <= side:
                 raise RequestError(
-                    f"image {cam!r} must have shape {expected} (the agent's size), got {img.shape}"
+                    f"image {cam!r} must be (H, W, 3) with 1 <= H, W <= {side}, got {img.shape}"
                 )
     for key, value in obs.items():
         if (

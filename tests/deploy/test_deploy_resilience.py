@@ -272,7 +272,7 @@ def test_observations_are_validated_against_the_servers_metadata(tiny_checkpoint
         "short state": (_vla_obs(state=np.zeros(25, np.float32)), f"shape ({spec.STATE_DIM},), got (25,)"),
         "bool state": (_vla_obs(state=np.zeros(spec.STATE_DIM, bool)), "'state' must be a numeric array"),
         "0x0 image": (_vla_obs(images={"main": empty, "wrist": empty}), "got (0, 0, 3)"),
-        "1024 image": (_vla_obs(1024), "(32, 32, 3) (the agent's size), got (1024, 1024, 3)"),
+        "1024 image": (_vla_obs(1024), "1 <= H, W <= 512, got (1024, 1024, 3)"),
         "missing camera": (_vla_obs(images={"main": _vla_obs()["images"]["main"]}), "lacks camera(s) ['wrist']"),
         "float image": (_vla_obs(images={c: np.zeros((32, 32, 3), np.float32) for c in spec.CAMERA_NAMES}),
                         "must be a uint8"),
@@ -287,6 +287,7 @@ def test_observations_are_validated_against_the_servers_metadata(tiny_checkpoint
                 assert message in str(info.value), (name, str(info.value))
                 assert "\n" not in str(info.value)
             assert np.isfinite(remote.act(_vla_obs())).all()  # and the connection still serves
+            assert np.isfinite(remote.act(_vla_obs(128))).all()  # larger images: resized by it
 
 
 def test_non_finite_actions_are_an_error_reply_not_actions():
