@@ -61,9 +61,10 @@ class ObservationMismatchError(ValueError):
 
 
 def check_observation(policy: Any, obs: dict[str, Any]) -> None:
-    """Compare what ``policy`` needs (``requires``; a remote policy's metadata: cameras, image
-    size, state length) with the robot's first observation; raises
-    :class:`ObservationMismatchError` naming every difference."""
+    """Compare what ``policy`` needs (``requires``; a remote policy's metadata: cameras, state
+    length) with the robot's first observation; raises
+    :class:`ObservationMismatchError` naming every difference. Image sizes are not compared:
+    the agent resizes what it gets."""
     name = getattr(policy, "name", type(policy).__name__)
     problems = []
     need = set(getattr(policy, "requires", ()) or ()) - {PRIVILEGED_ENV}  # a sim's expert
@@ -80,13 +81,9 @@ def check_observation(policy: Any, obs: dict[str, Any]) -> None:
             cams = sorted(set(want.get("cameras") or ()) - set(images))
             if cams:
                 problems.append(f"needs camera(s) {cams}; the robot gives {sorted(images)}")
-            size = int(want.get("image_size") or 0)
-            shapes = {c: tuple(np.shape(v)) for c, v in images.items()}
-            bad = {c: s for c, s in shapes.items() if size and s[:2] != (size, size)}
-            if bad:
-                problems.append(f"needs {size}x{size} images; the robot gives {bad}")
         names = want.get("state_names")
-        if names and obs.get("state") is not None and np.size(obs["state"]) != len(names):
+        state = obs.get("state")
+        if "state" in need and names and state is not None and np.size(state) != len(names):
             problems.append(
                 f"needs a state of {len(names)} values; the robot gives {np.size(obs['state'])}"
             )
