@@ -3,7 +3,9 @@ local agent, so every caller of an agent (evaluation, the deploy runtime) runs i
 
 Connection failures raise :class:`DeployConnectionError` naming the URL; a lost connection is
 visible at once through :attr:`RemoteAgent.connected` (the websocket's reader thread notices the
-close), and :meth:`RemoteAgent.reconnect` tries once with a short timeout.
+close), and :meth:`RemoteAgent.reconnect` tries once with a short timeout. A request that gets
+no reply within ``timeout_s`` raises :class:`RequestTimeout` (a lost link to the runtime); its
+reply, when it comes late, is dropped by its id. ``wss://`` URLs use TLS (``ssl_context``).
 """
 
 from __future__ import annotations

@@ -25,8 +25,9 @@ chunk on purpose (the robot holds still; the client's request timeout bounds a r
 ``policy_timeout_s`` a local one, whose expiry latches the watchdog) and re-armed by the next
 action.
 
-Losing the policy server (the websocket closes, or a request fails) stops the robot at once,
-holds still, and retries the connection in the background; the queue restarts on reconnect.
+Losing the policy server (the websocket closes, or a request fails or times out) stops the
+robot at once, holds still, and retries the connection in the background; the queue restarts on
+reconnect. At an episode boundary the runtime waits for a lost server (``reconnect_timeout_s``).
 An episode ends when the robot says ``done``, after ``max_steps``, or when the safety layer
 latches (the latch survives until a person re-arms it). An episode cut short by an exception
 (Ctrl-C, a server error, a crash) stops the robot and still reaches ``on_episode_end``, with
@@ -85,7 +86,7 @@ def check_observation(policy: Any, obs: dict[str, Any]) -> None:
         state = obs.get("state")
         if "state" in need and names and state is not None and np.size(state) != len(names):
             problems.append(
-                f"needs a state of {len(names)} values; the robot gives {np.size(obs['state'])}"
+                f"needs a state of {len(names)} values; the robot gives {np.size(state)}"
             )
     if problems:
         raise ObservationMismatchError(f"policy {name}: " + "; ".join(problems))
