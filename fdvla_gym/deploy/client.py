@@ -3,13 +3,16 @@ local agent, so every caller of an agent (evaluation, the deploy runtime) runs i
 
 Connection failures raise :class:`DeployConnectionError` naming the URL; a lost connection is
 visible at once through :attr:`RemoteAgent.connected` (the websocket's reader thread notices the
-close), and :meth:`RemoteAgent.reconnect` tries once with a short timeout.
+close), and :meth:`RemoteAgent.reconnect` tries once with a short timeout. A request that gets
+no reply within ``timeout_s`` raises :class:`RequestTimeout` (a lost link to the runtime); its
+reply, when it comes late, is dropped by its id. ``wss://`` URLs use TLS (``ssl_context``).
 """
 
 from __future__ import annotations
 
 import inspect
 import itertools
+import ssl
 import threading
 import time
 from collections.abc import Mapping
@@ -31,6 +34,11 @@ DIRECT_CONNECT = {"legacy": True} if "legacy" in inspect.signature(connect).para
 
 class DeployConnectionError(ConnectionError):
     """The policy server or the robot cannot be reached (the message names host and port)."""
+
+
+class RequestTimeout(DeployConnectionError):
+    """No reply within the request timeout: the runtime treats it as a lost link (hold still);
+    the late reply, when it comes, is dropped by its id."""
 
 
 class RemoteError(RuntimeError):
@@ -57,6 +65,8 @@ class RemoteAgent:
         api_key: sent as ``Authorization: Api-Key <key>``.
         timeout_s: connect and per-request timeout.
         connect_now: connect in the constructor (reads the metadata frame).
+        ssl_context: for ``wss://`` (e.g. one trusting a self-signed server certificate);
+            None: the system's default verification.
     """
 
     def __init__(
@@ -66,6 +76,7 @@ class RemoteAgent:
         timeout_s: float = 5.0,
         connect_now: bool = True,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        ssl_context: ssl.SSLContext | None = None,
     ) -> None:
         if not url.startswith(("ws://", "wss://")):
             raise ValueError(f"policy URL must start with ws:// or wss://, got {url!r}")
@@ -73,11 +84,13 @@ class RemoteAgent:
         self.api_key = api_key
         self.timeout_s = float(timeout_s)
         self.max_message_bytes = int(max_message_bytes)
+        self.ssl_context = ssl_context
         self.metadata: dict[str, Any] = {}
         self._ws: ClientConnection | None = None
         self._ids = itertools.count(1)
         self._lock = threading.Lock()
         self._seed: int | None = None
+        self.late_replies = 0
         if connect_now:
             self.connect()
 
@@ -159,6 +172,11 @@ class RemoteAgent:
                 compression=None,
                 proxy=None,  # never route the robot's policy traffic through a proxy
                 ping_interval=None,
+                **(
+                    {"ssl": self.ssl_context}
+                    if self.url.startswith("wss://") and self.ssl_context
+                    else {}
+                ),
                 **DIRECT_CONNECT,
             )
         except InvalidStatus as err:
@@ -202,6 +220,11 @@ class RemoteAgent:
         self.close()
 
     def _request(self, payload: dict[str, Any], timed: bool = False) -> Any:
+        """Send one request and wait (at most ``timeout_s``) for the reply carrying its id.
+
+        Replies to earlier requests that timed out arrive late; they are dropped by id
+        (:attr:`late_replies` counts them), so a slow reply never answers a later request.
+        """
         with self._lock:
             ws = self._ws
             if ws is None:
@@ -211,22 +234,32 @@ class RemoteAgent:
             t0 = time.perf_counter()
             data = codec.packb(payload)
             t1 = time.perf_counter()
+            deadline = time.monotonic() + self.timeout_s
             try:
                 ws.send(data)
-                raw = ws.recv(timeout=self.timeout_s)
+                while True:
+                    raw = ws.recv(timeout=max(0.0, deadline - time.monotonic()))
+                    t2 = time.perf_counter()
+                    try:
+                        reply = codec.unpackb(raw)
+                    except codec.CodecError as err:
+                        raise RemoteError(f"policy server sent a bad reply: {err}") from err
+                    t3 = time.perf_counter()
+                    got = reply.get("id") if isinstance(reply, dict) else None
+                    if isinstance(got, int) and not isinstance(got, bool) and got < rid:
+                        self.late_replies += 1  # the reply to a request that timed out
+                        continue
+                    break
             except ConnectionClosed as err:
                 raise DeployConnectionError(f"lost the policy server at {self.url}: {err}") from err
             except TimeoutError as err:
-                raise DeployConnectionError(
+                raise RequestTimeout(
                     f"policy server at {self.url} did not answer within {self.timeout_s} s"
                 ) from err
-            t2 = time.perf_counter()
-            reply = codec.unpackb(raw)
-            t3 = time.perf_counter()
-        if not isinstance(reply, dict) or reply.get("id") != rid:
-            raise RemoteError(f"reply does not match request {rid}: {reply!r:.200}")
-        if reply.get("type") == "error":
+        if isinstance(reply, dict) and reply.get("type") == "error" and got in (rid, None):
             raise RemoteError(f"policy server error: {reply.get('error')}")
+        if not isinstance(reply, dict) or got != rid:
+            raise RemoteError(f"reply does not match request {rid}: {reply!r:.200}")
         return (reply, (t1 - t0) * 1e3, (t3 - t2) * 1e3) if timed else reply
 
 

@@ -11,8 +11,9 @@ and deploy columns::
     deploy.safety         (K,)  per safety event kind (fdvla_gym.deploy.safety.EVENT_KINDS),
                                 how many fired this tick
 
-Per episode (extra columns of the episodes table): ``seed``, ``success``, ``latched`` and
-``safety_events`` (a JSON list of ``{kind, time, latched, detail}``). Deployments can be
+Per episode (extra columns of the episodes table): ``seed``, ``success``, ``latched``,
+``safety_events`` (a JSON list of ``{kind, time, latched, detail}``), ``aborted`` and
+``abort_reason`` (an episode cut short by Ctrl-C, a server error or a crash is kept, marked). Deployments can be
 replayed and used as training data like any collected demo set.
 """
 
@@ -56,6 +57,45 @@ def observation_features(obs: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return {**feats, **DEPLOY_FEATURES}
 
 
+def check_record_target(root: str | Path) -> None:
+    """Refuse (``DatasetError``, naming ``--record``) a target that cannot take deploy episodes:
+    a file, a non-empty directory that is not a dataset, a dataset another process writes."""
+    from fdvla_gym.data._io import INFO_PATH
+    from fdvla_gym.data.errors import DatasetError, DatasetLockedError
+    from fdvla_gym.data.writer import check_not_locked
+
+    root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise DatasetError(f"--record {root} is a file, not a dataset directory")
+    if root.is_dir() and any(root.iterdir()) and not (root / INFO_PATH).is_file():
+        raise DatasetError(
+            f"--record {root} is not empty and is not a LeRobot dataset; pass a new directory "
+            "or an earlier --record dataset to append to"
+        )
+    try:
+        check_not_locked(root)
+    except DatasetLockedError as err:
+        raise DatasetLockedError(
+            f"--record {root} is being written by another process (another deploy or collect "
+            "holds its lock); wait for it to finish or pass another --record"
+        ) from err
+
+
+def recorded_seeds(root: str | Path) -> set[int]:
+    """Seeds of the complete (not aborted) episodes a deploy dataset at ``root`` holds."""
+    from fdvla_gym.data._io import INFO_PATH
+    from fdvla_gym.data.reader import LeRobotV3Dataset
+
+    if not (Path(root) / INFO_PATH).is_file():
+        return set()
+    episodes = LeRobotV3Dataset(root, load_data=False).episodes
+    if "seed" not in episodes:
+        return set()
+    if "aborted" in episodes:  # an aborted episode's seed runs again
+        episodes = episodes[~episodes["aborted"].fillna(False).astype(bool)]
+    return {int(s) for s in episodes["seed"] if s >= 0}
+
+
 class EpisodeRecorder:
     """Runtime subscriber writing each finished episode to ``root`` (created or appended)."""
 
@@ -73,15 +113,22 @@ class EpisodeRecorder:
         if self.writer is not None:
             self.writer.discard_episode()
 
-    def on_step(self, record: StepRecord) -> None:
-        from fdvla_gym.data.collect import frame_from_observation
+    def before_first_action(self, obs: dict[str, Any]) -> None:
+        """Open the dataset from the first observation, before the robot moves, so that a
+        dataset that cannot take these episodes (other features, fps) is refused up front."""
         from fdvla_gym.data.writer import LeRobotV3Writer
 
         if self.writer is None:
-            self.features = observation_features(record.obs)
+            self.features = observation_features(obs)
             self.writer = LeRobotV3Writer.open_or_create(
                 self.root, self.fps, self.robot_type, self.features
             )
+
+    def on_step(self, record: StepRecord) -> None:
+        from fdvla_gym.data.collect import frame_from_observation
+
+        if self.writer is None:
+            self.before_first_action(record.obs)
         base = {k: v for k, v in self.features.items() if k not in DEPLOY_FEATURES}
         frame = frame_from_observation(record.obs, {}, record.sent_action, base)
         frame["action.raw"] = record.raw_action
@@ -108,6 +155,8 @@ class EpisodeRecorder:
             "success": bool(result.success),
             "latched": result.latched or "",
             "safety_events": json.dumps(events),
+            "aborted": result.aborted is not None,
+            "abort_reason": result.aborted or "",
         }
         self.saved.append(self.writer.save_episode(extra=extra))
 

@@ -7,7 +7,8 @@ One tick (20 Hz by default)::
     sent = robot.send_action(step.action)    # what the robot actually got (after safety)
     subscribers.on_step(record)
 
-Subscribers (``on_episode_start(info)``, ``on_step(record)``, ``on_episode_end(result)``) see
+Subscribers (``on_episode_start(info)``, ``on_step(record)``, ``on_episode_end(result)``; also
+``before_first_action(obs)``, the episode's first observation before anything moves) see
 everything; :class:`~fdvla_gym.deploy.record.EpisodeRecorder` is the one that writes a LeRobot v3
 dataset. They are notified through :func:`fdvla_gym.rollout.notify`, with the same three hooks as
 the simulation episode loop (:func:`fdvla_gym.rollout.run_episode`).
@@ -20,13 +21,17 @@ the robot at once; the safety layer can latch mid-episode. The events carry what
 knows (raw vs sent action, latencies, safety events), so they are deploy's own types.
 
 The safety watchdog watches this loop. In ``sync`` mode it is paused while the loop waits for a
-chunk on purpose (the robot holds still; the client's request timeout bounds the wait) and
-re-armed by the next action.
+chunk on purpose (the robot holds still; the client's request timeout bounds a remote wait,
+``policy_timeout_s`` a local one, whose expiry latches the watchdog) and re-armed by the next
+action.
 
-Losing the policy server (the websocket closes, or a request fails) stops the robot at once,
-holds still, and retries the connection in the background; the queue restarts on reconnect.
+Losing the policy server (the websocket closes, or a request fails or times out) stops the
+robot at once, holds still, and retries the connection in the background; the queue restarts on
+reconnect. At an episode boundary the runtime waits for a lost server (``reconnect_timeout_s``).
 An episode ends when the robot says ``done``, after ``max_steps``, or when the safety layer
-latches (the latch survives until a person re-arms it).
+latches (the latch survives until a person re-arms it). An episode cut short by an exception
+(Ctrl-C, a server error, a crash) stops the robot and still reaches ``on_episode_end``, with
+``EpisodeResult.aborted`` naming why, before the exception propagates.
 """
 
 from __future__ import annotations
@@ -34,13 +39,15 @@ from __future__ import annotations
 import math
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 
-from fdvla_gym.deploy.executor import ChunkExecutor, ExecutorStep
+from fdvla_gym.deploy.executor import ChunkExecutor, ExecutorStep, PolicyTimeoutError
+from fdvla_gym.deploy.policy import PRIVILEGED_ENV
 from fdvla_gym.deploy.robots.base import Robot
 from fdvla_gym.deploy.safety import SafetyEvent, SafetyLayer
 from fdvla_gym.rollout import notify
@@ -48,6 +55,41 @@ from fdvla_gym.rollout import notify
 
 class SafetyLatchedError(RuntimeError):
     """An episode cannot start while the safety layer is latched (re-arm first)."""
+
+
+class ObservationMismatchError(ValueError):
+    """The robot's observation lacks what the policy needs (checked before the first action)."""
+
+
+def check_observation(policy: Any, obs: dict[str, Any]) -> None:
+    """Compare what ``policy`` needs (``requires``; a remote policy's metadata: cameras, state
+    length) with the robot's first observation; raises
+    :class:`ObservationMismatchError` naming every difference. Image sizes are not compared:
+    the agent resizes what it gets."""
+    name = getattr(policy, "name", type(policy).__name__)
+    problems = []
+    need = set(getattr(policy, "requires", ()) or ()) - {PRIVILEGED_ENV}  # a sim's expert
+    missing = sorted(
+        k for k in need if obs.get(k) is None or (isinstance(obs[k], dict) and not obs[k])
+    )
+    if missing:
+        problems.append(f"needs observation key(s) {missing}; the robot gives {sorted(obs)}")
+    meta = getattr(policy, "metadata", None)
+    want = meta.get("observation") if isinstance(meta, dict) else None
+    if isinstance(want, dict):
+        images = obs.get("images") or {}
+        if want.get("obs_mode", "state") != "state" and images:
+            cams = sorted(set(want.get("cameras") or ()) - set(images))
+            if cams:
+                problems.append(f"needs camera(s) {cams}; the robot gives {sorted(images)}")
+        names = want.get("state_names")
+        state = obs.get("state")
+        if "state" in need and names and state is not None and np.size(state) != len(names):
+            problems.append(
+                f"needs a state of {len(names)} values; the robot gives {np.size(state)}"
+            )
+    if problems:
+        raise ObservationMismatchError(f"policy {name}: " + "; ".join(problems))
 
 
 @dataclass
@@ -86,6 +128,7 @@ class EpisodeResult:
     link_losses: int = 0
     stop_times: list[float] = field(default_factory=list)
     wall_time_s: float = 0.0
+    aborted: str | None = None  # why the episode ended early (Ctrl-C, a server error, a crash)
 
 
 class Subscriber(Protocol):
@@ -113,6 +156,11 @@ class _Link:
             self._thread = threading.Thread(target=self.policy.reconnect, daemon=True)
             self._thread.start()
 
+    def wait(self, timeout_s: float) -> None:
+        """Let a background reconnection attempt finish (before reconnecting in the foreground)."""
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
 
 class DeployRuntime:
     """Args:
@@ -121,6 +169,10 @@ class DeployRuntime:
     mode / merge / threshold: the :class:`ChunkExecutor` settings.
     rate_hz: control rate. realtime: pace ticks on the wall clock (False: as fast as possible).
     max_steps: per-episode cap (None: until the robot reports ``done``).
+    policy_timeout_s: sync mode, local policy: a chunk that takes longer latches the watchdog
+        (a remote policy is bounded by its request timeout instead).
+    reconnect_timeout_s: at an episode boundary, how long to wait for a lost policy server
+        (reconnecting) before giving up with :class:`DeployConnectionError`.
     subscribers: objects with ``on_episode_start`` / ``on_step`` / ``on_episode_end``.
     progress: show a tqdm bar per episode.
     """
@@ -138,6 +190,8 @@ class DeployRuntime:
         threshold: float = 0.5,
         progress: bool = False,
         clock: Callable[[], float] = time.perf_counter,
+        reconnect_timeout_s: float = 30.0,
+        policy_timeout_s: float | None = 10.0,
     ) -> None:
         if rate_hz <= 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
@@ -148,20 +202,56 @@ class DeployRuntime:
         self.clock = clock
         self.executor = ChunkExecutor(
             policy, robot.hold_action, mode=mode, threshold=threshold, merge=merge, clock=clock,
-            wait_budget_s=min(0.02, 0.4 * self.period),
+            wait_budget_s=min(0.02, 0.4 * self.period), policy_timeout_s=policy_timeout_s,
         )  # fmt: skip
         self.link = _Link(policy)
         self._link_up = True
+        self.reconnect_timeout_s = float(reconnect_timeout_s)
+        self._aborted: EpisodeResult | None = None
+        self.results: list[EpisodeResult] = []  # of the latest run(), also when it raised
 
-    def run(self, episodes: int, seed_start: int = 0) -> list[EpisodeResult]:
-        """``episodes`` episodes on seeds ``seed_start, seed_start + 1, ...``; stops after a latch."""
-        results = []
-        for i in range(episodes):
-            result = self.run_episode(seed_start + i)
+    def run(
+        self, episodes: int | None = None, seed_start: int = 0, seeds: Iterable[int] | None = None
+    ) -> list[EpisodeResult]:
+        """``episodes`` episodes on seeds ``seed_start, seed_start + 1, ...`` (or on ``seeds``);
+        stops after a latch. :attr:`results` holds the finished episodes even when it raises."""
+        if seeds is None:
+            seeds = range(seed_start, seed_start + int(episodes or 0))
+        self.results = results = []
+        for seed in seeds:
+            self._aborted = None
+            try:
+                result = self.run_episode(seed)
+            except BaseException:
+                if self._aborted is not None:
+                    results.append(self._aborted)
+                raise
             results.append(result)
             if result.latched:
                 break
         return results
+
+    def _reset_policy(self, seed: int | None) -> None:
+        """``policy.reset(seed)``; a lost remote policy is waited for (reconnecting) for up to
+        ``reconnect_timeout_s`` while the robot stands still between episodes."""
+        from fdvla_gym.deploy.client import DeployConnectionError
+
+        deadline = time.monotonic() + self.reconnect_timeout_s
+        while True:
+            try:
+                self.policy.reset(seed)
+                return
+            except DeployConnectionError as err:
+                if not self.link.remote or time.monotonic() >= deadline:
+                    raise DeployConnectionError(
+                        f"{err} (waited {self.reconnect_timeout_s:g} s at the start of the "
+                        f"episode on seed {seed})"
+                    ) from err
+            self.link.wait(max(0.0, deadline - time.monotonic()))
+            if not self.link.up():
+                self.policy.reconnect(timeout_s=min(1.0, max(0.1, deadline - time.monotonic())))
+            if not self.link.up():
+                time.sleep(min(0.25, max(0.0, deadline - time.monotonic())))
 
     def run_episode(self, seed: int | None = None) -> EpisodeResult:
         """One episode; the robot is stopped when it ends, however it ends."""
@@ -171,7 +261,7 @@ class DeployRuntime:
                 f"safety stop latched ({latched.kind}: {latched.detail}); re-arm first"
             )
         self.robot.reset(seed)
-        self.policy.reset(seed)
+        self._reset_policy(seed)
         self.executor.reset()
         result = EpisodeResult(seed=seed)
         self._emit(
@@ -183,8 +273,17 @@ class DeployRuntime:
         n_events = len(getattr(self.robot, "events", ()))
         try:
             self._loop(result, bar)
-        except BaseException:
+        except BaseException as err:
             self.robot.stop()
+            if result.steps:  # the episode in progress is kept (recorded), marked as aborted
+                result.aborted = _reason(err)
+                result.wall_time_s = self.clock() - started
+                result.events = list(getattr(self.robot, "events", ())[n_events:])
+                self._aborted = result
+                try:
+                    self._emit("on_episode_end", result)
+                except Exception as sub_err:  # noqa: BLE001 - the abort's cause is what counts
+                    warnings.warn(f"saving the aborted episode failed: {sub_err}", stacklevel=2)
             raise
         finally:
             if bar is not None:
@@ -202,6 +301,9 @@ class DeployRuntime:
         while True:
             tick_start = self.clock()
             obs = self.robot.get_observation()
+            if result.steps == 0:  # before the first action is sent
+                check_observation(self.policy, obs)
+                self._emit("before_first_action", obs)
             n_events = len(getattr(self.robot, "events", ()))
             step = self._policy_step(obs, tick, result)
             sent = self.robot.send_action(step.action)
@@ -229,22 +331,35 @@ class DeployRuntime:
         result.latched = None if latched is None else latched.kind
 
     def _policy_step(self, obs: dict[str, Any], tick: int, result: EpisodeResult) -> ExecutorStep:
-        from fdvla_gym.deploy.client import DeployConnectionError
+        from fdvla_gym.deploy.client import DeployConnectionError, RemoteError
 
         if self.link.up():
             if not self._link_up:
-                self.executor.reset()  # a fresh queue after a reconnect
+                self.executor.reset()  # a fresh queue after a reconnect (or a timed-out request)
                 self._link_up = True
             if self.executor.will_block() and isinstance(self.robot, SafetyLayer):
                 self.robot.idle()  # sync: the loop waits for the policy on purpose (robot holds)
+            self.executor.last_exception = None
             try:
                 step = self.executor.step(obs, tick)
-            except DeployConnectionError as err:
+            except DeployConnectionError as err:  # sync: the link closed or the request timed out
                 step = ExecutorStep(self.robot.hold_action(), tick, "hold", error=str(err))
-            if step.error is None or self.link.up():
+                lost = True
+            except PolicyTimeoutError as err:  # sync: a local policy hangs
+                if not isinstance(self.robot, SafetyLayer):
+                    raise
+                self.robot.trip_watchdog(str(err))
+                return ExecutorStep(self.robot.hold_action(), tick, "hold", error=str(err))
+            else:
+                failure = self.executor.last_exception  # async: what the request raised
+                if isinstance(failure, RemoteError):
+                    raise failure  # the server answered with an error: no action will come
+                lost = isinstance(failure, DeployConnectionError)
+            if not lost and (step.error is None or self.link.up()):
                 return step
-        self._link_lost(result)
-        self.link.retry()
+        self._link_lost(result)  # a timeout is a lost link too: stop, hold, ask again next tick
+        if not self.link.up():
+            self.link.retry()
         return ExecutorStep(self.robot.hold_action(), tick, "hold", error="policy link down")
 
     def _link_lost(self, result: EpisodeResult) -> None:
@@ -311,6 +426,11 @@ class DeployRuntime:
         self.executor.close()
 
 
+def _reason(err: BaseException) -> str:
+    text = " ".join(str(err).split())
+    return f"{type(err).__name__}: {text}"[:300] if text else type(err).__name__
+
+
 def _progress_bar(total: int | None, seed: int | None) -> Any:
     from tqdm import tqdm
 
@@ -318,17 +438,20 @@ def _progress_bar(total: int | None, seed: int | None) -> Any:
 
 
 def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
-    """JSON-able summary: success rate, per-episode outcome, interventions."""
+    """JSON-able summary: success rate (of the episodes that ran to their end), per-episode
+    outcome, interventions, aborted episodes."""
+    done = [r for r in results if r.aborted is None]
     return {
-        "episodes": len(results),
-        "successes": sum(r.success for r in results),
-        "success_rate": (sum(r.success for r in results) / len(results)) if results else 0.0,
+        "episodes": len(done),
+        "successes": sum(r.success for r in done),
+        "success_rate": (sum(r.success for r in done) / len(done)) if done else 0.0,
+        "aborted": len(results) - len(done),
         "per_episode": [
             {
                 "seed": r.seed, "success": r.success, "steps": r.steps, "return": r.episode_return,
                 "latched": r.latched, "holds": r.holds, "dropped": r.dropped, "overruns": r.overruns,
                 "link_losses": r.link_losses, "safety_events": [e.kind for e in r.events],
-                "wall_time_s": r.wall_time_s,
+                "wall_time_s": r.wall_time_s, "aborted": r.aborted,
             }
             for r in results
         ],

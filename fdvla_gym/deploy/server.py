@@ -15,7 +15,12 @@ Protocol (every frame is one binary msgpack map, see :mod:`fdvla_gym.deploy.code
 Each connection gets its own agent (built by the factory, pooled for later connections), so
 stateful agents (action queues, seeds) never mix clients. Inference runs in a thread pool, off the
 event loop: a slow client never stalls the others' pings or replies. ``GET /healthz`` answers 200.
-Loopback (127.0.0.1) by default; ``api_key`` requires ``Authorization: Api-Key <key>``.
+Connections are reaped: no complete request for ``idle_timeout_s`` (idle, or stuck in a half-sent
+frame) closes it; an unanswered keepalive ping (a half-open TCP connection) drops it.
+Loopback (127.0.0.1) by default; ``api_key`` requires ``Authorization: Api-Key <key>``; a
+non-loopback bind without a key is refused unless ``allow_unauthenticated``; ``ssl_context``
+serves ``wss://`` (TLS), so the key and the observations do not cross the network in clear text;
+an address that sent ``max_auth_failures`` wrong keys within ``auth_window_s`` gets HTTP 429.
 """
 
 from __future__ import annotations
@@ -23,8 +28,10 @@ from __future__ import annotations
 import asyncio
 import hmac
 import logging
+import ssl
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from http import HTTPStatus
@@ -41,6 +48,7 @@ DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 DEFAULT_MAX_MESSAGE_BYTES = 8 * 2**20  # two 128^2 cameras are ~100 kB; a 512^2 pair ~1.6 MB
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+MAX_IMAGE_SIDE = 512  # pixels; or 4x the agent's image size when that is larger
 log = logging.getLogger(__name__)
 
 
@@ -60,6 +68,17 @@ class PolicyServer:
             refused by the websocket layer (close code 1009).
         max_clients: concurrent connections (and inference threads); more are refused.
         agent_spec: what the agent was built from (goes into the metadata).
+        idle_timeout_s: a connection that completes no request for this long (idle, or stuck
+            in a half-sent frame) is closed, freeing its slot.
+        ping_interval_s / ping_timeout_s: keepalive pings; a peer that does not answer one within
+            ``ping_timeout_s`` (a half-open TCP connection) is dropped.
+        open_timeout_s: the opening handshake must finish within this.
+        close_timeout_s: how long a closing handshake may take.
+        ssl_context: serve ``wss://`` with it (``ssl.Purpose.CLIENT_AUTH`` context holding the
+            certificate chain); None: plain ``ws://``.
+        allow_unauthenticated: allow a non-loopback ``host`` without ``api_key`` (refused
+            otherwise: anyone on the network could drive the robot).
+        max_auth_failures / auth_window_s: wrong keys per client address before HTTP 429.
     """
 
     def __init__(
@@ -71,16 +90,37 @@ class PolicyServer:
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         max_clients: int = 8,
         agent_spec: str = "",
+        idle_timeout_s: float = 120.0,
+        ping_interval_s: float = 5.0,
+        ping_timeout_s: float = 10.0,
+        open_timeout_s: float = 5.0,
+        close_timeout_s: float = 2.0,
+        ssl_context: ssl.SSLContext | None = None,
+        allow_unauthenticated: bool = False,
+        max_auth_failures: int = 5,
+        auth_window_s: float = 60.0,
     ) -> None:
         if max_message_bytes < 1024:
             raise ValueError(f"max_message_bytes must be >= 1024, got {max_message_bytes}")
         if max_clients < 1:
             raise ValueError(f"max_clients must be >= 1, got {max_clients}")
+        if host not in LOOPBACK_HOSTS and not api_key and not allow_unauthenticated:
+            raise ValueError(
+                f"refusing to serve on {host} without an API key (anyone on the network could "
+                "drive the robot): set one, or allow it explicitly (--allow-unauthenticated)"
+            )
         self.factory = agent_factory
         self.host, self.port = host, int(port)
         self.api_key = api_key
         self.max_message_bytes = int(max_message_bytes)
         self.max_clients = int(max_clients)
+        self.idle_timeout_s, self.open_timeout_s = float(idle_timeout_s), float(open_timeout_s)
+        self.ping_interval_s, self.ping_timeout_s = float(ping_interval_s), float(ping_timeout_s)
+        self.close_timeout_s = float(close_timeout_s)
+        self.ssl_context = ssl_context
+        self.max_auth_failures, self.auth_window_s = int(max_auth_failures), float(auth_window_s)
+        self._auth_failures: dict[str, deque[float]] = {}
+        self.idle_closed = 0  # connections closed by the idle timeout
         self._idle: list[Any] = [agent_factory()]  # one agent now: metadata + a fast first client
         self.metadata = agent_metadata(self._idle[0], agent_spec)
         self.metadata["max_message_bytes"] = self.max_message_bytes
@@ -102,6 +142,12 @@ class PolicyServer:
         if self.host not in LOOPBACK_HOSTS and not self.api_key:
             log.warning(
                 "serving on %s without an API key: anyone on the network can drive it", self.host
+            )
+        if self.host not in LOOPBACK_HOSTS and self.ssl_context is None:
+            log.warning(
+                "serving on %s without TLS: the API key and the observations cross the network "
+                "in clear text (pass a certificate: --tls-cert / --tls-key)",
+                self.host,
             )
         self._thread = threading.Thread(target=self._run, name="policy-server", daemon=True)
         self._thread.start()
@@ -135,7 +181,7 @@ class PolicyServer:
 
     @property
     def url(self) -> str:
-        return f"ws://{self.host}:{self.port}"
+        return f"{'wss' if self.ssl_context is not None else 'ws'}://{self.host}:{self.port}"
 
     def __enter__(self) -> PolicyServer:
         return self.start()
@@ -163,7 +209,11 @@ class PolicyServer:
             max_size=2 * self.max_message_bytes,
             compression=None,
             process_request=self._process_request,
-            ping_interval=None,
+            ping_interval=self.ping_interval_s,
+            ping_timeout=self.ping_timeout_s,
+            open_timeout=self.open_timeout_s,
+            close_timeout=self.close_timeout_s,
+            ssl=self.ssl_context,
         ) as server:
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()
@@ -174,8 +224,20 @@ class PolicyServer:
         if request.path == "/healthz":
             return connection.respond(HTTPStatus.OK, "OK\n")
         if self.api_key is not None:
+            peer = str((connection.remote_address or ("?",))[0])
+            now = time.monotonic()
+            failures = self._auth_failures.setdefault(peer, deque())
+            while failures and now - failures[0] > self.auth_window_s:
+                failures.popleft()
+            if len(failures) >= self.max_auth_failures:
+                retry = self.auth_window_s - (now - failures[0])
+                return connection.respond(
+                    HTTPStatus.TOO_MANY_REQUESTS,
+                    f"too many wrong API keys from {peer}; retry in {retry:.0f} s\n",
+                )
             got = request.headers.get("Authorization", "")
             if not hmac.compare_digest(got.encode(), f"Api-Key {self.api_key}".encode()):
+                failures.append(now)
                 return connection.respond(HTTPStatus.UNAUTHORIZED, "missing or wrong API key\n")
         with self._lock:
             if self._clients >= self.max_clients:
@@ -209,7 +271,13 @@ class PolicyServer:
         try:
             await loop.run_in_executor(self._pool, agent.reset, None)
             await ws.send(codec.packb(self.metadata))
-            async for message in ws:
+            while True:
+                try:  # cancelling recv is safe (websockets): nothing half-read is lost
+                    message = await asyncio.wait_for(ws.recv(), self.idle_timeout_s)
+                except TimeoutError:
+                    self.idle_closed += 1
+                    await ws.close(1000, f"no request for {self.idle_timeout_s:g} s")
+                    return
                 reply = await self._reply(agent, message, loop)
                 await ws.send(reply)
         except ConnectionClosed:
@@ -223,7 +291,9 @@ class PolicyServer:
         try:
             if isinstance(message, str):
                 raise RequestError("text frame received; send binary msgpack frames")
-            request = codec.unpackb(message, max_bytes=self.max_message_bytes)
+            request = await loop.run_in_executor(  # decoding is bounded, but off the loop too
+                self._pool, codec.unpackb, message, self.max_message_bytes
+            )
             if not isinstance(request, dict):
                 raise RequestError(f"a request must be a map, got {type(request).__name__}")
             request_id = request.get("id")
@@ -266,7 +336,7 @@ class PolicyServer:
             raise RequestError("an 'infer' request needs an 'obs' map")
         started = time.perf_counter()
         fn = agent_chunk if request.get("chunk") else _act_as_chunk
-        actions = await loop.run_in_executor(self._pool, fn, agent, obs)
+        actions = await loop.run_in_executor(self._pool, self._infer, fn, agent, obs)
         done = time.perf_counter()
         return {
             "type": "actions",
@@ -279,6 +349,76 @@ class PolicyServer:
                 "total_ms": (time.perf_counter() - received) * 1e3,
             },
         }
+
+    def _infer(self, fn: Callable[[Any, dict], np.ndarray], agent: Any, obs: dict) -> np.ndarray:
+        """Validate ``obs`` against the metadata, run the agent, check its actions (worker pool)."""
+        validate_observation(obs, self.metadata)
+        actions = np.asarray(fn(agent, obs), dtype=np.float32)
+        if not np.isfinite(actions).all():
+            raise RequestError("the agent returned non-finite actions for this observation")
+        return actions
+
+
+def validate_observation(obs: dict, metadata: dict) -> None:
+    """Raise :class:`RequestError` (one line naming the key) for an observation the agent of
+    ``metadata`` cannot use: a required key missing, non-finite or boolean numbers, a state of
+    the wrong length, images that are not ``(H, W, 3)`` uint8 with sides from 1 to
+    ``max(4 S, 512)`` (``S``: the agent's size, which it resizes to) or lack one of its cameras,
+    a force window that is not ``(W, 6)``."""
+    requires = set(metadata.get("requires") or ())
+    want = metadata.get("observation") or {}
+    for key in sorted(requires & {"state", "images", "force", "instruction"}):
+        if obs.get(key) is None:
+            raise RequestError(f"observation lacks {key!r}, which the agent requires")
+    if "instruction" in requires and not isinstance(obs["instruction"], str):
+        raise RequestError("observation 'instruction' must be a string")
+    state = obs.get("state")
+    if state is not None:
+        _check_numeric("state", state, ndim=1)
+        names = want.get("state_names") or ()
+        if "state" in requires and names and state.shape != (len(names),):
+            raise RequestError(
+                f"observation 'state' must have shape ({len(names)},), got {state.shape}"
+            )
+    force = obs.get("force")
+    if force is not None:
+        _check_numeric("force", force, ndim=2)
+        if force.shape[0] < 1 or force.shape[1] != 6:
+            raise RequestError(f"observation 'force' must have shape (W, 6), got {force.shape}")
+    images = obs.get("images")
+    if images is not None:
+        if not isinstance(images, dict):
+            raise RequestError("observation 'images' must be a map of camera name -> image")
+        missing = (
+            sorted(set(want.get("cameras") or ()) - set(images)) if "images" in requires else []
+        )
+        if missing:
+            raise RequestError(f"observation 'images' lacks camera(s) {missing}")
+        side = max(4 * int(want.get("image_size") or 0), MAX_IMAGE_SIDE)
+        for cam, img in images.items():
+            if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3:
+                raise RequestError(f"image {cam!r} must be a uint8 (H, W, 3) array")
+            if img.shape[2] != 3 or not 1 <= min(img.shape[:2]) <= max(img.shape[:2]) <= side:
+                raise RequestError(
+                    f"image {cam!r} must be (H, W, 3) with 1 <= H, W <= {side}, got {img.shape}"
+                )
+    for key, value in obs.items():
+        if (
+            isinstance(value, np.ndarray)
+            and value.dtype.kind == "f"
+            and not np.isfinite(value).all()
+        ):
+            raise RequestError(f"observation {key!r} has non-finite values (NaN or inf)")
+
+
+def _check_numeric(key: str, value: Any, ndim: int) -> None:
+    if not isinstance(value, np.ndarray) or value.dtype.kind not in "fiu":
+        kind = value.dtype if isinstance(value, np.ndarray) else type(value).__name__
+        raise RequestError(f"observation {key!r} must be a numeric array, got {kind}")
+    if value.ndim != ndim:
+        raise RequestError(f"observation {key!r} must have {ndim} dimension(s), got {value.shape}")
+    if value.dtype.kind == "f" and not np.isfinite(value).all():
+        raise RequestError(f"observation {key!r} has non-finite values (NaN or inf)")
 
 
 def _act_as_chunk(agent: Any, obs: dict) -> np.ndarray:
