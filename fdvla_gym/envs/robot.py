@@ -89,6 +89,8 @@ class UR5e:
         self.tcp_link = links["tcp"]
         self.wrist_camera_link = links["wrist_camera"]
         self.n_dof = len(self.arm_joints)
+        # one query reads the arm joints and the sensor joint (its reaction wrench)
+        self._state_joints = (*self.arm_joints, self.sensor_joint)
         # all non-fixed joints are the arm joints, in order: inverse dynamics takes exactly those
         self.base_position = np.asarray(base_position, dtype=float)
         sim.enable_ft_sensor(self.body, self.sensor_joint)
@@ -169,7 +171,9 @@ class UR5e:
         return np.asarray(q, dtype=float)
 
     def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.sim.joint_states(self.body, self.arm_joints)
+        """Arm joint positions and velocities (n_dof,) each."""
+        states = self.sim.joint_states_raw(self.body, self._state_joints)[: self.n_dof]
+        return np.array([s[0] for s in states]), np.array([s[1] for s in states])
 
     def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """TCP position (3,) in the world and orientation quaternion (xyzw)."""
@@ -229,7 +233,7 @@ class UR5e:
         torques = self._c0 + self._slope * self._shift_steps - self._a @ q - self._b @ qd
         if moving:
             torques += self._d_ff
-        torques = np.minimum(np.maximum(torques, -EFFORT_LIMITS), EFFORT_LIMITS)
+        torques = np.minimum(np.maximum(torques, _NEG_EFFORT_LIMITS), EFFORT_LIMITS)
         sim.set_torques(self.body, self.arm_joints, torques)
         self.last_torques = torques
         self._steps_since_refresh += 1
@@ -270,7 +274,16 @@ class UR5e:
 
     def raw_sensor_wrench(self) -> np.ndarray:
         """(6,) reaction wrench at the sensor joint, in the joint (= tool) frame."""
-        return self.sim.joint_reaction_wrench(self.body, self.sensor_joint)
+        return np.array(self.raw_sensor_reading())
+
+    def raw_sensor_reading(self) -> tuple[float, ...]:
+        """:meth:`raw_sensor_wrench` as PyBullet's tuple (the sensor's per-physics-step read)."""
+        return self.sim.joint_states_raw(self.body, self._state_joints)[self.n_dof][2]
+
+    def tool_quat_raw(self) -> tuple[float, float, float, float]:
+        """Tool-mount (sensor frame) world orientation, xyzw, as PyBullet's tuple."""
+        return self.sim.link_state_raw(self.body, self.tool_link)[5]
 
 
 EFFORT_LIMITS = np.array([150.0, 150.0, 150.0, 28.0, 28.0, 28.0])
+_NEG_EFFORT_LIMITS = -EFFORT_LIMITS

@@ -93,8 +93,8 @@ class ForceTorqueSensor:
         self._bias = np.zeros(6)
         self._last_true = np.zeros(6)
         self._vib_state = np.zeros((2, 6))  # lfilter state of the resonator
-        self._pending_raw: list[np.ndarray] = []
-        self._pending_quat: list[np.ndarray] = []
+        self._pending_raw: list[tuple[float, ...]] = []  # PyBullet's tuples, per physics step
+        self._pending_quat: list[tuple[float, ...]] = []
 
     def reset(self, rng: np.random.Generator) -> None:
         """Clear the window and draw a new bias (seeded from the env's RNG)."""
@@ -169,8 +169,8 @@ class ForceTorqueSensor:
 
     def record(self) -> None:
         """Store this physics step's raw reading (cheap); :meth:`update` turns them into samples."""
-        self._pending_raw.append(self.robot.raw_sensor_wrench())
-        self._pending_quat.append(self.sim.link_pose(self.robot.body, self.robot.tool_link)[1])
+        self._pending_raw.append(self.robot.raw_sensor_reading())
+        self._pending_quat.append(self.robot.tool_quat_raw())
 
     def update(self) -> None:
         """Process the readings recorded since the last update into the sample windows."""

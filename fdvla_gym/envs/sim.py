@@ -2,6 +2,12 @@
 
 One :class:`Sim` owns one physics client in ``DIRECT`` mode (headless). Everything else (robot,
 sensors, tasks, env) talks to the simulator through this class, by body and link ids.
+
+State queries (link and joint states) are cached until the physics state next changes (a
+step, a restore, a reset of a joint or body pose, a new body or constraint): the env asks for
+the same TCP pose and joint states several times per step, and each PyBullet query costs about
+as much as the Python around it. The cache holds PyBullet's own tuples, so a cached answer is
+bitwise the answer a fresh query gives; methods that change the state call :meth:`_changed`.
 """
 
 from __future__ import annotations
@@ -75,6 +81,49 @@ class Sim:
             )
             self._renderer = p.ER_BULLET_HARDWARE_OPENGL
         self._closed = False
+        self._version = 0  # bumped by every change of the physics state
+        self._cache: dict[tuple, tuple] = {}
+        self._cache_version = 0
+
+    # ------------------------------------------------------------------ query cache
+
+    def _changed(self) -> None:
+        """The physics state changed: cached link and joint states are stale."""
+        self._version += 1
+
+    def _cached(self, key: tuple) -> tuple | None:
+        """A state query's cached answer, or None (dropping the cache if the state changed)."""
+        if self._cache_version != self._version:
+            self._cache.clear()
+            self._cache_version = self._version
+            return None
+        return self._cache.get(key)
+
+    def joint_states_raw(self, body: int, joints: tuple[int, ...]) -> tuple:
+        """PyBullet's ``getJointStates`` tuples (position, velocity, reaction wrench, motor
+        torque) per joint, cached until the state changes. ``joints`` must be a tuple."""
+        key = ("joints", body, joints)
+        states = self._cached(key)
+        if states is None:
+            states = tuple(p.getJointStates(body, joints, physicsClientId=self.client))
+            self._cache[key] = states
+        return states
+
+    def link_state_raw(self, body: int, link: int, velocity: bool = False) -> tuple:
+        """PyBullet's ``getLinkState`` tuple (forward kinematics computed, link velocity with
+        ``velocity``), cached until the state changes."""
+        key = ("link", body, link, velocity)
+        state = self._cached(key)
+        if state is None:
+            state = p.getLinkState(
+                body,
+                link,
+                computeLinkVelocity=int(velocity),
+                computeForwardKinematics=1,
+                physicsClientId=self.client,
+            )
+            self._cache[key] = state
+        return state
 
     # ------------------------------------------------------------------ lifetime
 
@@ -96,9 +145,11 @@ class Sim:
 
     def restore_state(self, state_id: int) -> None:
         p.restoreState(stateId=state_id, physicsClientId=self.client)
+        self._changed()
 
     def step(self) -> None:
         p.stepSimulation(physicsClientId=self.client)
+        self._version += 1  # _changed(), inlined: this runs at the physics rate
 
     # ------------------------------------------------------------------ bodies
 
@@ -109,6 +160,7 @@ class Sim:
         base_orientation=(0, 0, 0, 1),
         fixed_base: bool = True,
     ) -> int:
+        self._changed()
         return p.loadURDF(
             asset_path(name),
             basePosition=base_position,
@@ -128,6 +180,7 @@ class Sim:
         collide: bool = True,
     ) -> int:
         """A box body; ``mass=0`` makes it static."""
+        self._changed()
         col = (
             p.createCollisionShape(
                 p.GEOM_BOX, halfExtents=half_extents, physicsClientId=self.client
@@ -157,6 +210,7 @@ class Sim:
         mass: float = 0.0,
     ) -> int:
         """A static/dynamic body made of boxes: ``[(half_extents, local_position, rgba), ...]``."""
+        self._changed()
         half = [b[0] for b in boxes]
         pos = [b[1] for b in boxes]
         col = p.createCollisionShapeArray(
@@ -202,6 +256,7 @@ class Sim:
         """
         if cap_shape not in ("cylinder", "box"):
             raise ValueError(f"cap_shape must be 'cylinder' or 'box', got {cap_shape!r}")
+        self._changed()
         base = self._box_shapes(base_half_extents, base_rgba)
         if cap_shape == "box":
             cap = self._box_shapes(cap_half_extents, cap_rgba)
@@ -268,6 +323,7 @@ class Sim:
 
     def reset_body_pose(self, body: int, position, orientation=(0, 0, 0, 1)) -> None:
         p.resetBasePositionAndOrientation(body, position, orientation, physicsClientId=self.client)
+        self._changed()
 
     def num_joints(self, body: int) -> int:
         return p.getNumJoints(body, physicsClientId=self.client)
@@ -300,6 +356,7 @@ class Sim:
         max_force: float = 1e4,
     ) -> int:
         """Rigidly attach ``child_body`` (its base) to a link, e.g. a load hung on the tool."""
+        self._changed()
         cid = p.createConstraint(
             parent_body,
             parent_link,
@@ -316,6 +373,7 @@ class Sim:
 
     def remove_constraint(self, cid: int) -> None:
         p.removeConstraint(cid, physicsClientId=self.client)
+        self._changed()
 
     # ------------------------------------------------------------------ joints
 
@@ -323,6 +381,7 @@ class Sim:
         velocities = np.zeros(len(joints)) if velocities is None else velocities
         for j, q, qd in zip(joints, positions, velocities):
             p.resetJointState(body, j, float(q), float(qd), physicsClientId=self.client)
+        self._changed()
 
     def disable_motors(self, body: int, joints) -> None:
         """Turn off PyBullet's default velocity motors so joints are torque driven."""
@@ -335,9 +394,8 @@ class Sim:
         )
 
     def joint_states(self, body: int, joints) -> tuple[np.ndarray, np.ndarray]:
-        states = p.getJointStates(body, joints, physicsClientId=self.client)
-        q, qd = zip(*[(s[0], s[1]) for s in states])
-        return np.array(q), np.array(qd)
+        states = self.joint_states_raw(body, tuple(joints))
+        return np.array([s[0] for s in states]), np.array([s[1] for s in states])
 
     def set_torques(self, body: int, joints, torques) -> None:
         p.setJointMotorControlArray(
@@ -365,7 +423,7 @@ class Sim:
         )
 
     def joint_position(self, body: int, joint: int) -> tuple[float, float]:
-        s = p.getJointState(body, joint, physicsClientId=self.client)
+        s = self.joint_states_raw(body, (joint,))[0]
         return float(s[0]), float(s[1])
 
     def enable_ft_sensor(self, body: int, joint: int) -> None:
@@ -373,7 +431,7 @@ class Sim:
 
     def joint_reaction_wrench(self, body: int, joint: int) -> np.ndarray:
         """(6,) reaction force/torque of a joint with the F/T sensor enabled (joint frame)."""
-        return np.array(p.getJointState(body, joint, physicsClientId=self.client)[2])
+        return np.array(self.joint_states_raw(body, (joint,))[0][2])
 
     def inverse_dynamics(self, body: int, q, qd, qdd) -> np.ndarray:
         return np.asarray(
@@ -395,13 +453,7 @@ class Sim:
 
     def link_pose(self, body: int, link: int, velocity: bool = False):
         """World pose of a link's URDF frame: (pos (3,), quat xyzw (4,)[, lin vel, ang vel])."""
-        s = p.getLinkState(
-            body,
-            link,
-            computeLinkVelocity=int(velocity),
-            computeForwardKinematics=1,
-            physicsClientId=self.client,
-        )
+        s = self.link_state_raw(body, link, velocity)
         if velocity:
             return np.asarray(s[4]), np.asarray(s[5]), np.asarray(s[6]), np.asarray(s[7])
         return np.asarray(s[4]), np.asarray(s[5])

@@ -94,6 +94,12 @@ class _ConstantRobot:
     def raw_sensor_wrench(self):
         return self.raw.copy()
 
+    def raw_sensor_reading(self):
+        return tuple(self.raw)
+
+    def tool_quat_raw(self):
+        return (1.0, 0.0, 0.0, 0.0)
+
 
 class _FakeSim:
     dt = 1.0 / 240
