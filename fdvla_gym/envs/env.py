@@ -50,6 +50,7 @@ MAX_TARGET_OFFSET_M = 0.02
 DEFAULT_PROTECTIVE_STOP_N = 50.0
 PROTECTIVE_STOP_FILTER_STEPS = 6
 PROTECTIVE_STOP_REWARD = -10.0
+_STOP_FILTER = np.ones(PROTECTIVE_STOP_FILTER_STEPS) / PROTECTIVE_STOP_FILTER_STEPS
 # TCP workspace in the robot base frame (m).
 WORKSPACE_LOW = np.array([0.2, -0.35, -0.02])
 WORKSPACE_HIGH = np.array([0.75, 0.35, 0.5])
@@ -255,7 +256,7 @@ class ContactRichEnv(gym.Env):
         target = robot.target_pos + action[:3] * MAX_TRANSLATION_M
         # bound how far the target may lead the TCP (bounds contact force) and the workspace
         lead = target - tcp_pos
-        lead_norm = np.linalg.norm(lead)
+        lead_norm = geo.norm(lead)
         if lead_norm > MAX_TARGET_OFFSET_M:
             target = tcp_pos + lead / lead_norm * MAX_TARGET_OFFSET_M
         target = np.clip(
@@ -265,15 +266,16 @@ class ContactRichEnv(gym.Env):
             geo.quat_from_axis_angle(action[3:6] * MAX_ROTATION_RAD), robot.target_quat
         )
         robot.set_target(target, quat, duration_s=1.0 / CONTROL_HZ)
-        robot.gripper = float(np.clip(action[6], -1.0, 1.0))
+        robot.gripper = min(max(float(action[6]), -1.0), 1.0)  # np.clip's result, as a float
 
     def _check_protective_stop(self) -> bool:
         """Trip (and latch) the protective stop on this control step's filtered TCP force."""
         if self.protective_stop_n is None or self.protective_stopped:
             return False
-        force = np.linalg.norm(self.sensor.true_window()[:, :3], axis=1)
         n = PROTECTIVE_STOP_FILTER_STEPS
-        filtered = np.convolve(force[-(self.substeps + n - 1) :], np.ones(n) / n, mode="valid")
+        recent = self.sensor.true_window(self.substeps + n - 1)  # the samples the filter sees
+        force = np.linalg.norm(recent[:, :3], axis=1)
+        filtered = np.convolve(force, _STOP_FILTER, mode="valid")
         if filtered.max() <= self.protective_stop_n:
             return False
         self.protective_stopped = True

@@ -2,11 +2,28 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
+def norm(v: np.ndarray) -> float:
+    """Euclidean norm of a 1-D float array with ``np.linalg.norm``'s arithmetic (the square
+    root of ``v.dot(v)``, so the same bits) without its dispatch; runs at the physics rate."""
+    v = v.ravel(order="K")
+    return math.sqrt(v.dot(v))
+
+
+def _scalars(v):
+    """The entries of ``v`` for scalar arithmetic: Python floats for a float64 array (the same
+    IEEE double operations as numpy's float64 scalars, without their overhead), else ``v``."""
+    if isinstance(v, np.ndarray) and v.dtype == np.float64:
+        return v.tolist()
+    return v
+
+
 def normalize_quat(q: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(q)
+    n = norm(q)
     if not np.isfinite(n) or n < 1e-12:
         raise ValueError(f"quaternion {q} cannot be normalised")
     q = q / n
@@ -14,8 +31,8 @@ def normalize_quat(q: np.ndarray) -> np.ndarray:
 
 
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
+    ax, ay, az, aw = _scalars(a)
+    bx, by, bz, bw = _scalars(b)
     return np.array(
         [
             aw * bx + ax * bw + ay * bz - az * by,
@@ -27,11 +44,12 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:
-    return np.array([-q[0], -q[1], -q[2], q[3]])
+    x, y, z, w = _scalars(q)
+    return np.array([-x, -y, -z, w])
 
 
 def quat_from_axis_angle(rotvec: np.ndarray) -> np.ndarray:
-    angle = float(np.linalg.norm(rotvec))
+    angle = norm(rotvec)
     if angle < 1e-12:
         return np.array([0.0, 0.0, 0.0, 1.0])
     axis = rotvec / angle
@@ -41,7 +59,7 @@ def quat_from_axis_angle(rotvec: np.ndarray) -> np.ndarray:
 
 def quat_to_axis_angle(q: np.ndarray) -> np.ndarray:
     q = normalize_quat(q)
-    s = np.linalg.norm(q[:3])
+    s = norm(q[:3])
     if s < 1e-12:
         return np.zeros(3)
     angle = 2.0 * np.arctan2(s, q[3])
@@ -54,7 +72,7 @@ def quat_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = q
+    x, y, z, w = _scalars(q)
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -98,4 +116,4 @@ def pose_matrix(position: np.ndarray, quat: np.ndarray) -> np.ndarray:
 
 def rotation_angle_between(a: np.ndarray, b: np.ndarray) -> float:
     """Angle [rad] of the rotation between two quaternions."""
-    return float(np.linalg.norm(quat_error(a, b)))
+    return norm(quat_error(a, b))

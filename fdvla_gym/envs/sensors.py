@@ -64,6 +64,33 @@ class FTNoiseProfile:
         return asdict(self)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross(a, b)`` of a (3,) vector and (N, 3) rows, with np.cross's arithmetic (the same
+    products and differences per component, so the same bits) but without its dispatch."""
+    return a[_CROSS_I] * b[:, _CROSS_J] - a[_CROSS_J] * b[:, _CROSS_I]
+
+
+_CROSS_I = np.array([1, 2, 0])  # component k of a x b = a[i] b[j] - a[j] b[i]
+_CROSS_J = np.array([2, 0, 1])
+_ONE = np.array([1.0])  # lfilter numerator of the all-pole filters
+
+
+class _NoiseConstants:
+    """What :meth:`ForceTorqueSensor._corrupt` derives from a noise profile, computed once."""
+
+    def __init__(self, noise: FTNoiseProfile, dt: float, bias_std: np.ndarray) -> None:
+        self.noise = noise
+        self.white_std = np.array([noise.white_force_std] * 3 + [noise.white_torque_std] * 3)
+        alpha = dt / noise.bias_time_constant_s
+        self.kick_std = bias_std * np.sqrt(2 * alpha)
+        self.decay = 1.0 - alpha
+        self.bias_filter = np.array([1.0, -self.decay])
+        r = np.exp(-dt / noise.vibration_decay_s)
+        self.resonator = np.array(
+            [1.0, -2 * r * np.cos(2 * np.pi * noise.vibration_hz * dt), r * r]
+        )
+
+
 class ForceTorqueSensor:
     """Wrist F/T sensor on the robot's ``ft_sensor_joint``.
 
@@ -95,6 +122,7 @@ class ForceTorqueSensor:
         self._vib_state = np.zeros((2, 6))  # lfilter state of the resonator
         self._pending_raw: list[tuple[float, ...]] = []  # PyBullet's tuples, per physics step
         self._pending_quat: list[tuple[float, ...]] = []
+        self._constants: _NoiseConstants | None = None
 
     def reset(self, rng: np.random.Generator) -> None:
         """Clear the window and draw a new bias (seeded from the env's RNG)."""
@@ -132,7 +160,7 @@ class ForceTorqueSensor:
         force = -raw[:, :3] - gravity_force
         torque_about_com = -raw[:, 3:]
         # moments are reported about the sensor origin (the flange), like a real wrist sensor
-        torque = torque_about_com + np.cross(self.tool_com, force)
+        torque = torque_about_com + _cross(self.tool_com, force)
         return np.concatenate([force, torque], axis=1)
 
     def true_wrench(self) -> np.ndarray:
@@ -141,25 +169,27 @@ class ForceTorqueSensor:
         _, quat = self.sim.link_pose(self.robot.body, self.robot.tool_link)
         return self._compensate(raw[None], np.asarray(quat)[None])[0]
 
+    def _noise_constants(self) -> _NoiseConstants:
+        """The noise model's per-sample constants, recomputed only when :attr:`noise` changes."""
+        if self._constants is None or self._constants.noise is not self.noise:
+            self._constants = _NoiseConstants(self.noise, self.dt, self._bias_std())
+        return self._constants
+
     def _corrupt(self, true: np.ndarray) -> np.ndarray:
         """(N, 6) readings for N consecutive true samples; advances the noise processes."""
         n = self.noise
+        c = self._noise_constants()
         rng = self._rng
         count = len(true)
-        white = rng.standard_normal((count, 6)) * np.array(
-            [n.white_force_std] * 3 + [n.white_torque_std] * 3
-        )
-        alpha = self.dt / n.bias_time_constant_s
-        kicks = rng.standard_normal((count, 6)) * (self._bias_std() * np.sqrt(2 * alpha))
+        white = rng.standard_normal((count, 6)) * c.white_std
+        kicks = rng.standard_normal((count, 6)) * c.kick_std
         # low-frequency drift: Ornstein-Uhlenbeck bias b[k] = (1 - alpha) b[k-1] + kick[k]
-        decay = 1.0 - alpha
-        bias, _ = lfilter([1.0], [1.0, -decay], kicks, axis=0, zi=(decay * self._bias)[None])
+        decay = c.decay
+        bias, _ = lfilter(_ONE, c.bias_filter, kicks, axis=0, zi=(decay * self._bias)[None])
         self._bias = bias[-1]
         # contact-excited ringing: a damped resonator driven by changes of the true wrench
         drive = n.vibration_gain * np.diff(np.concatenate([self._last_true[None], true]), axis=0)
-        r = np.exp(-self.dt / n.vibration_decay_s)
-        resonator = [1.0, -2 * r * np.cos(2 * np.pi * n.vibration_hz * self.dt), r * r]
-        vib, self._vib_state = lfilter([1.0], resonator, drive, axis=0, zi=self._vib_state)
+        vib, self._vib_state = lfilter(_ONE, c.resonator, drive, axis=0, zi=self._vib_state)
         out = true + bias + vib + white
         np.clip(out[:, :3], -n.force_range, n.force_range, out=out[:, :3])
         np.clip(out[:, 3:], -n.torque_range, n.torque_range, out=out[:, 3:])
@@ -194,8 +224,9 @@ class ForceTorqueSensor:
         """(window, 6) float32, newest last."""
         return self._measured.astype(np.float32)
 
-    def true_window(self) -> np.ndarray:
-        return self._true.astype(np.float32)
+    def true_window(self, last: int | None = None) -> np.ndarray:
+        """(window, 6) float32 noise-free samples, newest last (only the ``last`` newest)."""
+        return (self._true if last is None else self._true[-last:]).astype(np.float32)
 
 
 @dataclass(frozen=True)

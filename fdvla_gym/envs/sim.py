@@ -32,6 +32,11 @@ def asset_path(name: str) -> str:
     return str(path)
 
 
+def _floats(values) -> list:
+    """``list(values)`` for PyBullet; an array's ``tolist()`` (the same doubles, faster)."""
+    return values.tolist() if isinstance(values, np.ndarray) else list(values)
+
+
 @dataclass(frozen=True)
 class CameraImage:
     rgb: np.ndarray  # (H, W, 3) uint8
@@ -436,20 +441,20 @@ class Sim:
     def inverse_dynamics(self, body: int, q, qd, qdd) -> np.ndarray:
         return np.asarray(
             p.calculateInverseDynamics(
-                body, list(q), list(qd), list(qdd), physicsClientId=self.client
+                body, _floats(q), _floats(qd), _floats(qdd), physicsClientId=self.client
             )
         )
 
     def mass_matrix(self, body: int, q) -> np.ndarray:
-        return np.asarray(p.calculateMassMatrix(body, list(q), physicsClientId=self.client))
+        return np.asarray(p.calculateMassMatrix(body, _floats(q), physicsClientId=self.client))
 
     def jacobian(self, body: int, link: int, q, local_point=(0, 0, 0)) -> np.ndarray:
         """(6, n_dof) geometric Jacobian (linear; angular) of ``local_point`` on ``link``."""
         zeros = [0.0] * len(q)
         lin, ang = p.calculateJacobian(
-            body, link, list(local_point), list(q), zeros, zeros, physicsClientId=self.client
+            body, link, list(local_point), _floats(q), zeros, zeros, physicsClientId=self.client
         )
-        return np.vstack([np.asarray(lin), np.asarray(ang)])
+        return np.array(lin + ang)  # the rows of both, stacked
 
     def link_pose(self, body: int, link: int, velocity: bool = False):
         """World pose of a link's URDF frame: (pos (3,), quat xyzw (4,)[, lin vel, ang vel])."""

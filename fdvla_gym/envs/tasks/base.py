@@ -7,6 +7,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from fdvla_gym.envs import geometry as geo
+
 if TYPE_CHECKING:
     from fdvla_gym.envs.robot import UR5e
     from fdvla_gym.envs.sensors import ForceTorqueSensor
@@ -115,7 +117,7 @@ class Expert(ABC):
         """Action translating the controller target toward ``target_pos`` (capped per step)."""
         robot = self.task.robot
         delta = (np.asarray(target_pos) - robot.target_pos) * gain
-        norm = np.linalg.norm(delta)
+        norm = geo.norm(delta)
         if norm > max_step_m:
             delta = delta / norm * max_step_m
         action = np.zeros(7)
@@ -126,8 +128,6 @@ class Expert(ABC):
         self, action: np.ndarray, target_quat: np.ndarray = DOWN_QUAT
     ) -> np.ndarray:
         """Add a rotation command that keeps the target orientation at ``target_quat``."""
-        from fdvla_gym.envs import geometry as geo
-
         robot = self.task.robot
         err = geo.quat_error(target_quat, robot.target_quat)
         action[3:6] = np.clip(err / robot.max_rotation_rad, -1.0, 1.0)

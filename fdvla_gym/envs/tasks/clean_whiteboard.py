@@ -299,7 +299,7 @@ class CleanWhiteboardTask(Task):
         if force < ERASE_FORCE_RANGE[0]:
             return
         _, _, velocity, _ = self.sim.link_pose(self.robot.body, self.robot.tcp_link, velocity=True)
-        speed = float(np.linalg.norm(velocity[:2]))
+        speed = geo.norm(velocity[:2])
         if speed < ERASE_MIN_SPEED:  # ink comes off by wiping, not dabbing
             return
         # in the band the felt rubs the ink off; above it the juddering felt streaks it back

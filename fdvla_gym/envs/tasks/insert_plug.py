@@ -118,7 +118,7 @@ class InsertPlugTask(Task):
 
     def lateral_error(self) -> float:
         tcp, _ = self.robot.tcp_pose()
-        return float(np.linalg.norm(tcp[:2] - self.socket_position()[:2]))
+        return geo.norm(tcp[:2] - self.socket_position()[:2])
 
     def insertion_depth(self) -> float:
         """How far the peg tip is below the hole mouth, counted only while the tip is in the hole."""
@@ -155,7 +155,7 @@ class InsertPlugTask(Task):
         self._control_depth = self.insertion_depth()
         self.max_depth = max(self.max_depth, self._control_depth)
         if self._control_depth > 0.003 and not self.jammed:
-            lateral = np.linalg.norm(self.sensor.true_window()[-12:, :2], axis=1)
+            lateral = np.linalg.norm(self.sensor.true_window(12)[:, :2], axis=1)
             self.jammed = bool(np.median(lateral) > JAM_FORCE_N)
 
     def is_failed(self) -> bool:
@@ -177,7 +177,7 @@ class InsertPlugTask(Task):
     def reward(self) -> float:
         tcp, _ = self.robot.tcp_pose()
         hole = self.socket_position()
-        lateral = float(np.linalg.norm(tcp[:2] - hole[:2]))
+        lateral = geo.norm(tcp[:2] - hole[:2])
         above = max(tcp[2] - hole[2], 0.0)
         reach = -2.0 * lateral - 0.5 * above
         insert = 3.0 * self.insertion_depth() / HOLE_DEPTH_M

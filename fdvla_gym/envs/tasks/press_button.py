@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from fdvla_gym.envs import geometry as geo
 from fdvla_gym.envs.env import ContactRichEnv
 from fdvla_gym.envs.tasks.base import DOWN_QUAT, Expert, Task
 
@@ -186,7 +187,7 @@ class PressButtonTask(Task):
     def reward(self) -> float:
         tcp, _ = self.robot.tcp_pose()
         pos, _ = self.sim.body_pose(self.button)
-        lateral = np.linalg.norm(tcp[:2] - pos[:2])
+        lateral = geo.norm(tcp[:2] - pos[:2])
         reach = -lateral - 0.5 * max(self.tool_clearance(), 0.0)
         press = 2.0 * min(self.max_depth / self.latch_depth, 1.0)
         return float(
