@@ -347,6 +347,8 @@ class JointTorqueSensor:
         self.model = JointTorqueProfile.ur5e() if profile == "ur5e" else None
         self.n_joints = n_joints
         self._rng = np.random.default_rng(0)
+        self._arrays_for: JointTorqueProfile | None = None
+        self._arrays: tuple[np.ndarray, ...] = ()
         self.reset(self._rng)
 
     @property
@@ -386,8 +388,7 @@ class JointTorqueSensor:
         self._q_prev = q.copy()
         # Dahl pre-sliding: z follows the direction of motion within presliding_rad
         self.z = np.clip(self.z + dq / m.presliding_rad * (1.0 - self.z * np.sign(dq)), -1, 1)
-        coulomb = np.asarray(m.coulomb_nm)
-        viscous = np.asarray(m.viscous_nm_s)
+        coulomb, viscous, white_std = self._model_arrays()
         friction = coulomb * self.z + viscous * qd
         friction_model = (
             coulomb * (1 + self.coulomb_error) * np.tanh(qd / m.stribeck_velocity)
@@ -396,5 +397,13 @@ class JointTorqueSensor:
         motor = tau + friction
         estimate = motor * (1 + self.kt_error) - friction_model
         estimate += self.gravity_error * np.asarray(gravity, dtype=float)
-        estimate += self._rng.standard_normal(self.n_joints) * np.asarray(m.white_std)
+        estimate += self._rng.standard_normal(self.n_joints) * white_std
         return np.round(estimate / m.resolution) * m.resolution
+
+    def _model_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(coulomb, viscous, white std) of :attr:`model` as arrays, converted once per model."""
+        if self._arrays_for is not self.model:
+            m = self.model
+            self._arrays = tuple(np.asarray(v) for v in (m.coulomb_nm, m.viscous_nm_s, m.white_std))
+            self._arrays_for = m
+        return self._arrays
