@@ -1,12 +1,17 @@
-"""Env throughput per task: control steps/s with two 128^2 RGB cameras, state-only steps/s, and
-the env's overhead over the raw PyBullet work (stepping + rendering) it performs, measured in
-the same run; plus resident-memory growth over 200 resets.
+"""Env throughput per task: state-only and RGB (two cameras) control steps/s, and the env's
+overhead over the raw PyBullet work (stepping + rendering) it performs, measured in the same run;
+plus resident-memory growth over 200 resets.
 
-    python benchmarks/env_throughput.py [--steps 300] [--repeats 3] [--out outputs/benchmarks]
+    python benchmarks/env_throughput.py [--steps 1200] [--rgb-steps 100] [--image-sizes 64 128]
+        [--repeats 5] [--compare-ref main] [--out outputs/benchmarks]
 
-Run it on an otherwise idle machine, pinned to one core for the one-core target:
-``taskset -c 0 python benchmarks/env_throughput.py``. Writes ``env_throughput.json`` and prints a
-table; every number is a median over ``--repeats`` runs.
+``--compare-ref REF`` measures this tree against the code of a git ref in one run: the ref is
+checked out in a temporary ``git worktree`` and each round runs one subprocess per tree (this
+script with ``PYTHONPATH`` on that tree), alternating which goes first, so a busy machine slows
+both alike; the table gives the medians over the rounds and their ratio. Run it on an otherwise
+idle machine, pinned to one core for the one-core target, e.g.
+``OMP_NUM_THREADS=1 taskset -c 0 nice -n 10 python benchmarks/env_throughput.py --compare-ref main``.
+Writes ``env_throughput.json`` and prints a table; every number is a median over the rounds.
 """
 
 from __future__ import annotations
@@ -16,6 +21,9 @@ import gc
 import json
 import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -28,6 +36,8 @@ import psutil  # noqa: E402
 import fdvla_gym  # noqa: E402, F401
 from fdvla_gym import ENV_IDS  # noqa: E402
 from fdvla_gym.envs.sensors import MAIN_CAMERA, WRIST_CAMERA  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def env_steps_per_second(env_id: str, obs_mode: str, steps: int, image_size: int = 128) -> float:
@@ -87,55 +97,152 @@ def reset_memory_growth_mb(env_id: str, resets: int = 200) -> float:
     return (after - before) / 2**20
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--resets", type=int, default=200)
-    parser.add_argument("--out", default="outputs/benchmarks")
-    args = parser.parse_args()
-
-    results = {}
+def measure_round(steps: int, rgb_steps: int, image_sizes: list[int]) -> dict[str, dict]:
+    """One round over every task: steps/s of the env and of its raw PyBullet work, per mode."""
+    out: dict[str, dict] = {}
     for env_id in ENV_IDS:
-        rgb, state, raw_rgb, raw_state = [], [], [], []
-        for _ in range(args.repeats):
-            rgb.append(env_steps_per_second(env_id, "rgb", args.steps))
-            state.append(env_steps_per_second(env_id, "state", args.steps * 4))
-            raw_rgb.append(raw_pybullet_seconds_per_step(env_id, "rgb", args.steps))
-            raw_state.append(raw_pybullet_seconds_per_step(env_id, "state", args.steps * 4))
-        rgb_sps, state_sps = statistics.median(rgb), statistics.median(state)
-        raw_rgb_s, raw_state_s = statistics.median(raw_rgb), statistics.median(raw_state)
-        results[env_id] = {
-            "rgb_2cam_128_steps_per_s": rgb_sps,
-            "state_only_steps_per_s": state_sps,
-            "raw_pybullet_rgb_steps_per_s": 1.0 / raw_rgb_s,
-            "raw_pybullet_state_steps_per_s": 1.0 / raw_state_s,
-            # overhead = extra time per step the env spends beyond the raw PyBullet work
-            "rgb_overhead_fraction": (1.0 / rgb_sps - raw_rgb_s) / raw_rgb_s,
-            "state_overhead_fraction": (1.0 / state_sps - raw_state_s) / raw_state_s,
-            "reset_rss_growth_mb": reset_memory_growth_mb(env_id, args.resets),
-            "repeats": args.repeats,
+        r = {
+            "state": env_steps_per_second(env_id, "state", steps),
+            "raw_state": 1.0 / raw_pybullet_seconds_per_step(env_id, "state", steps),
         }
+        for size in image_sizes:
+            r[f"rgb{size}"] = env_steps_per_second(env_id, "rgb", rgb_steps, size)
+            r[f"raw_rgb{size}"] = 1.0 / raw_pybullet_seconds_per_step(
+                env_id, "rgb", rgb_steps, size
+            )
+        out[env_id] = r
+    return out
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    meta = {
-        "cpu_count": os.cpu_count(),
-        "affinity": sorted(os.sched_getaffinity(0)),
-        "steps": args.steps,
+
+def _run_worker(root: Path, args: argparse.Namespace) -> dict[str, dict]:
+    """One round in a subprocess that imports ``fdvla_gym`` from ``root``."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(root),
+           "--steps", str(args.steps), "--rgb-steps", str(args.rgb_steps),
+           "--image-sizes", *map(str, args.image_sizes)]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"worker on {root} failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _worker_main(root: str, args: argparse.Namespace) -> None:
+    """``--worker ROOT``: check that the package comes from ROOT, measure one round, print it."""
+    here = Path(fdvla_gym.__file__).resolve()
+    if not here.is_relative_to(Path(root).resolve()):
+        raise SystemExit(f"fdvla_gym imported from {here}, not from {root}")
+    print(json.dumps(measure_round(args.steps, args.rgb_steps, args.image_sizes)))
+
+
+def compare_rounds(ref: str, args: argparse.Namespace) -> dict[str, list[dict]]:
+    """Interleaved rounds of ``ref`` (a temporary git worktree) and this tree."""
+    rounds: dict[str, list[dict]] = {"ref": [], "new": []}
+    with tempfile.TemporaryDirectory(prefix="env_throughput_ref_") as tmp:
+        tree = Path(tmp) / "ref"
+        git = ["git", "-C", str(REPO)]
+        subprocess.run([*git, "worktree", "add", "--detach", str(tree), ref], check=True,
+                       capture_output=True)  # fmt: skip
+        try:
+            for i in range(args.repeats):
+                order = [("ref", tree), ("new", REPO)]
+                for name, root in order if i % 2 == 0 else order[::-1]:
+                    rounds[name].append(_run_worker(root, args))
+                print(f"round {i + 1}/{args.repeats} done", file=sys.stderr, flush=True)
+        finally:
+            subprocess.run([*git, "worktree", "remove", "--force", str(tree)], check=False)
+    return rounds
+
+
+def _medians(rounds: list[dict]) -> dict[str, dict[str, float]]:
+    """Per task and quantity, the median over rounds."""
+    return {
+        env_id: {k: statistics.median(r[env_id][k] for r in rounds) for k in rounds[0][env_id]}
+        for env_id in rounds[0]
     }
-    (out / "env_throughput.json").write_text(
-        json.dumps({"meta": meta, "results": results}, indent=2)
-    )
-    header = f"{'env':30s} {'rgb st/s':>9s} {'state st/s':>10s} {'raw rgb':>8s} {'rgb ovh':>8s} {'state ovh':>9s} {'200 resets MB':>13s}"
+
+
+def _overheads(m: dict[str, float], image_sizes: list[int]) -> dict[str, float]:
+    """Extra time per step the env spends beyond the raw PyBullet work, as a fraction of it."""
+    out = {"state_overhead": m["raw_state"] / m["state"] - 1.0}
+    for size in image_sizes:
+        out[f"rgb{size}_overhead"] = m[f"raw_rgb{size}"] / m[f"rgb{size}"] - 1.0
+    return out
+
+
+def print_comparison(ref: dict, new: dict, image_sizes: list[int]) -> dict:
+    """Table of ref / new steps/s and their ratio per task and mode; returns the summary."""
+    modes = ["state", *(f"rgb{s}" for s in image_sizes)]
+    header = f"{'env':30s} {'mode':>7s} {'ref st/s':>9s} {'new st/s':>9s} {'ratio':>6s} " \
+             f"{'raw st/s':>9s} {'ref ovh':>8s} {'new ovh':>8s}"  # fmt: skip
     print(header)
     print("-" * len(header))
-    for env_id, r in results.items():
-        print(
-            f"{env_id:30s} {r['rgb_2cam_128_steps_per_s']:9.1f} {r['state_only_steps_per_s']:10.1f} "
-            f"{r['raw_pybullet_rgb_steps_per_s']:8.1f} {r['rgb_overhead_fraction']:8.1%} "
-            f"{r['state_overhead_fraction']:9.1%} {r['reset_rss_growth_mb']:13.1f}"
+    summary: dict = {}
+    for env_id in new:
+        ref_ovh, new_ovh = (
+            _overheads(ref[env_id], image_sizes),
+            _overheads(new[env_id], image_sizes),
         )
+        for mode in modes:
+            a, b = ref[env_id][mode], new[env_id][mode]
+            row = {"ref_steps_per_s": a, "new_steps_per_s": b, "ratio": b / a,
+                   "raw_steps_per_s": new[env_id][f"raw_{mode}"],
+                   "ref_overhead": ref_ovh[f"{mode}_overhead"],
+                   "new_overhead": new_ovh[f"{mode}_overhead"]}  # fmt: skip
+            summary.setdefault(env_id, {})[mode] = row
+            print(f"{env_id:30s} {mode:>7s} {a:9.1f} {b:9.1f} {b / a:6.2f} "
+                  f"{row['raw_steps_per_s']:9.1f} {row['ref_overhead']:8.1%} "
+                  f"{row['new_overhead']:8.1%}")  # fmt: skip
+    return summary
+
+
+def print_single(medians: dict, image_sizes: list[int], resets: int) -> dict:
+    """Table of one tree's steps/s, raw PyBullet steps/s and overheads; returns the summary."""
+    header = f"{'env':30s} {'mode':>7s} {'st/s':>9s} {'raw st/s':>9s} {'overhead':>9s}"
+    print(header)
+    print("-" * len(header))
+    summary: dict = {}
+    for env_id, m in medians.items():
+        ovh = _overheads(m, image_sizes)
+        summary[env_id] = {"reset_rss_growth_mb": reset_memory_growth_mb(env_id, resets)}
+        for mode in ["state", *(f"rgb{s}" for s in image_sizes)]:
+            summary[env_id][mode] = {"steps_per_s": m[mode], "raw_steps_per_s": m[f"raw_{mode}"],
+                                     "overhead": ovh[f"{mode}_overhead"]}  # fmt: skip
+            print(f"{env_id:30s} {mode:>7s} {m[mode]:9.1f} {m[f'raw_{mode}']:9.1f} "
+                  f"{ovh[f'{mode}_overhead']:9.1%}")  # fmt: skip
+        print(f"{env_id:30s} {resets} resets: {summary[env_id]['reset_rss_growth_mb']:.1f} MB RSS")
+    return summary
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--steps", type=int, default=1200, help="state-only steps per run")
+    parser.add_argument("--rgb-steps", type=int, default=100, help="rgb steps per run")
+    parser.add_argument("--image-sizes", type=int, nargs="+", default=[64, 128])
+    parser.add_argument("--repeats", type=int, default=5, help="rounds (per tree)")
+    parser.add_argument("--resets", type=int, default=200)
+    parser.add_argument("--compare-ref", default=None, metavar="REF",
+                        help="git ref to measure against, in interleaved rounds")  # fmt: skip
+    parser.add_argument("--out", default="outputs/benchmarks")
+    parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker is not None:
+        _worker_main(args.worker, args)
+        return
+    meta = {"cpu_count": os.cpu_count(), "affinity": sorted(os.sched_getaffinity(0)),
+            "steps": args.steps, "rgb_steps": args.rgb_steps, "image_sizes": args.image_sizes,
+            "repeats": args.repeats, "compare_ref": args.compare_ref}  # fmt: skip
+    if args.compare_ref:
+        rounds = compare_rounds(args.compare_ref, args)
+        summary = print_comparison(_medians(rounds["ref"]), _medians(rounds["new"]),
+                                   args.image_sizes)  # fmt: skip
+    else:
+        rounds = {"new": [measure_round(args.steps, args.rgb_steps, args.image_sizes)
+                          for _ in range(args.repeats)]}  # fmt: skip
+        summary = print_single(_medians(rounds["new"]), args.image_sizes, args.resets)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    payload = {"meta": meta, "results": summary, "rounds": rounds}
+    (out / "env_throughput.json").write_text(json.dumps(payload, indent=2))
     print(f"wrote {out / 'env_throughput.json'}")
 
 
