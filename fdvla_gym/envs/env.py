@@ -231,11 +231,7 @@ class ContactRichEnv(gym.Env):
         if self.protective_stopped:  # a stopped arm stays stopped until reset (re-arm)
             action = np.zeros_like(action)
         self._set_controller_target(action)
-        for _ in range(self.substeps):
-            self.robot.apply_control()
-            self.task.on_physics_step()
-            self.sim.step()
-            self.sensor.record()
+        self._physics_steps()
         self.sensor.update()
         self._read_torques()
         self.task.on_control_step()
@@ -249,6 +245,16 @@ class ContactRichEnv(gym.Env):
         terminated = success or self.protective_stopped or bool(self.task.is_failed())
         self._done = terminated
         return obs, reward, terminated, False, self._info()
+
+    def _physics_steps(self) -> None:
+        """The control step's physics steps: controller, task physics, step, sensor sample."""
+        control, task_step = self.robot.apply_control, self.task.on_physics_step
+        sim_step, record = self.sim.step, self.sensor.record
+        for _ in range(self.substeps):
+            control()
+            task_step()
+            sim_step()
+            record()
 
     def _set_controller_target(self, action: np.ndarray) -> None:
         robot = self.robot

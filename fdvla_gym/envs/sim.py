@@ -87,8 +87,7 @@ class Sim:
             self._renderer = p.ER_BULLET_HARDWARE_OPENGL
         self._closed = False
         self._version = 0  # bumped by every change of the physics state
-        self._cache: dict[tuple, tuple] = {}
-        self._cache_version = 0
+        self._cache: dict[tuple, tuple] = {}  # query -> (state version, PyBullet's answer)
 
     # ------------------------------------------------------------------ query cache
 
@@ -97,12 +96,9 @@ class Sim:
         self._version += 1
 
     def _cached(self, key: tuple) -> tuple | None:
-        """A state query's cached answer, or None (dropping the cache if the state changed)."""
-        if self._cache_version != self._version:
-            self._cache.clear()
-            self._cache_version = self._version
-            return None
-        return self._cache.get(key)
+        """A state query's answer cached at the current state version, or None."""
+        entry = self._cache.get(key)
+        return entry[1] if entry is not None and entry[0] == self._version else None
 
     def joint_states_raw(self, body: int, joints: tuple[int, ...]) -> tuple:
         """PyBullet's ``getJointStates`` tuples (position, velocity, reaction wrench, motor
@@ -111,7 +107,7 @@ class Sim:
         states = self._cached(key)
         if states is None:
             states = tuple(p.getJointStates(body, joints, physicsClientId=self.client))
-            self._cache[key] = states
+            self._cache[key] = (self._version, states)
         return states
 
     def link_state_raw(self, body: int, link: int, velocity: bool = False) -> tuple:
@@ -127,7 +123,7 @@ class Sim:
                 computeForwardKinematics=1,
                 physicsClientId=self.client,
             )
-            self._cache[key] = state
+            self._cache[key] = (self._version, state)
         return state
 
     # ------------------------------------------------------------------ lifetime
