@@ -8,7 +8,9 @@ plus resident-memory growth over 200 resets.
 ``--compare-ref REF`` measures this tree against the code of a git ref in one run: the ref is
 checked out in a temporary ``git worktree`` and each round runs one subprocess per tree (this
 script with ``PYTHONPATH`` on that tree), alternating which goes first, so a busy machine slows
-both alike; the table gives the medians over the rounds and their ratio. Run it on an otherwise
+both alike; the table gives the medians over the rounds and their ratio. Runs are timed by the
+process's CPU time (``--clock cpu``, steps/s per core; ``--clock wall`` for wall time), which
+other load on the machine disturbs much less than wall time. Run it on an otherwise
 idle machine, pinned to one core for the one-core target, e.g.
 ``OMP_NUM_THREADS=1 taskset -c 0 nice -n 10 python benchmarks/env_throughput.py --compare-ref main``.
 Writes ``env_throughput.json`` and prints a table; every number is a median over the rounds.
@@ -38,6 +40,10 @@ from fdvla_gym import ENV_IDS  # noqa: E402
 from fdvla_gym.envs.sensors import MAIN_CAMERA, WRIST_CAMERA  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
+# what a run is timed with: "cpu" (this process's CPU time: steps/s per core, robust to other
+# load on a shared machine) or "wall"; set by --clock
+CLOCKS = {"cpu": time.process_time, "wall": time.perf_counter}
+clock = CLOCKS["cpu"]
 
 
 def env_steps_per_second(env_id: str, obs_mode: str, steps: int, image_size: int = 128) -> float:
@@ -45,10 +51,10 @@ def env_steps_per_second(env_id: str, obs_mode: str, steps: int, image_size: int
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     actions = rng.uniform(-0.3, 0.3, size=(steps, 7))
-    start = time.perf_counter()
+    start = clock()
     for action in actions:
         env.step(action)
-    elapsed = time.perf_counter() - start
+    elapsed = clock() - start
     env.close()
     return steps / elapsed
 
@@ -68,7 +74,7 @@ def raw_pybullet_seconds_per_step(
     sim = inner.sim
     robot = inner.robot
     sim.set_torques(robot.body, robot.arm_joints, robot.last_torques)
-    start = time.perf_counter()
+    start = clock()
     for _ in range(steps):
         for _ in range(inner.substeps):
             sim.step()
@@ -78,7 +84,7 @@ def raw_pybullet_seconds_per_step(
                 sim.render(
                     eye, target, up, spec.fov_deg, image_size, image_size, spec.near, spec.far
                 )
-    elapsed = time.perf_counter() - start
+    elapsed = clock() - start
     env.close()
     return elapsed / steps
 
@@ -118,7 +124,7 @@ def _run_worker(root: Path, args: argparse.Namespace) -> dict[str, dict]:
     """One round in a subprocess that imports ``fdvla_gym`` from ``root``."""
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(root),
            "--steps", str(args.steps), "--rgb-steps", str(args.rgb_steps),
-           "--image-sizes", *map(str, args.image_sizes)]  # fmt: skip
+           "--image-sizes", *map(str, args.image_sizes), "--clock", args.clock]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"}
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if done.returncode != 0:
@@ -220,17 +226,21 @@ def main() -> None:
     parser.add_argument("--image-sizes", type=int, nargs="+", default=[64, 128])
     parser.add_argument("--repeats", type=int, default=5, help="rounds (per tree)")
     parser.add_argument("--resets", type=int, default=200)
+    parser.add_argument("--clock", choices=sorted(CLOCKS), default="cpu",
+                        help="time runs by process CPU time (default) or wall time")  # fmt: skip
     parser.add_argument("--compare-ref", default=None, metavar="REF",
                         help="git ref to measure against, in interleaved rounds")  # fmt: skip
     parser.add_argument("--out", default="outputs/benchmarks")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    global clock
+    clock = CLOCKS[args.clock]
     if args.worker is not None:
         _worker_main(args.worker, args)
         return
     meta = {"cpu_count": os.cpu_count(), "affinity": sorted(os.sched_getaffinity(0)),
             "steps": args.steps, "rgb_steps": args.rgb_steps, "image_sizes": args.image_sizes,
-            "repeats": args.repeats, "compare_ref": args.compare_ref}  # fmt: skip
+            "repeats": args.repeats, "compare_ref": args.compare_ref, "clock": args.clock}  # fmt: skip
     if args.compare_ref:
         rounds = compare_rounds(args.compare_ref, args)
         summary = print_comparison(_medians(rounds["ref"]), _medians(rounds["new"]),
