@@ -116,8 +116,8 @@ def validate_action(action) -> np.ndarray:
             f"action must have shape ({ACTION_DIM},) ({', '.join(ACTION_NAMES)}), "
             f"got shape {arr.shape}"
         )
-    bad = np.flatnonzero(~np.isfinite(arr)).tolist()
-    if bad:
+    if not np.isfinite(arr).all():
+        bad = np.flatnonzero(~np.isfinite(arr)).tolist()
         raise ValueError(f"action contains non-finite values (NaN or inf) at indices {bad}")
     return np.clip(arr, -1.0, 1.0)
 

@@ -280,7 +280,7 @@ class ContactRichEnv(gym.Env):
             return False
         n = PROTECTIVE_STOP_FILTER_STEPS
         recent = self.sensor.true_window(self.substeps + n - 1)  # the samples the filter sees
-        force = np.linalg.norm(recent[:, :3], axis=1)
+        force = geo.row_norms(recent[:, :3])
         filtered = np.convolve(force, _STOP_FILTER, mode="valid")
         if filtered.max() <= self.protective_stop_n:
             return False

@@ -14,6 +14,12 @@ def norm(v: np.ndarray) -> float:
     return math.sqrt(v.dot(v))
 
 
+def row_norms(x: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(x, axis=1)`` of a real 2-D array with its arithmetic (the square root of
+    ``add.reduce(x * x, axis=1)``, so the same bits) without its dispatch."""
+    return np.sqrt(np.add.reduce(x * x, axis=1))
+
+
 def _scalars(v):
     """The entries of ``v`` for scalar arithmetic: Python floats for a float64 array (the same
     IEEE double operations as numpy's float64 scalars, without their overhead), else ``v``."""

@@ -255,7 +255,7 @@ class UR5e:
         try:
             lam = np.linalg.inv(jac @ np.linalg.solve(mass, jac.T))
             self._damping = (
-                2.0 * self._zeta * np.sqrt(self._k_diag * np.clip(np.diag(lam), 1e-4, None))
+                2.0 * self._zeta * np.sqrt(self._k_diag * np.maximum(lam.diagonal(), 1e-4))
             )
         except np.linalg.LinAlgError:
             pass

@@ -14,6 +14,11 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.signal import lfilter
 
+try:  # lfilter's own C core, which it calls for a denominator of 2+ coefficients
+    from scipy.signal._sigtools import _linear_filter
+except ImportError:  # pragma: no cover - another scipy layout: lfilter itself
+    _linear_filter = None
+
 from fdvla_gym.envs.sim import CameraImage, Sim
 from fdvla_gym.spec import JOINT_TORQUE_PROFILES
 
@@ -73,6 +78,20 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 _CROSS_I = np.array([1, 2, 0])  # component k of a x b = a[i] b[j] - a[j] b[i]
 _CROSS_J = np.array([2, 0, 1])
 _ONE = np.array([1.0])  # lfilter numerator of the all-pole filters
+
+
+def iir_filter(
+    b: np.ndarray, a: np.ndarray, x: np.ndarray, zi: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``lfilter(b, a, x, axis=0, zi=zi)`` for float64 arrays and ``len(a) >= 2``.
+
+    lfilter checks its arguments and then calls ``_linear_filter(b, a, x, axis, zi)`` on them
+    unchanged; calling that directly gives the same bits (a test compares) without the checks,
+    which cost more than the filtering of one control step's 12 samples.
+    """
+    if _linear_filter is None:
+        return lfilter(b, a, x, axis=0, zi=zi)
+    return _linear_filter(b, a, x, 0, zi)
 
 
 class _NoiseConstants:
@@ -185,11 +204,11 @@ class ForceTorqueSensor:
         kicks = rng.standard_normal((count, 6)) * c.kick_std
         # low-frequency drift: Ornstein-Uhlenbeck bias b[k] = (1 - alpha) b[k-1] + kick[k]
         decay = c.decay
-        bias, _ = lfilter(_ONE, c.bias_filter, kicks, axis=0, zi=(decay * self._bias)[None])
+        bias, _ = iir_filter(_ONE, c.bias_filter, kicks, (decay * self._bias)[None])
         self._bias = bias[-1]
         # contact-excited ringing: a damped resonator driven by changes of the true wrench
         drive = n.vibration_gain * np.diff(np.concatenate([self._last_true[None], true]), axis=0)
-        vib, self._vib_state = lfilter(_ONE, c.resonator, drive, axis=0, zi=self._vib_state)
+        vib, self._vib_state = iir_filter(_ONE, c.resonator, drive, self._vib_state)
         out = true + bias + vib + white
         np.clip(out[:, :3], -n.force_range, n.force_range, out=out[:, :3])
         np.clip(out[:, 3:], -n.torque_range, n.torque_range, out=out[:, 3:])

@@ -319,8 +319,12 @@ class Sim:
         p.changeVisualShape(body, link, textureUniqueId=texture_id, physicsClientId=self.client)
 
     def body_pose(self, body: int) -> tuple[np.ndarray, np.ndarray]:
-        pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=self.client)
-        return np.asarray(pos), np.asarray(orn)
+        key = ("base", body)
+        pose = self._cached(key)
+        if pose is None:
+            pose = p.getBasePositionAndOrientation(body, physicsClientId=self.client)
+            self._cache[key] = (self._version, pose)
+        return np.asarray(pose[0]), np.asarray(pose[1])
 
     def reset_body_pose(self, body: int, position, orientation=(0, 0, 0, 1)) -> None:
         p.resetBasePositionAndOrientation(body, position, orientation, physicsClientId=self.client)

@@ -180,3 +180,18 @@ def test_contact_excites_ringing():
 def test_sensor_profiles_validated():
     with pytest.raises(ValueError, match="force_sensor"):
         ForceTorqueSensor(_FakeSim(), _ConstantRobot(np.zeros(6)), "perfect", 10)
+
+
+def test_iir_filter_is_lfilter_bitwise():
+    """The sensor's direct call of lfilter's core gives lfilter's bits (state and output)."""
+    from scipy.signal import lfilter
+
+    from fdvla_gym.envs.sensors import iir_filter
+
+    rng = np.random.default_rng(0)
+    for a in (np.array([1.0, -0.99]), np.array([1.0, -1.7, 0.93])):
+        x = rng.standard_normal((12, 6))
+        zi = rng.standard_normal((len(a) - 1, 6))
+        ref_out, ref_zf = lfilter(np.array([1.0]), a, x, axis=0, zi=zi)
+        out, zf = iir_filter(np.array([1.0]), a, x, zi)
+        assert out.tobytes() == ref_out.tobytes() and zf.tobytes() == ref_zf.tobytes()

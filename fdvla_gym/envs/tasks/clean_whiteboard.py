@@ -366,7 +366,7 @@ class CleanWhiteboardTask(Task):
         remaining = self.mark_pos[~self.erased]
         reach = 0.0
         if len(remaining):
-            reach = -float(np.min(np.linalg.norm(remaining[:, :2] - tcp[:2], axis=1)))
+            reach = -float(np.min(geo.row_norms(remaining[:, :2] - tcp[:2])))
         height = -0.5 * max(float(tcp[2] - self.surface_z), 0.0)
         contact = 0.5 if ERASE_FORCE_N <= self.normal_force <= 30.0 else 0.0
         return float(

@@ -155,7 +155,7 @@ class InsertPlugTask(Task):
         self._control_depth = self.insertion_depth()
         self.max_depth = max(self.max_depth, self._control_depth)
         if self._control_depth > 0.003 and not self.jammed:
-            lateral = np.linalg.norm(self.sensor.true_window(12)[:, :2], axis=1)
+            lateral = geo.row_norms(self.sensor.true_window(12)[:, :2])
             self.jammed = bool(np.median(lateral) > JAM_FORCE_N)
 
     def is_failed(self) -> bool:
