@@ -244,7 +244,7 @@ class ContactRichEnv(gym.Env):
         success = bool(self.task.is_success()) and not self.protective_stopped
         terminated = success or self.protective_stopped or bool(self.task.is_failed())
         self._done = terminated
-        return obs, reward, terminated, False, self._info()
+        return obs, reward, terminated, False, self._info(success)
 
     def _physics_steps(self) -> None:
         """The control step's physics steps: controller, task physics, step, sensor sample."""
@@ -355,9 +355,12 @@ class ContactRichEnv(gym.Env):
         obs["instruction"] = self.task.instruction
         return obs
 
-    def _info(self) -> dict[str, Any]:
+    def _info(self, success: bool | None = None) -> dict[str, Any]:
+        """The step's info; ``success``: ``info["is_success"]`` when the caller has it already."""
+        if success is None:
+            success = bool(self.task.is_success()) and not self.protective_stopped
         info = {
-            "is_success": bool(self.task.is_success()) and not self.protective_stopped,
+            "is_success": success,
             "force_true": self.sensor.true_window(),
             "protective_stop": self.protective_stopped,
         }

@@ -109,6 +109,7 @@ class UR5e:
         self.target_pos = np.zeros(3)
         self.target_quat = np.array([0.0, 0.0, 0.0, 1.0])
         self._ref_pos = np.zeros(3)
+        self._ref_pending = 0  # feed-forward increments not yet added to _ref_pos
         self._ff_lin = np.zeros(3)
         self._ff_ang = np.zeros(3)
         self._ff_steps_left = 0
@@ -147,6 +148,7 @@ class UR5e:
         self.sim.reset_joints(self.body, self.arm_joints, q)
         self.target_pos, self.target_quat = self.tcp_pose()
         self._ref_pos = self.target_pos.copy()
+        self._ref_pending = 0
         self._ff_lin = np.zeros(3)
         self._ff_ang = np.zeros(3)
         self._ff_steps_left = 0
@@ -194,17 +196,27 @@ class UR5e:
         quaternion = geo.normalize_quat(np.asarray(quaternion, dtype=float))
         if duration_s is None or duration_s <= 0:
             self._ref_pos = position.copy()
+            self._ref_pending = 0
             self._ff_lin = np.zeros(3)
             self._ff_ang = np.zeros(3)
             self._ff_steps_left = 0
         else:
             steps = max(int(round(duration_s / self.sim.dt)), 1)
-            self._ff_lin = (position - self._ref_pos) / (steps * self.sim.dt)
+            self._ff_lin = (position - self._reference()) / (steps * self.sim.dt)
             self._ff_ang = geo.quat_error(quaternion, self.target_quat) / (steps * self.sim.dt)
             self._ff_steps_left = steps
         self.target_pos = position
         self.target_quat = quaternion
         self._jac = None  # the pose error changed: refresh the linearisation
+
+    def _reference(self) -> np.ndarray:
+        """The moving position reference: ``_ref_pos`` plus the feed-forward increments of the
+        physics steps since it was last read, added one at a time (the same additions in the
+        same order as adding each at its step; the last step of a move overwrites them all)."""
+        while self._ref_pending:
+            self._ref_pos = self._ref_pos + self._ff_lin * self.sim.dt
+            self._ref_pending -= 1
+        return self._ref_pos
 
     def apply_control(self) -> np.ndarray:
         """Compute and apply the impedance torques for one physics step; returns them.
@@ -220,11 +232,11 @@ class UR5e:
         moving = self._ff_steps_left > 0
         if moving:
             self._ff_steps_left -= 1
-            self._ref_pos = (
-                self._ref_pos + self._ff_lin * sim.dt
-                if self._ff_steps_left
-                else self.target_pos.copy()
-            )
+            if self._ff_steps_left:  # the reference moves on by ff * dt (added when read)
+                self._ref_pending += 1
+            else:
+                self._ref_pos = self.target_pos.copy()
+                self._ref_pending = 0
         q, qd = self.joint_state()
         if self._steps_since_refresh >= self.model_refresh_steps or self._jac is None:
             self._refresh_model(q, qd)
@@ -247,7 +259,7 @@ class UR5e:
         rot_err = (
             geo.quat_error(self.target_quat, quat) - self._ff_ang * self._ff_steps_left * sim.dt
         )
-        err_ref = np.concatenate([self._ref_pos - pos, rot_err])
+        err_ref = np.concatenate([self._reference() - pos, rot_err])
         bias = sim.inverse_dynamics(self.body, q, qd, self._zeros)
         # damping from the task-space inertia Lambda = (J M^-1 J^T)^-1: a critically damped
         # response in every direction whatever the arm's configuration
