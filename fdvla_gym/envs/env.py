@@ -132,6 +132,11 @@ class ContactRichEnv(gym.Env):
         self.robot = UR5e(self.sim, task.tool)
         self.robot.max_translation_m = MAX_TRANSLATION_M
         self.robot.max_rotation_rad = MAX_ROTATION_RAD
+        # the TCP workspace in the world (the robot base does not move)
+        self._workspace = (
+            WORKSPACE_LOW + self.robot.base_position,
+            WORKSPACE_HIGH + self.robot.base_position,
+        )
         self.sensor = ForceTorqueSensor(self.sim, self.robot, force_sensor, force_window)
         self.torque_sensor = JointTorqueSensor(joint_torque, self.robot.n_dof)
         self.joint_torque = joint_torque
@@ -265,9 +270,7 @@ class ContactRichEnv(gym.Env):
         lead_norm = geo.norm(lead)
         if lead_norm > MAX_TARGET_OFFSET_M:
             target = tcp_pos + lead / lead_norm * MAX_TARGET_OFFSET_M
-        target = np.clip(
-            target, WORKSPACE_LOW + robot.base_position, WORKSPACE_HIGH + robot.base_position
-        )
+        target = np.clip(target, *self._workspace)
         quat = geo.quat_multiply(
             geo.quat_from_axis_angle(action[3:6] * MAX_ROTATION_RAD), robot.target_quat
         )

@@ -13,6 +13,7 @@ from fdvla_gym.envs.tasks.base import DOWN_QUAT, Expert, Task
 from fdvla_gym.spec import PHYSICS_HZ
 
 BOARD_HALF_XY = (0.15, 0.20)  # 30 x 40 cm
+_BOARD_HALF_XY = np.array(BOARD_HALF_XY)
 BOARD_HALF_THICKNESS = 0.008  # a 16 mm board on a stand (its mounts below it)
 BOARD_MASS = 2.0
 STAND_HALF_HEIGHT = 0.02
@@ -290,7 +291,7 @@ class CleanWhiteboardTask(Task):
 
     def compliance_at(self, xy: np.ndarray) -> float:
         """Hidden mount compliance [m/N] under the world point ``xy``."""
-        u = (np.asarray(xy)[..., :2] - self.board_xy) / np.array(BOARD_HALF_XY)
+        u = (np.asarray(xy)[..., :2] - self.board_xy) / _BOARD_HALF_XY
         return float(self.mount_compliance * np.exp(np.clip(u, -1, 1) @ self.mount_gradient))
 
     def _erase_check(self) -> None:
@@ -356,7 +357,8 @@ class CleanWhiteboardTask(Task):
     # ------------------------------------------------------------------ outcome
 
     def erased_fraction(self) -> float:
-        return float(self.erased.mean())
+        # = float(self.erased.mean()): an exact count over the size, one rounded division
+        return np.count_nonzero(self.erased) / self.erased.size
 
     def is_success(self) -> bool:
         return bool(self.erased.all())
