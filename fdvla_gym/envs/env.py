@@ -50,6 +50,7 @@ MAX_TARGET_OFFSET_M = 0.02
 DEFAULT_PROTECTIVE_STOP_N = 50.0
 PROTECTIVE_STOP_FILTER_STEPS = 6
 PROTECTIVE_STOP_REWARD = -10.0
+_STOP_FILTER = np.ones(PROTECTIVE_STOP_FILTER_STEPS) / PROTECTIVE_STOP_FILTER_STEPS
 # TCP workspace in the robot base frame (m).
 WORKSPACE_LOW = np.array([0.2, -0.35, -0.02])
 WORKSPACE_HIGH = np.array([0.75, 0.35, 0.5])
@@ -131,6 +132,11 @@ class ContactRichEnv(gym.Env):
         self.robot = UR5e(self.sim, task.tool)
         self.robot.max_translation_m = MAX_TRANSLATION_M
         self.robot.max_rotation_rad = MAX_ROTATION_RAD
+        # the TCP workspace in the world (the robot base does not move)
+        self._workspace = (
+            WORKSPACE_LOW + self.robot.base_position,
+            WORKSPACE_HIGH + self.robot.base_position,
+        )
         self.sensor = ForceTorqueSensor(self.sim, self.robot, force_sensor, force_window)
         self.torque_sensor = JointTorqueSensor(joint_torque, self.robot.n_dof)
         self.joint_torque = joint_torque
@@ -230,11 +236,7 @@ class ContactRichEnv(gym.Env):
         if self.protective_stopped:  # a stopped arm stays stopped until reset (re-arm)
             action = np.zeros_like(action)
         self._set_controller_target(action)
-        for _ in range(self.substeps):
-            self.robot.apply_control()
-            self.task.on_physics_step()
-            self.sim.step()
-            self.sensor.record()
+        self._physics_steps()
         self.sensor.update()
         self._read_torques()
         self.task.on_control_step()
@@ -247,7 +249,17 @@ class ContactRichEnv(gym.Env):
         success = bool(self.task.is_success()) and not self.protective_stopped
         terminated = success or self.protective_stopped or bool(self.task.is_failed())
         self._done = terminated
-        return obs, reward, terminated, False, self._info()
+        return obs, reward, terminated, False, self._info(success)
+
+    def _physics_steps(self) -> None:
+        """The control step's physics steps: controller, task physics, step, sensor sample."""
+        control, task_step = self.robot.apply_control, self.task.on_physics_step
+        sim_step, record = self.sim.step, self.sensor.record
+        for _ in range(self.substeps):
+            control()
+            task_step()
+            sim_step()
+            record()
 
     def _set_controller_target(self, action: np.ndarray) -> None:
         robot = self.robot
@@ -255,25 +267,24 @@ class ContactRichEnv(gym.Env):
         target = robot.target_pos + action[:3] * MAX_TRANSLATION_M
         # bound how far the target may lead the TCP (bounds contact force) and the workspace
         lead = target - tcp_pos
-        lead_norm = np.linalg.norm(lead)
+        lead_norm = geo.norm(lead)
         if lead_norm > MAX_TARGET_OFFSET_M:
             target = tcp_pos + lead / lead_norm * MAX_TARGET_OFFSET_M
-        target = np.clip(
-            target, WORKSPACE_LOW + robot.base_position, WORKSPACE_HIGH + robot.base_position
-        )
+        target = np.clip(target, *self._workspace)
         quat = geo.quat_multiply(
             geo.quat_from_axis_angle(action[3:6] * MAX_ROTATION_RAD), robot.target_quat
         )
         robot.set_target(target, quat, duration_s=1.0 / CONTROL_HZ)
-        robot.gripper = float(np.clip(action[6], -1.0, 1.0))
+        robot.gripper = min(max(float(action[6]), -1.0), 1.0)  # np.clip's result, as a float
 
     def _check_protective_stop(self) -> bool:
         """Trip (and latch) the protective stop on this control step's filtered TCP force."""
         if self.protective_stop_n is None or self.protective_stopped:
             return False
-        force = np.linalg.norm(self.sensor.true_window()[:, :3], axis=1)
         n = PROTECTIVE_STOP_FILTER_STEPS
-        filtered = np.convolve(force[-(self.substeps + n - 1) :], np.ones(n) / n, mode="valid")
+        recent = self.sensor.true_window(self.substeps + n - 1)  # the samples the filter sees
+        force = geo.row_norms(recent[:, :3])
+        filtered = np.convolve(force, _STOP_FILTER, mode="valid")
         if filtered.max() <= self.protective_stop_n:
             return False
         self.protective_stopped = True
@@ -347,9 +358,12 @@ class ContactRichEnv(gym.Env):
         obs["instruction"] = self.task.instruction
         return obs
 
-    def _info(self) -> dict[str, Any]:
+    def _info(self, success: bool | None = None) -> dict[str, Any]:
+        """The step's info; ``success``: ``info["is_success"]`` when the caller has it already."""
+        if success is None:
+            success = bool(self.task.is_success()) and not self.protective_stopped
         info = {
-            "is_success": bool(self.task.is_success()) and not self.protective_stopped,
+            "is_success": success,
             "force_true": self.sensor.true_window(),
             "protective_stop": self.protective_stopped,
         }

@@ -89,6 +89,8 @@ class UR5e:
         self.tcp_link = links["tcp"]
         self.wrist_camera_link = links["wrist_camera"]
         self.n_dof = len(self.arm_joints)
+        # one query reads the arm joints and the sensor joint (its reaction wrench)
+        self._state_joints = (*self.arm_joints, self.sensor_joint)
         # all non-fixed joints are the arm joints, in order: inverse dynamics takes exactly those
         self.base_position = np.asarray(base_position, dtype=float)
         sim.enable_ft_sensor(self.body, self.sensor_joint)
@@ -107,6 +109,7 @@ class UR5e:
         self.target_pos = np.zeros(3)
         self.target_quat = np.array([0.0, 0.0, 0.0, 1.0])
         self._ref_pos = np.zeros(3)
+        self._ref_pending = 0  # feed-forward increments not yet added to _ref_pos
         self._ff_lin = np.zeros(3)
         self._ff_ang = np.zeros(3)
         self._ff_steps_left = 0
@@ -145,6 +148,7 @@ class UR5e:
         self.sim.reset_joints(self.body, self.arm_joints, q)
         self.target_pos, self.target_quat = self.tcp_pose()
         self._ref_pos = self.target_pos.copy()
+        self._ref_pending = 0
         self._ff_lin = np.zeros(3)
         self._ff_ang = np.zeros(3)
         self._ff_steps_left = 0
@@ -169,7 +173,9 @@ class UR5e:
         return np.asarray(q, dtype=float)
 
     def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.sim.joint_states(self.body, self.arm_joints)
+        """Arm joint positions and velocities (n_dof,) each."""
+        states = self.sim.joint_states_raw(self.body, self._state_joints)[: self.n_dof]
+        return np.array([s[0] for s in states]), np.array([s[1] for s in states])
 
     def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """TCP position (3,) in the world and orientation quaternion (xyzw)."""
@@ -190,17 +196,27 @@ class UR5e:
         quaternion = geo.normalize_quat(np.asarray(quaternion, dtype=float))
         if duration_s is None or duration_s <= 0:
             self._ref_pos = position.copy()
+            self._ref_pending = 0
             self._ff_lin = np.zeros(3)
             self._ff_ang = np.zeros(3)
             self._ff_steps_left = 0
         else:
             steps = max(int(round(duration_s / self.sim.dt)), 1)
-            self._ff_lin = (position - self._ref_pos) / (steps * self.sim.dt)
+            self._ff_lin = (position - self._reference()) / (steps * self.sim.dt)
             self._ff_ang = geo.quat_error(quaternion, self.target_quat) / (steps * self.sim.dt)
             self._ff_steps_left = steps
         self.target_pos = position
         self.target_quat = quaternion
         self._jac = None  # the pose error changed: refresh the linearisation
+
+    def _reference(self) -> np.ndarray:
+        """The moving position reference: ``_ref_pos`` plus the feed-forward increments of the
+        physics steps since it was last read, added one at a time (the same additions in the
+        same order as adding each at its step; the last step of a move overwrites them all)."""
+        while self._ref_pending:
+            self._ref_pos = self._ref_pos + self._ff_lin * self.sim.dt
+            self._ref_pending -= 1
+        return self._ref_pos
 
     def apply_control(self) -> np.ndarray:
         """Compute and apply the impedance torques for one physics step; returns them.
@@ -216,11 +232,11 @@ class UR5e:
         moving = self._ff_steps_left > 0
         if moving:
             self._ff_steps_left -= 1
-            self._ref_pos = (
-                self._ref_pos + self._ff_lin * sim.dt
-                if self._ff_steps_left
-                else self.target_pos.copy()
-            )
+            if self._ff_steps_left:  # the reference moves on by ff * dt (added when read)
+                self._ref_pending += 1
+            else:
+                self._ref_pos = self.target_pos.copy()
+                self._ref_pending = 0
         q, qd = self.joint_state()
         if self._steps_since_refresh >= self.model_refresh_steps or self._jac is None:
             self._refresh_model(q, qd)
@@ -229,7 +245,7 @@ class UR5e:
         torques = self._c0 + self._slope * self._shift_steps - self._a @ q - self._b @ qd
         if moving:
             torques += self._d_ff
-        torques = np.minimum(np.maximum(torques, -EFFORT_LIMITS), EFFORT_LIMITS)
+        torques = np.minimum(np.maximum(torques, _NEG_EFFORT_LIMITS), EFFORT_LIMITS)
         sim.set_torques(self.body, self.arm_joints, torques)
         self.last_torques = torques
         self._steps_since_refresh += 1
@@ -243,7 +259,7 @@ class UR5e:
         rot_err = (
             geo.quat_error(self.target_quat, quat) - self._ff_ang * self._ff_steps_left * sim.dt
         )
-        err_ref = np.concatenate([self._ref_pos - pos, rot_err])
+        err_ref = np.concatenate([self._reference() - pos, rot_err])
         bias = sim.inverse_dynamics(self.body, q, qd, self._zeros)
         # damping from the task-space inertia Lambda = (J M^-1 J^T)^-1: a critically damped
         # response in every direction whatever the arm's configuration
@@ -251,7 +267,7 @@ class UR5e:
         try:
             lam = np.linalg.inv(jac @ np.linalg.solve(mass, jac.T))
             self._damping = (
-                2.0 * self._zeta * np.sqrt(self._k_diag * np.clip(np.diag(lam), 1e-4, None))
+                2.0 * self._zeta * np.sqrt(self._k_diag * np.maximum(lam.diagonal(), 1e-4))
             )
         except np.linalg.LinAlgError:
             pass
@@ -270,7 +286,16 @@ class UR5e:
 
     def raw_sensor_wrench(self) -> np.ndarray:
         """(6,) reaction wrench at the sensor joint, in the joint (= tool) frame."""
-        return self.sim.joint_reaction_wrench(self.body, self.sensor_joint)
+        return np.array(self.raw_sensor_reading())
+
+    def raw_sensor_reading(self) -> tuple[float, ...]:
+        """:meth:`raw_sensor_wrench` as PyBullet's tuple (the sensor's per-physics-step read)."""
+        return self.sim.joint_states_raw(self.body, self._state_joints)[self.n_dof][2]
+
+    def tool_quat_raw(self) -> tuple[float, float, float, float]:
+        """Tool-mount (sensor frame) world orientation, xyzw, as PyBullet's tuple."""
+        return self.sim.link_state_raw(self.body, self.tool_link)[5]
 
 
 EFFORT_LIMITS = np.array([150.0, 150.0, 150.0, 28.0, 28.0, 28.0])
+_NEG_EFFORT_LIMITS = -EFFORT_LIMITS

@@ -14,6 +14,11 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.signal import lfilter
 
+try:  # lfilter's own C core, which it calls for a denominator of 2+ coefficients
+    from scipy.signal._sigtools import _linear_filter
+except ImportError:  # pragma: no cover - another scipy layout: lfilter itself
+    _linear_filter = None
+
 from fdvla_gym.envs.sim import CameraImage, Sim
 from fdvla_gym.spec import JOINT_TORQUE_PROFILES
 
@@ -64,6 +69,47 @@ class FTNoiseProfile:
         return asdict(self)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross(a, b)`` of a (3,) vector and (N, 3) rows, with np.cross's arithmetic (the same
+    products and differences per component, so the same bits) but without its dispatch."""
+    return a[_CROSS_I] * b[:, _CROSS_J] - a[_CROSS_J] * b[:, _CROSS_I]
+
+
+_CROSS_I = np.array([1, 2, 0])  # component k of a x b = a[i] b[j] - a[j] b[i]
+_CROSS_J = np.array([2, 0, 1])
+_ONE = np.array([1.0])  # lfilter numerator of the all-pole filters
+
+
+def iir_filter(
+    b: np.ndarray, a: np.ndarray, x: np.ndarray, zi: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``lfilter(b, a, x, axis=0, zi=zi)`` for float64 arrays and ``len(a) >= 2``.
+
+    lfilter checks its arguments and then calls ``_linear_filter(b, a, x, axis, zi)`` on them
+    unchanged; calling that directly gives the same bits (a test compares) without the checks,
+    which cost more than the filtering of one control step's 12 samples.
+    """
+    if _linear_filter is None:
+        return lfilter(b, a, x, axis=0, zi=zi)
+    return _linear_filter(b, a, x, 0, zi)
+
+
+class _NoiseConstants:
+    """What :meth:`ForceTorqueSensor._corrupt` derives from a noise profile, computed once."""
+
+    def __init__(self, noise: FTNoiseProfile, dt: float, bias_std: np.ndarray) -> None:
+        self.noise = noise
+        self.white_std = np.array([noise.white_force_std] * 3 + [noise.white_torque_std] * 3)
+        alpha = dt / noise.bias_time_constant_s
+        self.kick_std = bias_std * np.sqrt(2 * alpha)
+        self.decay = 1.0 - alpha
+        self.bias_filter = np.array([1.0, -self.decay])
+        r = np.exp(-dt / noise.vibration_decay_s)
+        self.resonator = np.array(
+            [1.0, -2 * r * np.cos(2 * np.pi * noise.vibration_hz * dt), r * r]
+        )
+
+
 class ForceTorqueSensor:
     """Wrist F/T sensor on the robot's ``ft_sensor_joint``.
 
@@ -93,8 +139,9 @@ class ForceTorqueSensor:
         self._bias = np.zeros(6)
         self._last_true = np.zeros(6)
         self._vib_state = np.zeros((2, 6))  # lfilter state of the resonator
-        self._pending_raw: list[np.ndarray] = []
-        self._pending_quat: list[np.ndarray] = []
+        self._pending_raw: list[tuple[float, ...]] = []  # PyBullet's tuples, per physics step
+        self._pending_quat: list[tuple[float, ...]] = []
+        self._constants: _NoiseConstants | None = None
 
     def reset(self, rng: np.random.Generator) -> None:
         """Clear the window and draw a new bias (seeded from the env's RNG)."""
@@ -132,7 +179,7 @@ class ForceTorqueSensor:
         force = -raw[:, :3] - gravity_force
         torque_about_com = -raw[:, 3:]
         # moments are reported about the sensor origin (the flange), like a real wrist sensor
-        torque = torque_about_com + np.cross(self.tool_com, force)
+        torque = torque_about_com + _cross(self.tool_com, force)
         return np.concatenate([force, torque], axis=1)
 
     def true_wrench(self) -> np.ndarray:
@@ -141,25 +188,27 @@ class ForceTorqueSensor:
         _, quat = self.sim.link_pose(self.robot.body, self.robot.tool_link)
         return self._compensate(raw[None], np.asarray(quat)[None])[0]
 
+    def _noise_constants(self) -> _NoiseConstants:
+        """The noise model's per-sample constants, recomputed only when :attr:`noise` changes."""
+        if self._constants is None or self._constants.noise is not self.noise:
+            self._constants = _NoiseConstants(self.noise, self.dt, self._bias_std())
+        return self._constants
+
     def _corrupt(self, true: np.ndarray) -> np.ndarray:
         """(N, 6) readings for N consecutive true samples; advances the noise processes."""
         n = self.noise
+        c = self._noise_constants()
         rng = self._rng
         count = len(true)
-        white = rng.standard_normal((count, 6)) * np.array(
-            [n.white_force_std] * 3 + [n.white_torque_std] * 3
-        )
-        alpha = self.dt / n.bias_time_constant_s
-        kicks = rng.standard_normal((count, 6)) * (self._bias_std() * np.sqrt(2 * alpha))
+        white = rng.standard_normal((count, 6)) * c.white_std
+        kicks = rng.standard_normal((count, 6)) * c.kick_std
         # low-frequency drift: Ornstein-Uhlenbeck bias b[k] = (1 - alpha) b[k-1] + kick[k]
-        decay = 1.0 - alpha
-        bias, _ = lfilter([1.0], [1.0, -decay], kicks, axis=0, zi=(decay * self._bias)[None])
+        decay = c.decay
+        bias, _ = iir_filter(_ONE, c.bias_filter, kicks, (decay * self._bias)[None])
         self._bias = bias[-1]
         # contact-excited ringing: a damped resonator driven by changes of the true wrench
         drive = n.vibration_gain * np.diff(np.concatenate([self._last_true[None], true]), axis=0)
-        r = np.exp(-self.dt / n.vibration_decay_s)
-        resonator = [1.0, -2 * r * np.cos(2 * np.pi * n.vibration_hz * self.dt), r * r]
-        vib, self._vib_state = lfilter([1.0], resonator, drive, axis=0, zi=self._vib_state)
+        vib, self._vib_state = iir_filter(_ONE, c.resonator, drive, self._vib_state)
         out = true + bias + vib + white
         np.clip(out[:, :3], -n.force_range, n.force_range, out=out[:, :3])
         np.clip(out[:, 3:], -n.torque_range, n.torque_range, out=out[:, 3:])
@@ -169,8 +218,8 @@ class ForceTorqueSensor:
 
     def record(self) -> None:
         """Store this physics step's raw reading (cheap); :meth:`update` turns them into samples."""
-        self._pending_raw.append(self.robot.raw_sensor_wrench())
-        self._pending_quat.append(self.sim.link_pose(self.robot.body, self.robot.tool_link)[1])
+        self._pending_raw.append(self.robot.raw_sensor_reading())
+        self._pending_quat.append(self.robot.tool_quat_raw())
 
     def update(self) -> None:
         """Process the readings recorded since the last update into the sample windows."""
@@ -194,8 +243,9 @@ class ForceTorqueSensor:
         """(window, 6) float32, newest last."""
         return self._measured.astype(np.float32)
 
-    def true_window(self) -> np.ndarray:
-        return self._true.astype(np.float32)
+    def true_window(self, last: int | None = None) -> np.ndarray:
+        """(window, 6) float32 noise-free samples, newest last (only the ``last`` newest)."""
+        return (self._true if last is None else self._true[-last:]).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -316,6 +366,8 @@ class JointTorqueSensor:
         self.model = JointTorqueProfile.ur5e() if profile == "ur5e" else None
         self.n_joints = n_joints
         self._rng = np.random.default_rng(0)
+        self._arrays_for: JointTorqueProfile | None = None
+        self._arrays: tuple[np.ndarray, ...] = ()
         self.reset(self._rng)
 
     @property
@@ -355,8 +407,7 @@ class JointTorqueSensor:
         self._q_prev = q.copy()
         # Dahl pre-sliding: z follows the direction of motion within presliding_rad
         self.z = np.clip(self.z + dq / m.presliding_rad * (1.0 - self.z * np.sign(dq)), -1, 1)
-        coulomb = np.asarray(m.coulomb_nm)
-        viscous = np.asarray(m.viscous_nm_s)
+        coulomb, viscous, white_std = self._model_arrays()
         friction = coulomb * self.z + viscous * qd
         friction_model = (
             coulomb * (1 + self.coulomb_error) * np.tanh(qd / m.stribeck_velocity)
@@ -365,5 +416,13 @@ class JointTorqueSensor:
         motor = tau + friction
         estimate = motor * (1 + self.kt_error) - friction_model
         estimate += self.gravity_error * np.asarray(gravity, dtype=float)
-        estimate += self._rng.standard_normal(self.n_joints) * np.asarray(m.white_std)
+        estimate += self._rng.standard_normal(self.n_joints) * white_std
         return np.round(estimate / m.resolution) * m.resolution
+
+    def _model_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(coulomb, viscous, white std) of :attr:`model` as arrays, converted once per model."""
+        if self._arrays_for is not self.model:
+            m = self.model
+            self._arrays = tuple(np.asarray(v) for v in (m.coulomb_nm, m.viscous_nm_s, m.white_std))
+            self._arrays_for = m
+        return self._arrays

@@ -13,6 +13,7 @@ from fdvla_gym.envs.tasks.base import DOWN_QUAT, Expert, Task
 from fdvla_gym.spec import PHYSICS_HZ
 
 BOARD_HALF_XY = (0.15, 0.20)  # 30 x 40 cm
+_BOARD_HALF_XY = np.array(BOARD_HALF_XY)
 BOARD_HALF_THICKNESS = 0.008  # a 16 mm board on a stand (its mounts below it)
 BOARD_MASS = 2.0
 STAND_HALF_HEIGHT = 0.02
@@ -290,7 +291,7 @@ class CleanWhiteboardTask(Task):
 
     def compliance_at(self, xy: np.ndarray) -> float:
         """Hidden mount compliance [m/N] under the world point ``xy``."""
-        u = (np.asarray(xy)[..., :2] - self.board_xy) / np.array(BOARD_HALF_XY)
+        u = (np.asarray(xy)[..., :2] - self.board_xy) / _BOARD_HALF_XY
         return float(self.mount_compliance * np.exp(np.clip(u, -1, 1) @ self.mount_gradient))
 
     def _erase_check(self) -> None:
@@ -299,7 +300,7 @@ class CleanWhiteboardTask(Task):
         if force < ERASE_FORCE_RANGE[0]:
             return
         _, _, velocity, _ = self.sim.link_pose(self.robot.body, self.robot.tcp_link, velocity=True)
-        speed = float(np.linalg.norm(velocity[:2]))
+        speed = geo.norm(velocity[:2])
         if speed < ERASE_MIN_SPEED:  # ink comes off by wiping, not dabbing
             return
         # in the band the felt rubs the ink off; above it the juddering felt streaks it back
@@ -356,7 +357,8 @@ class CleanWhiteboardTask(Task):
     # ------------------------------------------------------------------ outcome
 
     def erased_fraction(self) -> float:
-        return float(self.erased.mean())
+        # = float(self.erased.mean()): an exact count over the size, one rounded division
+        return np.count_nonzero(self.erased) / self.erased.size
 
     def is_success(self) -> bool:
         return bool(self.erased.all())
@@ -366,7 +368,7 @@ class CleanWhiteboardTask(Task):
         remaining = self.mark_pos[~self.erased]
         reach = 0.0
         if len(remaining):
-            reach = -float(np.min(np.linalg.norm(remaining[:, :2] - tcp[:2], axis=1)))
+            reach = -float(np.min(geo.row_norms(remaining[:, :2] - tcp[:2])))
         height = -0.5 * max(float(tcp[2] - self.surface_z), 0.0)
         contact = 0.5 if ERASE_FORCE_N <= self.normal_force <= 30.0 else 0.0
         return float(
