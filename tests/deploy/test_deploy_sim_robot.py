@@ -91,3 +91,29 @@ def test_injection_arguments_are_checked():
         SimRobot("PressButton", obs_mode="state", observation_latency_s=-1)
     with pytest.raises(ValueError, match="frame_drop_prob"):
         SimRobot("PressButton", obs_mode="state", frame_drop_prob=2)
+
+
+def test_a_stopped_arm_settles_within_its_stopping_distance():
+    """After a stop (a lost policy link, a latch) and hold-still actions the arm, moving at
+    0.3 m/s, settles onto its last impedance target (which tracks the arm within ~2 mm) within
+    about 10 ticks, and no further than 3 mm from where it was stopped; then it stays still."""
+    robot = SimRobot("PressButton", obs_mode="state", max_episode_steps=10**4)
+    try:
+        robot.reset(seed=5)
+        move = np.array([-1.0, 0, -0.3, 0, 0, 0, 0], np.float32)  # ~15 mm/step, free space
+        for _ in range(6):
+            robot.send_action(move)
+        arm = robot.env.unwrapped.robot
+        at_stop = np.asarray(arm.tcp_pose()[0], float)
+        robot.stop()
+        path = []
+        for _ in range(30):
+            robot.send_action(robot.hold_action())
+            path.append(np.asarray(arm.tcp_pose()[0], float))
+        path = np.asarray(path)
+        assert np.linalg.norm(path - at_stop, axis=1).max() < 3e-3
+        late = np.linalg.norm(np.diff(path[15:], axis=0), axis=1)
+        assert late.max() < 5e-5  # at rest: < 0.05 mm per tick
+        assert np.abs(robot.get_observation()["state"][6:12]).max() < 0.01  # joint speeds
+    finally:
+        robot.close()
