@@ -124,11 +124,14 @@ def test_overfits_one_batch_and_samples_reproduce_it():
     assert float(swapped) > 3 * float(err)
 
 
-def test_padding_loss_is_the_default_and_older_configs_keep_the_mask():
+def test_smolvla_defaults_and_older_configs_keep_what_they_trained_with():
     from fdvla_gym.agents.vla import VLAConfig, make_config
 
     cfg = make_config("smolvla", preset="tiny")
-    assert cfg.loss_on_padding is True
+    assert cfg.loss_on_padding is True and cfg.causal_actions is True  # LeRobot's SmolVLA
+    assert make_config("pi0", preset="tiny").causal_actions is False  # pi0: bidirectional
     old = cfg.to_dict()
-    del old["loss_on_padding"]  # a config.json written before the field: trained masked
-    assert VLAConfig.from_dict(old).loss_on_padding is False
+    # a config.json written before the fields: trained masked, acts bidirectionally
+    del old["loss_on_padding"], old["causal_actions"]
+    restored = VLAConfig.from_dict(old)
+    assert restored.loss_on_padding is False and restored.causal_actions is False

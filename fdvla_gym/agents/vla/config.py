@@ -305,9 +305,11 @@ class VLAConfig:
     # False masks them out (every checkpoint written before this field: PressButton-v1 0/100
     # against 23/100 with True, benchmarks/smolvla_bisect.py)
     loss_on_padding: bool = True
-    # attention among the chunk's action tokens: False bidirectional (pi0); True causal, as
-    # LeRobot's SmolVLA (its suffix attention mask starts a new block at every action token)
-    causal_actions: bool = False
+    # attention among the chunk's action tokens: True causal, as LeRobot's SmolVLA (its suffix
+    # attention mask starts a new block at every action token); False bidirectional, as pi0.
+    # None: the family's (smolvla True, pi0 False); a config.json without the field (every
+    # earlier checkpoint) was bidirectional
+    causal_actions: bool | None = None
     # None: freeze a pretrained (or paper-scale) VLM as the paper does; a randomly initialised
     # tiny VLM has nothing to preserve and must learn, so it trains
     freeze_vlm: bool | None = None
@@ -341,6 +343,8 @@ class VLAConfig:
                 if getattr(self, name) is None:
                     setattr(self, name, value)
         self.betas = tuple(float(b) for b in self.betas)  # type: ignore[assignment]
+        if self.causal_actions is None:
+            self.causal_actions = self.family == "smolvla"
         if self.fdm_dim is None:
             self.fdm_dim = self.vlm_hidden  # the paper's FDM: attention and FFN D wide
         self._resolve_replanning()
@@ -511,6 +515,7 @@ class VLAConfig:
             raise ValueError(f"unknown VLAConfig field(s) {unknown}")
         d = dict(d)
         d.setdefault("loss_on_padding", False)  # written before it: trained masked
+        d.setdefault("causal_actions", False)  # written before it: bidirectional
         if "fdm_dim" not in d:  # written before fdm_dim: FDM vlm_hidden wide, force MLPs 256
             if d.get("vlm_hidden") is not None:
                 d["fdm_dim"] = d["vlm_hidden"]
