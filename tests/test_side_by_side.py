@@ -1,20 +1,15 @@
 """benchmarks/side_by_side.py: rows on the same seeds, paired differences, one-line errors."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "side_by_side.py"
+from _scripts import load_script
 
 
 @pytest.fixture(scope="module")
 def sbs():
-    spec = importlib.util.spec_from_file_location("side_by_side", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmarks/side_by_side.py")
 
 
 def _write(path: Path, wins: list[bool], **extra) -> str:

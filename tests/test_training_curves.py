@@ -1,19 +1,14 @@
 """benchmarks/training_curves.py reads a run's train_log.csv and says how far its loss fell."""
 
-import importlib.util
 from pathlib import Path
 
 import pytest
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "training_curves.py"
+from _scripts import load_script
 
 
 @pytest.fixture(scope="module")
 def curves():
-    spec = importlib.util.spec_from_file_location("training_curves", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmarks/training_curves.py")
 
 
 def _write_log(path: Path, columns: dict[str, list[float]]) -> None:

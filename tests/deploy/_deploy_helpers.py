@@ -71,3 +71,15 @@ class KinematicRobot(Robot):
 
     def wrench(self):
         return self.wrench_value
+
+
+class QuickAgent:
+    """A policy that answers at once with a constant small action (no observation keys)."""
+
+    name, requires = "quick", frozenset()
+
+    def reset(self, seed=None) -> None:
+        pass
+
+    def act(self, obs):
+        return np.full(spec.ACTION_DIM, 0.1, np.float32)

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 import pytest
-from _deploy_helpers import KinematicRobot
+from _deploy_helpers import KinematicRobot, QuickAgent
 
 from fdvla_gym import spec
 from fdvla_gym.deploy.client import RemoteAgent, RequestTimeout
@@ -130,20 +130,10 @@ def test_a_local_policy_needing_what_the_robot_lacks_sends_nothing():
     safe.close()
 
 
-class _Quick:
-    name, requires = "quick", frozenset()
-
-    def reset(self, seed=None) -> None:
-        pass
-
-    def act(self, obs):
-        return np.full(spec.ACTION_DIM, 0.1, np.float32)
-
-
 def test_an_outage_at_an_episode_boundary_is_waited_for():
     import threading
 
-    server = PolicyServer(_Quick, port=0).start()
+    server = PolicyServer(QuickAgent, port=0).start()
     port, box = server.port, {}
 
     class Outage:
@@ -151,7 +141,7 @@ def test_an_outage_at_an_episode_boundary_is_waited_for():
             if "restart" not in box:
                 server.stop()
                 timer = threading.Timer(
-                    0.8, lambda: box.update(new=PolicyServer(_Quick, port=port).start())
+                    0.8, lambda: box.update(new=PolicyServer(QuickAgent, port=port).start())
                 )
                 box["restart"] = timer
                 timer.start()
@@ -177,7 +167,7 @@ def test_an_outage_at_a_boundary_prints_the_summary_and_a_rerun_resumes_after_re
     from fdvla_gym.deploy.record import EpisodeRecorder
 
     out = str(tmp_path / "rec")
-    server = PolicyServer(_Quick, port=0)
+    server = PolicyServer(QuickAgent, port=0)
     save = EpisodeRecorder.on_episode_end
 
     def save_then_outage(recorder, result):  # the server goes away after the first episode
@@ -195,7 +185,7 @@ def test_an_outage_at_a_boundary_prints_the_summary_and_a_rerun_resumes_after_re
     errors = [line for line in text.err.splitlines() if line.startswith("error:")]
     assert len(errors) == 1 and "seed 100001" in errors[0], text.err
     monkeypatch.setattr(EpisodeRecorder, "on_episode_end", save)
-    with PolicyServer(_Quick, port=0) as server:
+    with PolicyServer(QuickAgent, port=0) as server:
         assert main(_deploy_argv(server.url, "--episodes", "2", "--record", out)) == 0
     text = capsys.readouterr().out
     assert "already holds seed(s) 100000" in text and "seed 100002: " in text
@@ -224,7 +214,7 @@ def test_ctrl_c_keeps_the_episode_in_progress_marked_aborted(tmp_path):
     from fdvla_gym.deploy.record import EpisodeRecorder, recorded_seeds
     from fdvla_gym.deploy.robots.sim import SimRobot
 
-    class CtrlC(_Quick):
+    class CtrlC(QuickAgent):
         calls = 0
 
         def act(self, obs):
@@ -293,7 +283,7 @@ def test_observations_are_validated_against_the_servers_metadata(tiny_checkpoint
 def test_non_finite_actions_are_an_error_reply_not_actions():
     from fdvla_gym.deploy.client import RemoteError
 
-    class NaNAgent(_Quick):
+    class NaNAgent(QuickAgent):
         def act(self, obs):
             return np.full(spec.ACTION_DIM, np.nan, np.float32)
 
@@ -318,7 +308,7 @@ def test_idle_and_half_sent_connections_are_reaped_and_free_their_slots():
 
     from fdvla_gym.deploy.client import DeployConnectionError
 
-    with PolicyServer(_Quick, port=0, max_clients=2, idle_timeout_s=0.6) as server:
+    with PolicyServer(QuickAgent, port=0, max_clients=2, idle_timeout_s=0.6) as server:
         idle, stuck = _raw_ws(server), _raw_ws(server)
         # a masked binary frame announcing 4096 bytes, of which only 10 ever come
         stuck.socket.sendall(b"\x82\xfe\x10\x00" + b"\x01\x02\x03\x04" + b"\0" * 10)
@@ -336,7 +326,7 @@ def test_idle_and_half_sent_connections_are_reaped_and_free_their_slots():
 def test_a_peer_that_never_answers_pings_is_dropped():
     import socket
 
-    with PolicyServer(_Quick, port=0, idle_timeout_s=60, ping_interval_s=0.2,
+    with PolicyServer(QuickAgent, port=0, idle_timeout_s=60, ping_interval_s=0.2,
                       ping_timeout_s=0.3) as server:  # fmt: skip
         sock = socket.create_connection(("127.0.0.1", server.port), timeout=5)
         sock.sendall(
@@ -390,7 +380,7 @@ def test_decoding_runs_off_the_event_loop(monkeypatch):
         return real(data, max_bytes)
 
     monkeypatch.setattr(codec, "unpackb", slow_unpackb)
-    with PolicyServer(_Quick, port=0) as server, RemoteAgent(server.url) as fast:
+    with PolicyServer(QuickAgent, port=0) as server, RemoteAgent(server.url) as fast:
         slow = _raw_ws(server)
         slow.send(codec.packb({"type": "ping", "id": 1, "timestamp": 0.0, "pad": "slow-decode"}))
         time.sleep(0.1)
@@ -414,7 +404,7 @@ def test_a_latch_outlives_the_process_until_an_explicit_rearm(monkeypatch, capsy
             self.estop("test e-stop")
         return real_send(self, action)
 
-    with PolicyServer(_Quick, port=0) as server:
+    with PolicyServer(QuickAgent, port=0) as server:
         argv = _deploy_argv(server.url)
         monkeypatch.setattr(SafetyLayer, "send_action", estop_on_third)
         assert main(argv) == 3
@@ -443,7 +433,7 @@ def test_an_unreadable_latch_state_counts_as_latched(tmp_path, monkeypatch):
 
 
 def test_a_hanging_local_policy_in_sync_mode_latches_the_watchdog():
-    class Hangs(_Quick):
+    class Hangs(QuickAgent):
         calls = 0
 
         def act(self, obs):
@@ -579,7 +569,7 @@ def test_wss_with_a_key_from_a_file_and_a_trusted_certificate(tmp_path, capsys):
     args = build_parser().parse_args(
         ["serve", "--agent", "random", "--api-key-file", str(tmp_path / "key.txt")]
     )
-    with PolicyServer(_Quick, port=0, api_key=api_key(args), ssl_context=tls) as server:
+    with PolicyServer(QuickAgent, port=0, api_key=api_key(args), ssl_context=tls) as server:
         assert server.url.startswith("wss://127.0.0.1:")
         trusted = ssl.create_default_context(cafile=cert)
         with RemoteAgent(server.url, api_key="s3cret", ssl_context=trusted) as remote:
@@ -607,7 +597,7 @@ def test_api_key_from_the_environment(monkeypatch):
 def test_wrong_keys_are_rate_limited():
     from fdvla_gym.deploy.client import DeployConnectionError
 
-    with PolicyServer(_Quick, port=0, api_key="s3cret", max_auth_failures=3) as server:
+    with PolicyServer(QuickAgent, port=0, api_key="s3cret", max_auth_failures=3) as server:
         for _ in range(3):
             with pytest.raises(DeployConnectionError, match="HTTP 401"):
                 RemoteAgent(server.url, api_key="guess", timeout_s=2)
@@ -617,8 +607,8 @@ def test_wrong_keys_are_rate_limited():
 
 def test_a_non_loopback_bind_without_a_key_is_refused_before_binding():
     with pytest.raises(ValueError, match="without an API key"):
-        PolicyServer(_Quick, host="0.0.0.0")  # refused in the constructor: nothing is bound
-    server = PolicyServer(_Quick, host="0.0.0.0", allow_unauthenticated=True)  # never started
+        PolicyServer(QuickAgent, host="0.0.0.0")  # refused in the constructor: nothing is bound
+    server = PolicyServer(QuickAgent, host="0.0.0.0", allow_unauthenticated=True)  # never started
     assert server._thread is None
 
 
@@ -628,7 +618,7 @@ def test_a_locked_record_target_is_refused_before_anything_moves(tmp_path, capsy
 
     out = tmp_path / "rec"
     feats = {"observation.state": {"dtype": "float32", "shape": [3]}}
-    with LeRobotV3Writer(out, 20, "ur5e", feats), PolicyServer(_Quick, port=0) as server:
+    with LeRobotV3Writer(out, 20, "ur5e", feats), PolicyServer(QuickAgent, port=0) as server:
         code = main(_deploy_argv(server.url, "--record", str(out)))
         assert server.requests_served == 0
     err = capsys.readouterr().err
@@ -640,7 +630,7 @@ def test_a_record_dataset_of_another_rate_is_refused_before_the_first_action(tmp
     from fdvla_gym.cli import main
 
     out = str(tmp_path / "rec")
-    with PolicyServer(_Quick, port=0) as server:
+    with PolicyServer(QuickAgent, port=0) as server:
         assert main(_deploy_argv(server.url, "--record", out, "--max-steps", "2")) == 0
         served = server.requests_served
         code = main(_deploy_argv(server.url, "--record", out, "--rate", "10"))

@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from _deploy_helpers import KinematicRobot
+from _deploy_helpers import KinematicRobot, QuickAgent
 
 from fdvla_gym import agents, spec
 from fdvla_gym.deploy.client import RemoteAgent
@@ -91,19 +91,9 @@ def test_sync_deploy_through_server_safety_and_simrobot_equals_evaluate(tiny_che
     assert result.events == [] and result.holds == 0 and result.dropped == 0  # nothing intervened
 
 
-class _Quick:
-    name, requires = "quick", frozenset()
-
-    def reset(self, seed=None) -> None:
-        pass
-
-    def act(self, obs):
-        return np.full(spec.ACTION_DIM, 0.1, np.float32)
-
-
 def test_killing_the_server_stops_the_robot_within_one_period_and_the_client_reconnects():
     period = 1 / 20
-    server = PolicyServer(_Quick, port=0).start()
+    server = PolicyServer(QuickAgent, port=0).start()
     port = server.port
     remote = RemoteAgent(server.url, timeout_s=2)
     robot = KinematicRobot()
@@ -117,7 +107,7 @@ def test_killing_the_server_stops_the_robot_within_one_period_and_the_client_rec
     server.stop()
     time.sleep(0.6)
     sent_while_down = len(robot.sent)
-    restarted = PolicyServer(_Quick, port=port).start()
+    restarted = PolicyServer(QuickAgent, port=port).start()
     thread.join(10)
     runtime.close()
     result = box["result"]
@@ -140,7 +130,7 @@ def test_an_episode_does_not_start_while_latched():
     robot = KinematicRobot()
     safe = SafetyLayer(robot, SafetyLimits(cone_axis=(0, 0, -1)))
     safe.estop()
-    runtime = DeployRuntime(_Quick(), safe, realtime=False, max_steps=3)
+    runtime = DeployRuntime(QuickAgent(), safe, realtime=False, max_steps=3)
     with pytest.raises(SafetyLatchedError, match="estop"):
         runtime.run_episode(seed=0)
     safe.rearm()
@@ -152,7 +142,7 @@ def test_a_latch_mid_episode_ends_it_and_is_reported():
     robot = KinematicRobot(wrench=np.zeros(6))
     safe = SafetyLayer(robot, SafetyLimits(cone_axis=(0, 0, -1)))
 
-    class Spiker(_Quick):
+    class Spiker(QuickAgent):
         calls = 0
 
         def act(self, obs):
@@ -195,7 +185,7 @@ def test_deployed_episodes_are_recorded_as_a_lerobot_v3_dataset(tmp_path):
     assert ds.column("deploy.safety").shape == (12, len(info["features"]["deploy.safety"]["names"]))
 
 
-class _SlowChunks(_Quick):
+class _SlowChunks(QuickAgent):
     actions_per_call = 3
 
     def act_chunk(self, obs):
@@ -220,7 +210,7 @@ def test_a_hung_control_loop_trips_the_watchdog():
 
     robot = KinematicRobot()
     safe = SafetyLayer(robot, SafetyLimits(cone_axis=(0, 0, -1), watchdog_timeout_s=0.1))
-    runtime = DeployRuntime(_Quick(), safe, realtime=True, max_steps=20, subscribers=[Hang()])
+    runtime = DeployRuntime(QuickAgent(), safe, realtime=True, max_steps=20, subscribers=[Hang()])
     result = runtime.run_episode(seed=0)
     assert result.latched == "watchdog" and result.steps == 3 and len(robot.sent) == 3
     assert [e.kind for e in result.events] == ["watchdog"]
@@ -231,7 +221,7 @@ def test_an_episode_ending_in_a_protective_stop_latches_the_safety_layer():
     robot = KinematicRobot()
     safe = SafetyLayer(robot, SafetyLimits(cone_axis=(0, 0, -1)))
 
-    class StopsAtThree(_Quick):
+    class StopsAtThree(QuickAgent):
         n = 0
 
         def act(self, obs):
