@@ -1,12 +1,15 @@
 """How much contact force each observation carries, and what force buys, per task (v1 envs).
 
 (a) Held-out R² of the true contact force ``fz`` (mean of the last 50 ms) from: the UR5e F/T
-    sensor, the state with ``ur5e`` joint torques, with ``ideal`` torques, without torques, and
-    the wrist image + state through a small probe CNN. Ridge regressions (standardised
-    features) and the probe are fitted on the force expert's episodes of ``--train-episodes``
-    seeds and scored on ``--test-episodes`` others (all seeds >= 5000).
+    sensor, the state with ``ur5e`` joint torques, with ``ideal`` torques, without torques,
+    without torques plus the controller's last commanded TCP target and its deflection
+    (target - TCP), the one-feature impedance estimate ``K * (target_z - tcp_z)`` (``K`` the
+    controller's translational stiffness), and the wrist image + state through a small probe
+    CNN. Ridge regressions (standardised features) and the probe are fitted on the force
+    expert's episodes of ``--train-episodes`` seeds and scored on ``--test-episodes`` others
+    (all seeds >= 5000).
 (b) Success of the force expert, the strongest force-blind expert, the task's simple blind
-    strategies and random actions on ``--episodes`` seeds from 5000.
+    strategies and random actions on ``--episodes`` seeds from 5000 (``--episodes 0``: none).
 
 Writes ``outputs/benchmarks/force_information.json`` and prints both tables::
 
@@ -31,6 +34,8 @@ from fdvla_gym.spec import TASK_NAMES
 
 SEED0 = 5000
 TORQUE = slice(12, 18)  # the torque entries of the 26-d state
+TCP_POS = slice(18, 21)  # the TCP position entries (forward kinematics of the joints)
+NO_TORQUES = np.r_[0:12, 18:26]
 
 
 def _step_record(env, obs, ur5e_torque: JointTorqueSensor) -> dict:
@@ -41,11 +46,18 @@ def _step_record(env, obs, ur5e_torque: JointTorqueSensor) -> dict:
     state_ideal = obs["state"].astype(np.float64)
     state_ur5e = state_ideal.copy()
     state_ur5e[TORQUE] = ur5e_torque.measure(q, qd, robot.last_torques, gravity)
+    # the impedance law's position target after this step: the step's move has ended, so the
+    # moving reference equals it (read only; the controller is not touched)
+    target = np.array(robot.target_pos, dtype=np.float64)
+    deflection = target - state_ideal[TCP_POS]
+    stiffness = float(robot.gains.translational_stiffness)
     return {
         "fz": float(inner.sensor.true_window()[-12:, 2].mean()),
         "ft": float(obs["force"][-12:, 2].mean()),
         "state_ideal": state_ideal,
         "state_ur5e": state_ur5e,
+        "state_target": np.concatenate([state_ideal[NO_TORQUES], target, deflection]),
+        "k_dz": stiffness * deflection[2],
         "wrist": obs["images"]["wrist"],
     }
 
@@ -129,12 +141,18 @@ def information_table(task: str, n_train: int, n_test: int, image_size: int) -> 
         ("ft_ur5e", "ft", slice(None)),
         ("state_ur5e_torques", "state_ur5e", slice(None)),
         ("state_ideal_torques", "state_ideal", slice(None)),
-        ("state_without_torques", "state_ideal", np.r_[0:12, 18:26]),
+        ("state_without_torques", "state_ideal", NO_TORQUES),
+        ("state_target_deflection", "state_target", slice(None)),
+        ("stiffness_x_target_dz", "k_dz", slice(None)),
     ):
         (xa, ya), (xb, yb) = xy(train, key), xy(test, key)
         out[name] = ridge_r2(xa[:, cols], ya, xb[:, cols], yb)
+    # the fitted slope of fz on K * (target_z - tcp_z): -1 would be the controller's own spring
+    (xa, ya) = xy(train, "k_dz")
+    slope = np.polyfit(xa[:, 0], ya, 1)[0]
     out["wrist_image_state_probe"] = probe_r2(train, test)
     out["samples"] = {"train": len(train), "test": len(test)}
+    out["k_dz_slope"] = float(slope)
     return out
 
 
@@ -174,7 +192,7 @@ def main() -> None:
             "r2_of_true_fz": information_table(
                 task, args.train_episodes, args.test_episodes, args.image_size
             ),
-            "success": success_table(task, args.episodes),
+            "success": success_table(task, args.episodes) if args.episodes > 0 else {},
         }
     results["config"] = {**vars(args), "seconds": round(time.time() - start, 1)}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -183,12 +201,16 @@ def main() -> None:
 
 
 def print_tables(results: dict, tasks) -> None:
-    keys = [k for k in results[tasks[0]]["r2_of_true_fz"] if k != "samples"]
+    keys = [k for k in results[tasks[0]]["r2_of_true_fz"] if k not in ("samples", "k_dz_slope")]
     print("held-out R² of true fz from | " + " | ".join(tasks))
     for key in keys:
         print(f"{key:28s}| " + " | ".join(f"{results[t]['r2_of_true_fz'][key]:.2f}" for t in tasks))
+    slopes = " | ".join(f"{results[t]['r2_of_true_fz']['k_dz_slope']:.2f}" for t in tasks)
+    print(f"{'fitted fz / (K dz) slope':28s}| {slopes}")
     print()
     for t in tasks:
+        if not results[t]["success"]:
+            continue
         row = ", ".join(f"{k} {v:.0%}" for k, v in results[t]["success"].items())
         print(f"success on {results['config']['episodes']} seeds from {SEED0}, {t}: {row}")
 
