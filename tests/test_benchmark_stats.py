@@ -168,3 +168,65 @@ def test_stale_force_tracking_cells_are_marked(tmp_path):
                      ("fdvla_force_token", "PressButton"): True}  # fmt: skip
     md = (tmp_path / "benchmark.md").read_text().split("## Force-token tracking")[1]
     assert md.count("STALE: older tracking code") == 2 and md.count("| current |") == 1
+
+
+# (success, steps, protective stop) per episode; PressButton's step limit is 150
+TIMED = {0: [(True, 10, False), (True, 30, False), (False, 150, False), (False, 40, True)],
+         1: [(True, 20, False), (False, 150, False), (False, 150, True), (True, 150, False)]}  # fmt: skip
+
+
+def _timed_cell(agent, episodes, seed=0, **extra):
+    cell = _cell(agent, [float(e[0]) for e in episodes], seed=seed, **extra)
+    for record, (_, steps, stop) in zip(cell["per_episode"], episodes):
+        record |= {"steps": steps, "metrics": {"protective_stop": stop, "elapsed_steps": steps}}
+    return cell
+
+
+def test_time_to_success_pools_the_successes_of_all_seeds():
+    """Median steps of the 4 successes of both seeds (10, 30, 20, 150: 25); time-outs are the
+    failures at the limit without a protective stop (2 of 8). A success at the limit and a
+    protective stop at the limit are no time-outs."""
+    out = rep.Outcomes([_timed_cell("fdvla", TIMED[s], seed=s) for s in (0, 1)])
+    tts = rep.time_to_success(out, ("fdvla", "PressButton", "default"), episodes=4)
+    assert tts == {"median_steps": 25.0, "successes": 4, "timeouts": 2, "timeout_share": 0.25,
+                   "episodes": 8}  # fmt: skip
+    first = rep.time_to_success(out, ("fdvla", "PressButton", "default"), episodes=1)
+    assert first["median_steps"] == 15.0 and first["timeouts"] == 0
+
+
+def test_a_time_out_is_a_failure_at_the_cells_step_limit():
+    record = {"success": False, "steps": 40, "metrics": {"protective_stop": False}}
+    assert rep.is_timeout(record, rep.step_limit({"task": "PressButton", "max_episode_steps": 40}))
+    assert not rep.is_timeout(record, rep.step_limit({"task": "PressButton"}))  # limit 150
+    assert rep.step_limit({"task": "PressButton", "max_episode_steps": None}) == 150
+    assert not rep.is_timeout(record | {"metrics": {"protective_stop": True}}, 40)
+
+
+def test_report_shows_time_to_success_for_cells_and_reference_rows(tmp_path):
+    """Seed-aggregated cells, a reference row and a cell without per-episode steps (an older
+    cell: ``–``) in ``benchmark.json`` and the markdown's time-to-success table."""
+    from fdvla_gym.benchmark.jobs import reference_code_version
+
+    never = [(False, 150, False)] * 4
+    cells = [_timed_cell("fdvla", TIMED[s], seed=s) for s in (0, 1)]
+    cells += [_timed_cell("scripted", TIMED[0], trained=False,
+                          reference_code_version=reference_code_version("PressButton")),
+              _timed_cell("random", never, trained=False,
+                          reference_code_version=reference_code_version("PressButton")),
+              _cell("smolvla", [1.0, 0.0, 0.0, 1.0], seed=0)]  # fmt: skip
+    _write_cells(tmp_path, cells)
+    summary = run_benchmark(
+        "cpu", tmp_path, tasks=["PressButton"], progress=False, report_only=True
+    )
+    rows = {r["agent"]: r for t in ("reference", "main") for r in summary["tables"][t]}
+    assert rows["fdvla"]["cells"]["PressButton"]["time_to_success"]["median_steps"] == 25.0
+    assert rows["scripted"]["cells"]["PressButton"]["time_to_success"]["timeout_share"] == 0.25
+    assert rows["smolvla"]["cells"]["PressButton"]["time_to_success"] is None
+    saved = json.loads((tmp_path / "benchmark.json").read_text())
+    assert saved["tables"]["main"] == summary["tables"]["main"]
+    md = (tmp_path / "benchmark.md").read_text().split("## Time to success")[1]
+    md = md.split("## Force-token tracking")[0]
+    assert "| model | PressButton |" in md
+    assert "| fdvla | 25 / 25% |" in md and "| scripted force expert | 20 / 25% |" in md
+    assert "| random | – / 100% |" in md and "| smolvla | – |" in md
+    assert md.count("25 / 25%") == 1  # fdvla once, not again as an ablation or default row

@@ -53,6 +53,40 @@ def fmt_diff(diff: dict[str, Any] | None) -> str:
     return f"{diff['diff'] * 100:+.1f} ({low * 100:+.1f} to {high * 100:+.1f}){mark}"
 
 
+def fmt_time_to_success(tts: dict[str, Any] | None) -> str:
+    """``median steps of the successes / time-out share``, e.g. ``37 / 10%`` (``– / 100%``
+    without a success); ``–`` for a cell not finished or without per-episode steps."""
+    if tts is None:
+        return "–"
+    median = "–" if tts["median_steps"] is None else f"{tts['median_steps']:.0f}"
+    return f"{median} / {_pct(tts['timeout_share'])}"
+
+
+def _time_to_success(summary: dict[str, Any]) -> list[str]:
+    """One table of every row with a cell (an agent and mode once, under its first label):
+    per task, the median steps of the successful episodes and the share of episodes that ended
+    by time-out."""
+    tasks = summary["tasks"]
+    rows: dict[tuple[str, str], dict[str, Any]] = {}
+    for table in ("reference", "main", "ablation", "generalisation"):
+        for r in summary["tables"][table]:
+            if any(r["cells"].values()):
+                rows.setdefault((r["agent"], r["mode"]), r)
+    if not rows:
+        return []
+    lines = ["## Time to success", "",
+             "Median steps of the successful episodes (pooled over training seeds) / share of "
+             "the episodes that ended by time-out (at the step limit, without success and "
+             "without a protective stop), on the cells' episodes.", "",
+             "| model | " + " | ".join(tasks) + " |", "|---" * (len(tasks) + 1) + "|"]  # fmt: skip
+    for row in rows.values():
+        cells = " | ".join(
+            fmt_time_to_success((row["cells"][t] or {}).get("time_to_success")) for t in tasks
+        )
+        lines.append(f"| {row['label']} | {cells} |")
+    return lines + [""]
+
+
 def _rate_table(rows: list[dict[str, Any]], tasks: list[str], all_column: int | None) -> list[str]:
     head = "| model | params | seeds | " + " | ".join(tasks) + " | mean |"
     extra = f" mean, {all_column} episodes |" if all_column else ""
@@ -169,7 +203,7 @@ def _wall_times(summary: dict[str, Any]) -> list[str]:
 
 def render_markdown(summary: dict[str, Any]) -> str:
     """``benchmark.md``: reference rows, main, ablation and generalisation tables with paired
-    differences, force-token tracking (stale results marked), wall time per cell."""
+    differences, time to success, force-token tracking (stale results marked), wall time per cell."""
     full = f"fdvla-gym benchmark --preset {summary['preset']} --jobs 2"
     lines = [
         *_header(summary),
@@ -180,6 +214,7 @@ def render_markdown(summary: dict[str, Any]) -> str:
         *_section("Main results", summary, "main", full),
         *_section("Ablation of the Force Distillation Module", summary, "ablation", full),
         *_section("Generalisation", summary, "generalisation", full),
+        *_time_to_success(summary),
         *_tracking(summary),
         *_wall_times(summary),
     ]  # fmt: skip

@@ -7,6 +7,10 @@ several seeds the 95% hierarchical bootstrap interval over seeds and episodes
 (:func:`~fdvla_gym.benchmark.stats.cell_replicates`); a difference the paired bootstrap
 (:func:`~fdvla_gym.benchmark.stats.paired_replicates`) on all evaluated episodes. Every
 bootstrap draws from a generator seeded by what it computes, so a report is reproducible.
+
+Time to success (:func:`time_to_success`): the median steps of a cell's successful episodes
+(pooled over its training seeds) and the share of its episodes that ended by time-out: truncated
+at the step limit without success and without a protective stop.
 """
 
 from __future__ import annotations
@@ -38,6 +42,8 @@ class Outcomes:
         self.cells = {k: sorted(v, key=lambda c: c.get("seed", 0)) for k, v in by_key.items()}
         self.x: dict[Key, np.ndarray] = {}
         self.eval_seeds: dict[Key, list[int] | None] = {}
+        # (steps, time-outs), each (S, E) like ``x``; None for a cell without its episodes
+        self.timing: dict[Key, tuple[np.ndarray, np.ndarray] | None] = {}
         for key, group in self.cells.items():
             rows = [_episode_outcomes(c) for c in group]
             n = min(len(r[1]) for r in rows)
@@ -45,6 +51,11 @@ class Outcomes:
             same = all(s is not None and s[:n] == seeds[0][:n] for s in seeds)
             self.eval_seeds[key] = seeds[0][:n] if same else None
             self.x[key] = np.array([r[1][:n] for r in rows], dtype=float)
+            timing = [_episode_timing(c) for c in group]
+            self.timing[key] = None if any(t is None for t in timing) else (
+                np.array([t[0][:n] for t in timing], dtype=float),
+                np.array([t[1][:n] for t in timing], dtype=float),
+            )  # fmt: skip
 
 
 def _episode_outcomes(cell: dict[str, Any]) -> tuple[list[int] | None, list[float]]:
@@ -56,6 +67,48 @@ def _episode_outcomes(cell: dict[str, Any]) -> tuple[list[int] | None, list[floa
     return None, [1.0] * s + [0.0] * (n - s)
 
 
+def step_limit(cell: dict[str, Any]) -> int | None:
+    """The step limit a cell's episodes ran under: its ``max_episode_steps``, else the task's
+    registered limit (``None`` for a task not registered)."""
+    from fdvla_gym.envs.registration import MAX_EPISODE_STEPS
+
+    return cell.get("max_episode_steps") or MAX_EPISODE_STEPS.get(cell["task"])
+
+
+def is_timeout(record: dict[str, Any], limit: int | None) -> bool:
+    """An episode that ended by time-out: no success, no protective stop, and truncated at the
+    step limit (``steps >= limit``; the record keeps no truncation flag, and success, a
+    protective stop or a task failure end an episode by termination)."""
+    stopped = bool((record.get("metrics") or {}).get("protective_stop", False))
+    return limit is not None and not record["success"] and not stopped and record["steps"] >= limit
+
+
+def _episode_timing(cell: dict[str, Any]) -> tuple[list[float], list[float]] | None:
+    """Per episode (by evaluation seed): steps and 1.0 for a time-out; ``None`` for a cell
+    without per-episode records with steps."""
+    records = cell.get("per_episode")
+    if not records or any("steps" not in r for r in records):
+        return None
+    records = sorted(records, key=lambda r: r["seed"])
+    limit = step_limit(cell)
+    return [float(r["steps"]) for r in records], [float(is_timeout(r, limit)) for r in records]
+
+
+def time_to_success(out: Outcomes, key: Key, episodes: int) -> dict[str, Any] | None:
+    """On a cell's first ``episodes`` episodes of every training seed: the median steps of the
+    successful ones (pooled over seeds; ``None`` without a success) and the share that ended by
+    time-out (over all of them); ``None`` for a cell without per-episode steps."""
+    timing = out.timing.get(key)
+    if timing is None:
+        return None
+    steps, timeouts = (a[:, :episodes] for a in timing)
+    success = out.x[key][:, :episodes] > 0.5
+    ok = steps[success]
+    return {"median_steps": float(np.median(ok)) if ok.size else None,
+            "successes": int(ok.size), "timeouts": int(timeouts.sum()),
+            "timeout_share": float(timeouts.mean()), "episodes": int(timeouts.size)}  # fmt: skip
+
+
 def _rng(*parts: Any) -> np.random.Generator:
     return np.random.default_rng(zlib.crc32("|".join(map(str, parts)).encode()))
 
@@ -63,7 +116,7 @@ def _rng(*parts: Any) -> np.random.Generator:
 def aggregate(out: Outcomes, key: Key, episodes: int, n_boot: int) -> dict[str, Any]:
     """One seed-aggregated cell on its first ``episodes`` episodes: the mean over training
     seeds, its 95% interval (Wilson for one seed, hierarchical bootstrap for several), the
-    per-seed rates and the training seeds."""
+    per-seed rates, the training seeds and the time to success (:func:`time_to_success`)."""
     x = out.x[key][:, :episodes]
     group = out.cells[key]
     rate = stats.cell_mean(x)
@@ -79,6 +132,7 @@ def aggregate(out: Outcomes, key: Key, episodes: int, n_boot: int) -> dict[str, 
         "interval": method, "per_seed_rates": [float(r) for r in x.mean(axis=1)],
         "successes": int(x.sum()), "parameters": group[0].get("parameters"),
         "force_sensor": group[0].get("force_sensor"), "trained": bool(group[0].get("trained", True)),
+        "time_to_success": time_to_success(out, key, episodes),
     }  # fmt: skip
 
 
