@@ -84,9 +84,13 @@ def main(argv: list[str] | None = None) -> int:
     from fdvla_gym.evaluate import evaluate
 
     run = Path(args.out) / args.name
-    summary = train_run(args, {**overrides, "batch_size": args.batch_size}, run)
-    report = evaluate(str(run), args.task, episodes=args.episodes,
-                      force_sensor=args.force_sensor, out=run / "eval")  # fmt: skip
+    try:
+        summary = train_run(args, {**overrides, "batch_size": args.batch_size}, run)
+        report = evaluate(str(run), args.task, episodes=args.episodes,
+                          force_sensor=args.force_sensor, out=run / "eval")  # fmt: skip
+    except (OSError, ValueError, KeyError) as err:  # bad data, task, override: one line
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     episodes = report["per_episode"]
     result = {
         "name": args.name, "agent": args.agent, "task": args.task, "overrides": overrides,
