@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = train_run(args, {**overrides, "batch_size": args.batch_size}, run)
         report = evaluate(str(run), args.task, episodes=args.episodes,
                           force_sensor=args.force_sensor, out=run / "eval")  # fmt: skip
-    except (OSError, ValueError, KeyError) as err:  # bad data, task, override: one line
+    except (OSError, ValueError, KeyError, TypeError) as err:  # bad data, task, override
         print(f"error: {err}", file=sys.stderr)
         return 2
     episodes = report["per_episode"]
