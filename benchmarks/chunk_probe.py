@@ -31,18 +31,19 @@ Z = 2  # the action's z (base frame), the press / lift axis
 Predictor = Callable[[dict[str, Any]], np.ndarray]  # a batch of one -> executed actions (n, 7)
 
 
-def probe_frames(dataset: Any, lift: float, before: int) -> dict[str, list[int]]:
-    """Per kind ("press", "release"), the dataset sample indices probed (one per episode)."""
-    actions = dataset._actions  # (N, 7) raw, the episodes back to back
-    starts, first = np.unique(dataset._ep_start, return_index=True)
-    lengths = dataset._ep_len[first]
+def probe_frames(data: str, lift: float, before: int) -> dict[str, list[int]]:
+    """Per kind ("press", "release"), the global frame indices probed (one per episode)."""
+    from fdvla_gym.data.reader import LeRobotV3Dataset
+
+    meta = LeRobotV3Dataset(data)
+    z = np.asarray(meta.column("action"))[:, Z]
     frames: dict[str, list[int]] = {"press": [], "release": []}
-    for start, length in zip(starts.tolist(), lengths.tolist(), strict=True):
-        z = actions[start : start + length, Z]
-        lifting = np.flatnonzero(z > lift)
+    for episode in range(meta.total_episodes):
+        start, end = meta.episode_range(episode)
+        lifting = np.flatnonzero(z[start:end] > lift)
         if len(lifting) and lifting[0] >= before:
-            frames["release"].append(int(start + lifting[0]))
-            frames["press"].append(int(start + lifting[0] - before))
+            frames["release"].append(start + int(lifting[0]))
+            frames["press"].append(start + int(lifting[0]) - before)
     return frames
 
 
@@ -58,10 +59,10 @@ def ours(run: str) -> tuple[Predictor, int]:
     n = agent.actions_per_call
 
     def predict(batch: dict[str, Any]) -> np.ndarray:
-        agent.reset(seed=int(batch["index"]))
         inputs = agent.prepare_batch(batch, training=False)
+        noise = torch.Generator().manual_seed(int(batch["index"]))
         with torch.no_grad():
-            chunk = agent.core.eval().sample_actions(**inputs, generator=agent._generator)
+            chunk = agent.core.eval().sample_actions(**inputs, generator=noise)
         return agent.normalizer.unnormalize("action", chunk)[0, :n].numpy()
 
     return predict, n
@@ -140,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     predictors.update({label: ours(run) for label, run in (s.split("=", 1) for s in args.ours)})
     chunk = max(16, *(n for _, n in predictors.values()))
     dataset = DemoDataset(args.data, chunk_size=chunk)
-    frames = probe_frames(dataset, args.lift, args.before)
+    frames = probe_frames(args.data, args.lift, args.before)  # frame index == sample index
     result = probe(dataset, frames, predictors)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"frames": frames, "result": result}, indent=2))

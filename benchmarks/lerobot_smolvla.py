@@ -478,30 +478,35 @@ def dataset_profile(data: Path) -> dict[str, Any]:
 
 def run_eval_episodes(agent: Agent, task: str, seeds: Sequence[int],
                       profile: Mapping[str, Any]) -> list[dict[str, Any]]:  # fmt: skip
-    """``fdvla_gym.evaluate.run_episodes`` for an agent object: the same env, seeding and
-    records (``force_sensor="none"``, default appearance, the dataset's camera size)."""
+    """:func:`fdvla_gym.evaluate.seeded_episodes` (what ``fdvla-gym eval`` runs per seed) in the
+    env ``fdvla-gym eval`` would make: ``force_sensor="none"``, default appearance, the
+    dataset's camera size and joint-torque profile."""
     from fdvla_gym.agent_env import import_pybullet_quietly, make_env
     from fdvla_gym.agents.base import check_state_layout
-    from fdvla_gym.evaluate import EpisodeLog
-    from fdvla_gym.rollout import run_episode, seed_episode
+    from fdvla_gym.evaluate import seeded_episodes
+    from fdvla_gym.rollout import Subscriber
+
+    class Progress(Subscriber):
+        def __init__(self) -> None:
+            self.done, self.wins = 0, 0
+
+        def on_episode_end(self, result: Any) -> None:
+            self.done += 1
+            self.wins += bool(result.final_info["is_success"])
+            if self.done % 10 == 0 or self.done == len(seeds):
+                print(f"eval {self.done}/{len(seeds)}: {self.wins} successes", flush=True)
 
     import_pybullet_quietly()
     env = make_env(task, None, obs_mode="rgb", image_size=profile["image_size"],
                    appearance="default", force_sensor="none",
                    joint_torque=profile["joint_torque"])  # fmt: skip
-    log = EpisodeLog(profile["image_size"])
     try:
         if profile["state_names"]:
             check_state_layout(AGENT_NAME, profile["state_names"], env.unwrapped.state_names)
-        for i, seed in enumerate(seeds):
-            seed_episode(int(seed))
-            run_episode(env, agent, int(seed), [log])
-            if (i + 1) % 10 == 0 or i + 1 == len(seeds):
-                wins = sum(r["success"] for r in log.records)
-                print(f"eval {i + 1}/{len(seeds)}: {wins} successes", flush=True)
+        return seeded_episodes(env, agent, seeds, profile["image_size"],
+                               subscribers=[Progress()])  # fmt: skip
     finally:
         env.close()
-    return log.records
 
 
 def eval_report(records: list[dict[str, Any]], task: str, trained: Mapping[str, Any],

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
@@ -43,6 +43,7 @@ from fdvla_gym.rollout import (
 __all__ = [  # build_agent, obs_mode_for, joint_torque_for: re-exported for existing callers
     "DEMO_SEED_LIMIT", "EVAL_SEED_START", "EpisodeLog", "build_agent", "episode_record",
     "evaluate", "import_pybullet_quietly", "joint_torque_for", "obs_mode_for", "run_episodes",
+    "seeded_episodes",
     "wilson_interval",
 ]  # fmt: skip
 
@@ -159,16 +160,32 @@ def run_episodes(
         image_size=image_size, joint_torque=joint_torque, cameras=bool(video_seeds),
         agent_overrides=agent_overrides, max_episode_steps=max_episode_steps,
     )  # fmt: skip
-    log = EpisodeLog(size)
     try:
-        for seed in seeds:
-            video = _video_recorder(task, int(seed), video_seeds, video_dir)
-            seed_episode(int(seed))
-            run_episode(env, agent, int(seed), [s for s in (video, log) if s is not None])
-            if video is not None:
-                log.records[-1]["video"] = str(video.path)
+        return seeded_episodes(env, agent, seeds, size,
+                               lambda seed: _video_recorder(task, seed, video_seeds, video_dir))  # fmt: skip
     finally:
         env.close()
+
+
+def seeded_episodes(
+    env: Any,
+    agent: Any,
+    seeds: Sequence[int],
+    image_size: int,
+    video_for: Callable[[int], Any | None] = lambda seed: None,
+    subscribers: Sequence[Subscriber] = (),
+) -> list[dict[str, Any]]:
+    """One episode of ``agent`` (any object with ``reset`` / ``act``) in ``env`` per seed, each
+    seeded by :func:`seed_episode`; one :func:`episode_record` per episode (plus ``"video"``
+    where ``video_for(seed)`` gives a recorder). ``subscribers`` see every episode too."""
+    log = EpisodeLog(image_size)
+    for seed in seeds:
+        video = video_for(int(seed))
+        seed_episode(int(seed))
+        subs = [s for s in (video, log) if s is not None] + list(subscribers)
+        run_episode(env, agent, int(seed), subs)
+        if video is not None:
+            log.records[-1]["video"] = str(video.path)
     return log.records
 
 
