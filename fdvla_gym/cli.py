@@ -56,6 +56,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         image_size=args.image_size,
         obs_mode=args.obs_mode,
         progress=not args.quiet,
+        noise=args.noise,
     )
     print(json.dumps(report, indent=2, default=str))
     return 0
@@ -214,6 +215,21 @@ POSITIVE = _int_at_least(1)
 NON_NEGATIVE = _int_at_least(0)
 
 
+def _unit_float(text: str) -> float:
+    """An argparse ``type``: a finite float in [0, 1], else a one-line usage error."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= value <= 1.0:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return value
+
+
+_unit_float.__name__ = "number in [0, 1]"
+UNIT_FLOAT = _unit_float
+
+
 class TableChoices(Sequence[str]):
     """argparse ``choices`` read from a table the first time they are needed (a value to check,
     a usage error, ``--help``), so that building the parser imports no heavy module.
@@ -300,6 +316,10 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--image-size", type=POSITIVE, default=DEFAULT_IMAGE_SIZE)
     p.add_argument("--obs-mode", default="rgb", choices=TableChoices(_collect_obs_modes),
                    metavar="MODE", help="%(choices)s; pointcloud also stores DP3's point clouds")  # fmt: skip
+    p.add_argument("--noise", type=UNIT_FLOAT, default=0.0,
+                   help="DART: execute the expert's action plus N(0, s^2) on dx, dy, dz with s ~ "
+                        "U(0, NOISE) per episode (action units, 1.0 = 15 mm per step) and record "
+                        "the clean action (default 0: the expert alone)")  # fmt: skip
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_collect)
 

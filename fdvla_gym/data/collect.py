@@ -18,6 +18,13 @@ import numpy as np
 from fdvla_gym import spec
 from fdvla_gym.agent_env import make_env
 from fdvla_gym.data._io import INFO_PATH
+from fdvla_gym.data.engine import (
+    EXECUTED_ACTION_FEATURE,
+    EXECUTED_BY_FEATURE,
+    DARTPolicy,
+    ShadowedPolicy,
+    engine_features,
+)
 from fdvla_gym.data.errors import DatasetError
 from fdvla_gym.data.writer import LeRobotV3Writer
 from fdvla_gym.rollout import (
@@ -166,9 +173,14 @@ class DatasetRecorder(Subscriber):
     """Records each rollout's frames (observation before action ``t``, its info, action ``t``)
     into a LeRobot v3 dataset; :meth:`keep_if_success` saves or drops the episode."""
 
-    def __init__(self, out: Path, record_depth: bool = False) -> None:
+    def __init__(
+        self, out: Path, record_depth: bool = False, engine: ShadowedPolicy | None = None
+    ) -> None:
         self.out = out
         self.record_depth = record_depth
+        # the data engine's executor: frames store its shadow expert's label as ``action`` and
+        # what it executed as complementary_info.* (fdvla_gym.data.engine)
+        self.engine = engine
         self.writer: LeRobotV3Writer | None = None
         self.state_names: list[str] | None = None
 
@@ -179,6 +191,8 @@ class DatasetRecorder(Subscriber):
             )
             if self.state_names is not None:
                 features[spec.STATE_FEATURE]["names"] = list(self.state_names)
+            if self.engine is not None:
+                features.update(engine_features())
             self.writer = LeRobotV3Writer.open_or_create(
                 self.out, spec.CONTROL_HZ, ROBOT_TYPE, features
             )
@@ -186,18 +200,28 @@ class DatasetRecorder(Subscriber):
 
     def on_step(self, step: Transition) -> None:
         action = np.asarray(step.action, dtype=np.float32)
-        self.writer.add_frame(
-            frame_from_observation(step.obs, step.info, action, self.writer.user_features)
-        )
+        features = self.writer.user_features
+        if self.engine is None:
+            self.writer.add_frame(frame_from_observation(step.obs, step.info, action, features))
+            return
+        shadow = self.engine.last
+        frame = frame_from_observation(step.obs, step.info, shadow.label, features)
+        frame[EXECUTED_ACTION_FEATURE] = shadow.executed
+        frame[EXECUTED_BY_FEATURE] = np.array([shadow.executed_by], dtype=np.int64)
+        self.writer.add_frame(frame)
 
-    def keep_if_success(self, result: EpisodeResult) -> bool:
-        """Save the buffered episode (with its seed) if it succeeded, else drop it."""
-        if result.success:
-            self.writer.save_episode(extra={"seed": result.seed})
-        else:
-            self.writer.discard_episode()
-            self.writer.update_extra_info()
-        return result.success
+    def keep_if_success(self, result: EpisodeResult, keep_failures: bool = False) -> bool:
+        """Save the buffered episode (with its seed and the engine's episode settings) if it
+        succeeded or ``keep_failures``, else drop it. Returns whether it was saved."""
+        if result.success or keep_failures:
+            extra: dict[str, Any] = {"seed": result.seed}
+            if self.engine is not None:
+                extra.update(success=bool(result.success), **self.engine.episode_info)
+            self.writer.save_episode(extra=extra)
+            return True
+        self.writer.discard_episode()
+        self.writer.update_extra_info()
+        return False
 
     def close(self) -> None:
         if self.writer is not None:
@@ -232,6 +256,7 @@ def collect(
     joint_torque: str = "ur5e",
     record_depth: bool = False,
     env_factory: Callable[..., Any] | None = None,
+    noise: float = 0.0,
 ) -> dict[str, Any]:
     """Record ``episodes`` successful scripted-expert episodes of ``task`` into ``out``.
 
@@ -254,6 +279,11 @@ def collect(
             observation has one (``obs_mode="pointcloud"``).
         env_factory: ``env_factory(env_id, **make_kwargs) -> env`` (default
             :func:`fdvla_gym.agent_env.make_env`, i.e. ``gym.make``).
+        noise: DART (:class:`fdvla_gym.data.engine.DARTPolicy`): ``> 0`` executes the expert's
+            action plus Gaussian noise on ``dx, dy, dz`` whose std is drawn per episode from
+            ``U(0, noise)`` (action units: 1.0 = the largest step, 15 mm), records the clean
+            action as ``action`` and adds the engine's per-frame ``complementary_info.*``
+            features. ``0`` (default): the expert alone, no extra features.
 
     Frame ``t`` is the observation before action ``t``, action ``t`` and ``info["force_true"]``
     of that observation. ``fps = spec.CONTROL_HZ``.
@@ -266,33 +296,43 @@ def collect(
     episodes = _check_counts(episodes, max_attempts, seed_start)
     out = Path(out)
     _check_writable(out)
+    if not np.isfinite(noise) or noise < 0:
+        raise ValueError(f"noise must be a finite number >= 0, got {noise!r}")
     settings = {"env_id": env_id, "appearance": appearance, "force_sensor": force_sensor,
-                "joint_torque": joint_torque}  # fmt: skip
+                "joint_torque": joint_torque, "dart_noise": float(noise)}  # fmt: skip
     existing_eps, next_seed = _resume_point(out, settings, int(seed_start))
     needed = max(0, episodes - existing_eps)
     report = _new_report(name, env_id, out, episodes, existing_eps)
     if needed == 0:
         return report
-    make_kwargs: dict[str, Any] = {
-        "obs_mode": obs_mode,
-        "image_size": image_size,
-        "appearance": appearance,
-        "force_sensor": force_sensor,
-    }
-    if joint_torque != "ur5e":  # the env's default; custom env factories need not know it
-        make_kwargs["joint_torque"] = joint_torque
-    if force_window is not None:
-        make_kwargs["force_window"] = force_window
+    make_kwargs = _make_kwargs(obs_mode, image_size, appearance, force_sensor, joint_torque,
+                               force_window)  # fmt: skip
     t0 = time.perf_counter()
     env = (env_factory or make_env)(env_id, **make_kwargs)
     extra_info = {"env_id": env_id, "task": name, "appearance": appearance, "obs_mode": obs_mode,
-                  "force_sensor": force_sensor, "joint_torque": joint_torque}  # fmt: skip
+                  "force_sensor": force_sensor, "joint_torque": joint_torque,
+                  "dart_noise": float(noise)}  # fmt: skip
     attempts = max(10, 3 * needed) if max_attempts is None else max_attempts
     if next_seed + attempts > DEMO_SEED_LIMIT:  # demonstrations never use an evaluation seed
         attempts = DEMO_SEED_LIMIT - next_seed
-    frames_stepped = _record(env, out, report, needed, attempts, next_seed, extra_info,
+    policy = DARTPolicy(env, noise) if noise > 0 else ExpertPolicy(env)
+    frames_stepped = _record(env, policy, out, report, needed, attempts, next_seed, extra_info,
                              record_depth=record_depth, progress=progress)  # fmt: skip
     return _finish_report(report, episodes, frames_stepped, time.perf_counter() - t0)
+
+
+def _make_kwargs(
+    obs_mode: str, image_size: int, appearance: str, force_sensor: str, joint_torque: str,
+    force_window: int | None,
+) -> dict[str, Any]:  # fmt: skip
+    """The ``gym.make`` keywords of a recording env."""
+    kwargs: dict[str, Any] = {"obs_mode": obs_mode, "image_size": image_size,
+                              "appearance": appearance, "force_sensor": force_sensor}  # fmt: skip
+    if joint_torque != "ur5e":  # the env's default; custom env factories need not know it
+        kwargs["joint_torque"] = joint_torque
+    if force_window is not None:
+        kwargs["force_window"] = force_window
+    return kwargs
 
 
 def _check_counts(episodes: Any, max_attempts: int | None, seed_start: Any) -> int:
@@ -357,19 +397,19 @@ def _new_report(name: str, env_id: str, out: Path, episodes: int, existing: int)
 
 
 def _record(
-    env: Any, out: Path, report: dict[str, Any], needed: int, max_attempts: int, seed: int,
-    extra_info: Mapping[str, Any], *, record_depth: bool, progress: bool,
+    env: Any, policy: Any, out: Path, report: dict[str, Any], needed: int, max_attempts: int,
+    seed: int, extra_info: Mapping[str, Any], *, record_depth: bool, progress: bool,
 ) -> int:  # fmt: skip
-    """Run expert episodes from ``seed`` on until ``needed`` are saved or ``max_attempts`` were
+    """Run ``policy`` (the expert or a data-engine executor) from ``seed`` on until ``needed`` are saved or ``max_attempts`` were
     tried, counting them in ``report``; closes ``env``. Returns the frames stepped."""
     from tqdm.auto import tqdm
 
     t0 = time.perf_counter()
     frames_stepped = 0
-    recorder = DatasetRecorder(out, record_depth=record_depth)
+    engine = policy if isinstance(policy, ShadowedPolicy) else None
+    recorder = DatasetRecorder(out, record_depth=record_depth, engine=engine)
     recorder.state_names = getattr(env.unwrapped, "state_names", None)
     state_names = list(getattr(env.unwrapped, "state_names", spec.STATE_NAMES))
-    policy = ExpertPolicy(env)
     bar = tqdm(total=needed, unit="ep", desc=f"collect {report['task']}", disable=not progress)
     try:
         limit = getattr(getattr(env, "spec", None), "max_episode_steps", None) or FALLBACK_MAX_STEPS

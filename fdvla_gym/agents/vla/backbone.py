@@ -63,6 +63,28 @@ def hf_config(cfg: VLAConfig, n_text_layers: int | None = None) -> Any:
     )
 
 
+class ConvStem(nn.Sequential):
+    """A convolutional patch embedding: (N, 3, H, W) -> (N, hidden, H/p, W/p), as SigLIP's
+    stride-``p`` conv. log2(p) 3x3 stride-2 convs (widths doubling up to hidden, at least 8)
+    with GELU, then a 1x1 projection (Xiao et al. 2021's stem for ViTs on small data)."""
+
+    def __init__(self, hidden: int, patch_size: int) -> None:
+        layers: list[nn.Module] = []
+        n = int(math.log2(patch_size))
+        c_in = 3
+        for i in range(n):
+            c_out = max(8, hidden // 2 ** (n - 1 - i))
+            layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.GELU()]
+            c_in = c_out
+        layers.append(nn.Conv2d(c_in, hidden, 1))
+        super().__init__(*layers)
+
+    @property
+    def weight(self) -> torch.Tensor:
+        """The projection's weight: SigLIP's embeddings read ``patch_embedding.weight.dtype``."""
+        return self[-1].weight
+
+
 def rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
     """x: (B, H, L, hd); cos/sin: (B, L, hd)."""
     cos, sin = cos.unsqueeze(1), sin.unsqueeze(1)
@@ -115,6 +137,10 @@ class VLMBackbone(nn.Module):
             text = vlm.text_model
         else:
             text = vlm.language_model
+        if cfg.vision_stem == "conv":
+            tower = vlm.vision_model if cfg.family == "smolvla" else vlm.vision_tower
+            vision = getattr(tower, "vision_model", tower)  # older transformers nest it
+            vision.embeddings.patch_embedding = ConvStem(cfg.vision_hidden, cfg.patch_size)
         text.layers = text.layers[: cfg.vlm_layers]
         text.config.num_hidden_layers = cfg.vlm_layers
         self.vlm = vlm

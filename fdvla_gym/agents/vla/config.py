@@ -40,6 +40,7 @@ from fdvla_gym.spec import ACTION_DIM, CAMERA_NAMES, DEFAULT_FORCE_WINDOW, STATE
 
 FAMILIES = ("smolvla", "pi0")
 FORCE_MODES = ("none", "raw", "distilled", "force_query")
+VISION_STEMS = ("patch", "conv")
 # the modes whose FDM predicts the force token from vision and state (trained to match the force)
 DISTILLING_FORCE_MODES = ("distilled", "force_query")
 # the modes whose act() reads obs["force"]
@@ -273,6 +274,15 @@ class VLAConfig:
     vision_heads: int | None = None
     vision_intermediate: int | None = None
     patch_size: int | None = None
+    # how image patches become tokens: "patch" SigLIP's linear patch embedding (a patch_size
+    # stride conv), "conv" a convolutional stem of log2(patch_size) 3x3 stride-2 convolutions with
+    # GELU then a 1x1 projection, the same (B, vision_hidden, H/p, W/p) grid ("Early convolutions
+    # help transformers see better", Xiao et al. 2021). A pretrained VLM keeps "patch"
+    vision_stem: str = "patch"
+    # training-only augmentation (off in act): each image is replicate-padded by this many pixels
+    # and cropped back at a random offset (DrQ's random shift; Diffusion Policy / robomimic use
+    # ~90 % random crops). 0: off
+    random_shift_px: int = 0
     image_size: int | None = None
     scale_factor: int | None = None
     expert_width: int | None = None
@@ -369,6 +379,14 @@ class VLAConfig:
             )
         if not self.cameras:
             raise ValueError("cameras must name at least one camera")
+        if self.vision_stem not in VISION_STEMS:
+            raise ValueError(f"vision_stem must be one of {VISION_STEMS}, got {self.vision_stem!r}")
+        if self.vision_stem != "patch" and self.pretrained_path:
+            raise ValueError("a pretrained VLM keeps its patch embedding (vision_stem 'patch')")
+        if not isinstance(self.random_shift_px, int) or self.random_shift_px < 0:
+            raise ValueError(
+                f"random_shift_px must be an integer >= 0, got {self.random_shift_px!r}"
+            )
 
     def _resolve_pretrained_arch(self) -> None:
         """Fill the architecture from the pretrained checkpoint's ``config.json``."""
@@ -410,6 +428,8 @@ class VLAConfig:
              f"vision_heads ({self.vision_heads}) must divide vision_hidden ({self.vision_hidden})"),
             (self.n_action_steps > self.chunk_size,
              f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size})"),
+            (self.vision_stem == "conv" and self.patch_size & (self.patch_size - 1),
+             f"vision_stem 'conv' needs a power-of-two patch_size, got {self.patch_size}"),
             (self.self_attn_every_n_layers < 0,
              "self_attn_every_n_layers must be >= 0 (0: every layer cross-attention)"),
         )  # fmt: skip

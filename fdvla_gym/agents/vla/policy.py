@@ -431,8 +431,11 @@ class VLAAgent(ImitationAgent):
         tasks = batch["task"]
         tasks = [tasks] * cams[0].shape[0] if isinstance(tasks, str) else list(tasks)
         ids, mask = self.instructions(tasks)
+        images = self._images(cams)
+        if training and cfg.random_shift_px:
+            images = random_shift(images, cfg.random_shift_px)
         out = {
-            "images": self._images(cams),
+            "images": images,
             "lang_ids": ids.to(dev),
             "lang_mask": mask.to(dev),
             "state": self.normalizer.normalize(
@@ -542,6 +545,20 @@ class VLAAgent(ImitationAgent):
                 f"config.json: {err}"
             ) from err
         return agent
+
+
+def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:
+    """DrQ's random shift: images (B, N_cam, 3, H, W) -> the same shape, each image replicate-
+    padded by ``pad`` pixels and cropped back at its own offset in [0, 2 * pad] (torch's global
+    generator, so a seeded training repeats it)."""
+    b, n, c, h, w = images.shape
+    flat = F.pad(images.reshape(b * n, c, h, w), (pad, pad, pad, pad), mode="replicate")
+    dy, dx = torch.randint(0, 2 * pad + 1, (2, b * n, 1), device=images.device)
+    rows = (dy + torch.arange(h, device=images.device))[:, None, :, None]  # (BN, 1, H, 1)
+    cols = (dx + torch.arange(w, device=images.device))[:, None, None, :]  # (BN, 1, 1, W)
+    idx = torch.arange(b * n, device=images.device)[:, None, None, None]
+    chans = torch.arange(c, device=images.device)[None, :, None, None]
+    return flat[idx, chans, rows, cols].reshape(b, n, c, h, w)
 
 
 def obs_to_batch(obs: Mapping[str, Any], cameras: tuple[str, ...]) -> dict[str, Any]:

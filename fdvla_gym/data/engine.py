@@ -1,0 +1,141 @@
+"""The data engine: the scripted force expert runs *in shadow* beside whatever moves the arm.
+
+Every step the shadow expert sees the observation and the privileged state and computes its own
+action; that action is the label the dataset stores as ``action``. What actually moved the arm is
+stored beside it, per frame:
+
+- ``complementary_info.executed_action`` ``(7,)`` float32: the action sent to the env;
+- ``complementary_info.executed_by`` ``(1,)`` int64: :data:`EXECUTED_BY` (``0`` the expert's
+  own action, ``1`` the expert's action plus DART noise, ``2`` the learner).
+
+Two executors (both :class:`~fdvla_gym.rollout.Policy`, so :func:`~fdvla_gym.rollout.run_episode`
+drives them like any agent):
+
+- :class:`DARTPolicy` (Laskey et al. 2017, "DART: Noise Injection for Robust Imitation
+  Learning"): execute the expert's action plus Gaussian noise on ``dx, dy, dz``, record the clean
+  action. The noise is in action units (``1.0`` = the env's largest step, 15 mm); each episode
+  draws its own scale uniformly from ``[0, noise]`` (the schedule), so a dataset holds clean and
+  strongly perturbed episodes alike, and the noise stream is seeded by the episode's seed.
+- :class:`DAggerPolicy` (Ross et al. 2011): execute a trained learner, or with probability
+  ``beta`` per step the expert, and record the shadow expert's action.
+
+The actions are deltas of the controller's target, so DART's noise walks the target away from
+the expert's plan and the expert's next (clean) action is the correction: the states and labels
+a learner needs to recover from its own drift.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from fdvla_gym.rollout import ExpertPolicy, Policy
+
+EXECUTED_ACTION_FEATURE = "complementary_info.executed_action"
+EXECUTED_BY_FEATURE = "complementary_info.executed_by"
+# what moved the arm on a frame (the values of EXECUTED_BY_FEATURE)
+EXECUTED_BY: dict[str, int] = {"expert": 0, "noisy_expert": 1, "learner": 2}
+# the components DART perturbs: the translation of the target (dx, dy, dz)
+NOISE_DIMS = slice(0, 3)
+_DART_STREAM = 0xDA27  # keeps the noise stream apart from every other use of the episode seed
+
+
+@dataclass(frozen=True)
+class ShadowStep:
+    """One step of the engine: the shadow expert's ``label``, the ``executed`` action and who
+    executed it (a value of :data:`EXECUTED_BY`)."""
+
+    label: np.ndarray
+    executed: np.ndarray
+    executed_by: int
+
+
+def engine_features() -> dict[str, dict[str, Any]]:
+    """The two per-frame writer features every engine dataset adds."""
+    return {
+        EXECUTED_ACTION_FEATURE: {"dtype": "float32", "shape": [7]},
+        EXECUTED_BY_FEATURE: {"dtype": "int64", "shape": [1], "names": list(EXECUTED_BY)},
+    }
+
+
+class ShadowedPolicy:
+    """Base of the engine's executors: ``act`` returns the executed action and keeps the step's
+    :class:`ShadowStep` in :attr:`last` for the recorder; :attr:`episode_info` holds the
+    episode's own settings (stored in the episodes table)."""
+
+    def __init__(self, env: Any, strategy: str = "force") -> None:
+        self.shadow = ExpertPolicy(env, strategy)
+        self.last: ShadowStep | None = None
+        self.episode_info: dict[str, Any] = {}
+
+    def reset(self, seed: int | None = None) -> None:
+        self.shadow.reset(seed)
+        self.last = None
+
+    def act(self, obs: Mapping[str, Any]) -> np.ndarray:
+        label = self.shadow.act(obs)
+        executed, by = self.execute(obs, label)
+        self.last = ShadowStep(label, np.asarray(executed, dtype=np.float32), by)
+        return self.last.executed
+
+    def execute(self, obs: Mapping[str, Any], label: np.ndarray) -> tuple[np.ndarray, int]:
+        """``(executed action, EXECUTED_BY value)`` for this step's expert ``label``."""
+        return label, EXECUTED_BY["expert"]
+
+
+class DARTPolicy(ShadowedPolicy):
+    """The expert's action plus ``N(0, s^2)`` on ``dx, dy, dz``, ``s ~ U(0, noise)`` per episode.
+
+    ``noise`` is in action units (a fraction of the largest step); ``0`` executes the expert.
+    """
+
+    def __init__(self, env: Any, noise: float, strategy: str = "force") -> None:
+        if not np.isfinite(noise) or noise < 0:
+            raise ValueError(f"noise must be a finite number >= 0, got {noise!r}")
+        super().__init__(env, strategy)
+        self.noise = float(noise)
+        self.scale = 0.0
+        self._rng = np.random.default_rng(0)
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        self._rng = np.random.default_rng([_DART_STREAM, int(seed or 0)])
+        self.scale = float(self._rng.uniform(0.0, self.noise)) if self.noise > 0 else 0.0
+        self.episode_info = {"noise_scale": self.scale}
+
+    def execute(self, obs: Mapping[str, Any], label: np.ndarray) -> tuple[np.ndarray, int]:
+        if self.scale == 0.0:
+            return label, EXECUTED_BY["expert"]
+        executed = np.array(label, dtype=np.float64)
+        executed[NOISE_DIMS] += self._rng.normal(0.0, self.scale, size=3)
+        return np.clip(executed, -1.0, 1.0), EXECUTED_BY["noisy_expert"]
+
+
+class DAggerPolicy(ShadowedPolicy):
+    """Execute ``learner`` (or, with probability ``beta`` per step, the expert's label).
+
+    The learner is asked every step, so its own replanning state advances as in evaluation.
+    """
+
+    def __init__(self, env: Any, learner: Policy, beta: float, strategy: str = "force") -> None:
+        if not 0.0 <= beta <= 1.0:
+            raise ValueError(f"beta must be in [0, 1], got {beta!r}")
+        super().__init__(env, strategy)
+        self.learner = learner
+        self.beta = float(beta)
+        self._rng = np.random.default_rng(0)
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        self.learner.reset(seed=seed)
+        self._rng = np.random.default_rng([_DART_STREAM + 1, int(seed or 0)])
+        self.episode_info = {"beta": self.beta}
+
+    def execute(self, obs: Mapping[str, Any], label: np.ndarray) -> tuple[np.ndarray, int]:
+        learned = np.asarray(self.learner.act(obs), dtype=np.float32)
+        if self._rng.random() < self.beta:
+            return label, EXECUTED_BY["expert"]
+        return learned, EXECUTED_BY["learner"]

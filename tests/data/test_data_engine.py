@@ -1,0 +1,128 @@
+"""The data engine: DART executes noisy actions and records the shadow expert's clean labels."""
+
+import numpy as np
+import pytest
+
+from fdvla_gym import spec
+from fdvla_gym.agent_env import make_env
+from fdvla_gym.data.collect import collect
+from fdvla_gym.data.engine import (
+    EXECUTED_ACTION_FEATURE,
+    EXECUTED_BY,
+    EXECUTED_BY_FEATURE,
+    DAggerPolicy,
+    DARTPolicy,
+)
+from fdvla_gym.data.errors import DatasetError
+from fdvla_gym.data.reader import LeRobotV3Dataset
+from fdvla_gym.rollout import ExpertPolicy, run_episode
+
+ENV_ID = "fdvla_gym/PressButton-v1"
+
+
+@pytest.fixture(scope="module")
+def dart_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("dart") / "ds"
+    report = collect("PressButton", 2, out, image_size=32, progress=False, noise=0.1)
+    assert report["episodes_saved"] == 2
+    return out
+
+
+def test_dart_labels_are_the_expert_on_the_states_the_noise_reached(dart_dataset):
+    """Replaying the executed actions, a fresh expert of the same seed gives the stored labels."""
+    ds = LeRobotV3Dataset(dart_dataset)
+    labels, executed = ds.column(spec.ACTION_FEATURE), ds.column(EXECUTED_ACTION_FEATURE)
+    by = ds.column(EXECUTED_BY_FEATURE)
+    start, end = ds.episode_range(0)
+    seed = int(ds.episodes["seed"][0])
+    assert (by[start:end] == EXECUTED_BY["noisy_expert"]).all()
+    # the noise moved the arm: executed translations differ from the labels, rotations do not
+    assert np.abs(executed[start:end, :3] - labels[start:end, :3]).mean() > 1e-3
+    np.testing.assert_array_equal(executed[start:end, 3:], labels[start:end, 3:])
+    env = make_env(ENV_ID, obs_mode="rgb", image_size=32)
+    try:
+        obs, _ = env.reset(seed=seed)
+        shadow = ExpertPolicy(env)
+        shadow.reset(seed)
+        for t in range(start, end):
+            np.testing.assert_allclose(shadow.act(obs), labels[t], atol=1e-6)
+            obs, *_ = env.step(executed[t])
+    finally:
+        env.close()
+
+
+def test_dart_records_each_episodes_noise_scale_and_the_setting(dart_dataset):
+    ds = LeRobotV3Dataset(dart_dataset, load_data=False)
+    scales = [float(s) for s in ds.episodes["noise_scale"]]
+    assert all(0.0 <= s <= 0.1 for s in scales) and len(set(scales)) == 2
+    assert ds.info["fdvla_gym"]["dart_noise"] == 0.1
+
+
+def test_resuming_with_another_noise_is_refused(dart_dataset):
+    with pytest.raises(DatasetError, match="dart_noise"):
+        collect("PressButton", 3, dart_dataset, image_size=32, progress=False, noise=0.0)
+
+
+def test_dart_noise_is_seeded_by_the_episode():
+    env = make_env(ENV_ID, obs_mode="state")
+    try:
+        runs = []
+        for _ in range(2):
+            policy = DARTPolicy(env, noise=0.2)
+            actions = []
+            obs, _ = env.reset(seed=7)
+            policy.reset(seed=7)
+            for _ in range(5):
+                actions.append(policy.act(obs))
+                obs, *_ = env.step(actions[-1])
+            runs.append(np.stack(actions))
+        np.testing.assert_array_equal(runs[0], runs[1])
+    finally:
+        env.close()
+
+
+class _Still:
+    """A learner that never moves."""
+
+    def reset(self, seed=None):
+        self.calls = 0
+
+    def act(self, obs):
+        self.calls += 1
+        return np.zeros(7, dtype=np.float32)
+
+
+@pytest.mark.parametrize("beta", [0.0, 1.0])
+def test_dagger_executes_the_learner_or_the_expert_and_labels_with_the_expert(beta):
+    env = make_env(ENV_ID, obs_mode="state")
+    learner = _Still()
+    policy = DAggerPolicy(env, learner, beta=beta)
+    steps = []
+    try:
+        run_episode(env, policy, seed=3, subscribers=[_Keep(policy, steps)], max_steps=20)
+    finally:
+        env.close()
+    assert learner.calls == 20  # asked every step, whoever executes
+    moving = [np.abs(s.label[:3]).max() > 0 for s in steps]
+    assert any(moving)  # the expert wants to approach the button
+    for s in steps:
+        if beta == 0.0:
+            assert s.executed_by == EXECUTED_BY["learner"] and not s.executed.any()
+        else:
+            assert s.executed_by == EXECUTED_BY["expert"]
+            np.testing.assert_array_equal(s.executed, s.label)
+
+
+class _Keep:
+    def __init__(self, policy, steps):
+        self.policy, self.steps = policy, steps
+
+    def on_step(self, transition):
+        self.steps.append(self.policy.last)
+
+
+def test_bad_noise_and_beta_are_refused():
+    with pytest.raises(ValueError, match="noise"):
+        DARTPolicy(None, noise=float("nan"))
+    with pytest.raises(ValueError, match="beta"):
+        DAggerPolicy(None, _Still(), beta=1.5)
