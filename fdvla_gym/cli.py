@@ -62,6 +62,26 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_dagger(args: argparse.Namespace) -> int:
+    from fdvla_gym.train.dagger import dagger
+
+    overrides = {}
+    for pair in args.set:
+        key, sep, raw = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set takes KEY=VALUE, got {pair!r}")
+        try:
+            overrides[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            overrides[key] = raw
+    state = dagger(args.agent, args.data, args.task, args.out, rounds=args.rounds,
+                   episodes=args.episodes, beta=args.beta, beta_decay=args.beta_decay,
+                   preset=args.preset, steps=args.steps, seed=args.seed, overrides=overrides,
+                   progress=not args.quiet)  # fmt: skip
+    print(json.dumps(state, indent=2, default=str))
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from fdvla_gym import agents
     from fdvla_gym.train import check_trainable
@@ -293,7 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_envs)
     p = sub.add_parser("agents", help="list the registered agents")
     p.set_defaults(func=_cmd_agents)
-    for add in (_add_collect, _add_train, _add_eval, _add_benchmark, _add_check):
+    for add in (_add_collect, _add_dagger, _add_train, _add_eval, _add_benchmark, _add_check):
         add(sub)
 
     from fdvla_gym.deploy.cli import add_deploy_commands
@@ -322,6 +342,27 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
                         "the clean action (default 0: the expert alone)")  # fmt: skip
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_collect)
+
+
+def _add_dagger(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("dagger", help="DAgger rounds with the force expert labelling in shadow")
+    p.add_argument("--agent", required=True, help="the first learner: a checkpoint or training run")
+    p.add_argument("--data", required=True, help="the demos: a 'collect --noise' dataset (copied)")
+    p.add_argument("--task", required=True, help=TASK_HELP)
+    p.add_argument("--out", required=True, help="run directory (resumed if it exists)")
+    p.add_argument("--rounds", type=POSITIVE, default=3)
+    p.add_argument("--episodes", type=POSITIVE, default=20, help="learner episodes per round")
+    p.add_argument("--beta", type=UNIT_FLOAT, default=0.5,
+                   help="round 1's per-step chance that the expert executes (default 0.5)")  # fmt: skip
+    p.add_argument("--beta-decay", type=UNIT_FLOAT, default=0.5, help="beta_k = beta * decay^(k-1)")
+    p.add_argument("--preset", default="cpu", choices=TableChoices(_training_presets),
+                   metavar="PRESET", help="training preset of every round: %(choices)s")  # fmt: skip
+    p.add_argument("--steps", type=POSITIVE, default=None, help="optimizer steps per round")
+    p.add_argument("--seed", type=NON_NEGATIVE, default=0, help="training seed of every round")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="agent config / training overrides of every round (JSON values)")  # fmt: skip
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_dagger)
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:

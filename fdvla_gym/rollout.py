@@ -156,13 +156,15 @@ def seed_episode(seed: int) -> None:
 class ExpertPolicy:
     """The env's scripted expert as a :class:`Policy` (built at ``reset``, after the env reset)."""
 
-    def __init__(self, env: Any, strategy: str = "force") -> None:
+    def __init__(self, env: Any, strategy: str = "force", shadow: bool = False) -> None:
         self.env = env
         self.strategy = strategy
+        self.shadow = shadow  # label states others brought the arm to (Expert.sync)
         self._expert = None
 
     def reset(self, seed: int | None = None) -> None:
-        self._expert = self.env.unwrapped.make_expert(seed=seed, strategy=self.strategy)
+        kwargs = {"shadow": True} if self.shadow else {}  # custom envs need not know it
+        self._expert = self.env.unwrapped.make_expert(seed=seed, strategy=self.strategy, **kwargs)
 
     def act(self, obs: Mapping[str, Any]) -> np.ndarray:
         if self._expert is None:

@@ -240,6 +240,7 @@ def _check_writable(out: Path) -> None:
         raise PermissionError(f"--out {out} is not writable: {e}") from e
 
 
+# long: the public entry's signature and documented arguments; the body is ~30 lines
 def collect(
     task: str,
     episodes: int,
@@ -257,6 +258,8 @@ def collect(
     record_depth: bool = False,
     env_factory: Callable[..., Any] | None = None,
     noise: float = 0.0,
+    executor: Callable[[Any], ShadowedPolicy] | None = None,
+    keep_failures: bool = False,
 ) -> dict[str, Any]:
     """Record ``episodes`` successful scripted-expert episodes of ``task`` into ``out``.
 
@@ -284,6 +287,10 @@ def collect(
             ``U(0, noise)`` (action units: 1.0 = the largest step, 15 mm), records the clean
             action as ``action`` and adds the engine's per-frame ``complementary_info.*``
             features. ``0`` (default): the expert alone, no extra features.
+        executor: ``executor(env) -> ShadowedPolicy`` replaces the DART executor (DAgger's
+            :class:`~fdvla_gym.data.engine.DAggerPolicy`; the dataset must be an engine one).
+        keep_failures: save failed episodes too (DAgger: the labels of a failed rollout teach
+            the recovery); the episodes table's ``success`` column tells them apart.
 
     Frame ``t`` is the observation before action ``t``, action ``t`` and ``info["force_true"]``
     of that observation. ``fps = spec.CONTROL_HZ``.
@@ -296,8 +303,7 @@ def collect(
     episodes = _check_counts(episodes, max_attempts, seed_start)
     out = Path(out)
     _check_writable(out)
-    if not np.isfinite(noise) or noise < 0:
-        raise ValueError(f"noise must be a finite number >= 0, got {noise!r}")
+    _check_noise(noise)
     settings = {"env_id": env_id, "appearance": appearance, "force_sensor": force_sensor,
                 "joint_torque": joint_torque, "dart_noise": float(noise)}  # fmt: skip
     existing_eps, next_seed = _resume_point(out, settings, int(seed_start))
@@ -315,10 +321,16 @@ def collect(
     attempts = max(10, 3 * needed) if max_attempts is None else max_attempts
     if next_seed + attempts > DEMO_SEED_LIMIT:  # demonstrations never use an evaluation seed
         attempts = DEMO_SEED_LIMIT - next_seed
-    policy = DARTPolicy(env, noise) if noise > 0 else ExpertPolicy(env)
+    policy = executor(env) if executor else DARTPolicy(env, noise) if noise else ExpertPolicy(env)
     frames_stepped = _record(env, policy, out, report, needed, attempts, next_seed, extra_info,
-                             record_depth=record_depth, progress=progress)  # fmt: skip
+                             record_depth=record_depth, progress=progress,
+                             keep_failures=keep_failures)  # fmt: skip
     return _finish_report(report, episodes, frames_stepped, time.perf_counter() - t0)
+
+
+def _check_noise(noise: Any) -> None:
+    if not np.isfinite(noise) or noise < 0:
+        raise ValueError(f"noise must be a finite number >= 0, got {noise!r}")
 
 
 def _make_kwargs(
@@ -399,6 +411,7 @@ def _new_report(name: str, env_id: str, out: Path, episodes: int, existing: int)
 def _record(
     env: Any, policy: Any, out: Path, report: dict[str, Any], needed: int, max_attempts: int,
     seed: int, extra_info: Mapping[str, Any], *, record_depth: bool, progress: bool,
+    keep_failures: bool = False,
 ) -> int:  # fmt: skip
     """Run ``policy`` (the expert or a data-engine executor) from ``seed`` on until ``needed`` are saved or ``max_attempts`` were
     tried, counting them in ``report``; closes ``env``. Returns the frames stepped."""
@@ -419,7 +432,7 @@ def _record(
             frames_stepped += result.steps
             recorder.writer.extra_info.update(**extra_info, state_names=state_names,
                                               next_seed=seed + 1)  # fmt: skip
-            saved = recorder.keep_if_success(result)
+            saved = recorder.keep_if_success(result, keep_failures=keep_failures)
             report["episodes_saved" if saved else "rejected"] += 1
             report["saved_seeds" if saved else "rejected_seeds"].append(seed)
             report["frames_saved"] += result.steps if saved else 0

@@ -67,7 +67,7 @@ class ShadowedPolicy:
     episode's own settings (stored in the episodes table)."""
 
     def __init__(self, env: Any, strategy: str = "force") -> None:
-        self.shadow = ExpertPolicy(env, strategy)
+        self.shadow = ExpertPolicy(env, strategy, shadow=True)
         self.last: ShadowStep | None = None
         self.episode_info: dict[str, Any] = {}
 
@@ -117,22 +117,32 @@ class DARTPolicy(ShadowedPolicy):
 class DAggerPolicy(ShadowedPolicy):
     """Execute ``learner`` (or, with probability ``beta`` per step, the expert's label).
 
+    The learner acts on what an evaluation shows it (a sensor-free agent ignores ``"force"``).
+
     The learner is asked every step, so its own replanning state advances as in evaluation.
     """
 
-    def __init__(self, env: Any, learner: Policy, beta: float, strategy: str = "force") -> None:
+    def __init__(
+        self,
+        env: Any,
+        learner: Policy,
+        beta: float,
+        strategy: str = "force",
+        tags: Mapping[str, Any] | None = None,
+    ) -> None:
         if not 0.0 <= beta <= 1.0:
             raise ValueError(f"beta must be in [0, 1], got {beta!r}")
         super().__init__(env, strategy)
         self.learner = learner
         self.beta = float(beta)
+        self.tags = dict(tags or {})  # extra episode columns (fdvla-gym dagger: its round)
         self._rng = np.random.default_rng(0)
 
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
         self.learner.reset(seed=seed)
         self._rng = np.random.default_rng([_DART_STREAM + 1, int(seed or 0)])
-        self.episode_info = {"beta": self.beta}
+        self.episode_info = {"beta": self.beta, **self.tags}
 
     def execute(self, obs: Mapping[str, Any], label: np.ndarray) -> tuple[np.ndarray, int]:
         learned = np.asarray(self.learner.act(obs), dtype=np.float32)

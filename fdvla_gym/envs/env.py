@@ -316,18 +316,24 @@ class ContactRichEnv(gym.Env):
     # ------------------------------------------------------------------ experts
 
     def make_expert(
-        self, seed: int | None = None, strategy: str = "force", use_force: bool | None = None
+        self,
+        seed: int | None = None,
+        strategy: str = "force",
+        use_force: bool | None = None,
+        shadow: bool = False,
     ):
         """The task's scripted expert (privileged state). Call after :meth:`reset`.
 
         ``strategy``: one of ``task.expert_strategies`` (``"force"``, ``"blind"`` = the strongest
         force-blind expert, then the task's simple blind ones). ``use_force=False`` is an alias
-        of ``strategy="blind"``.
+        of ``strategy="blind"``. ``shadow``: the expert labels states something else brought
+        the arm to (:meth:`Expert.sync` before every action; the data engine's labeller).
         """
         if use_force is not None:
             strategy = "force" if use_force else "blind"
         rng = np.random.default_rng(seed)
         expert = self.task.make_expert(rng, strategy=strategy)
+        expert.shadow = bool(shadow)
         expert.reset()
         return expert
 

@@ -42,7 +42,7 @@ def test_dart_labels_are_the_expert_on_the_states_the_noise_reached(dart_dataset
     env = make_env(ENV_ID, obs_mode="rgb", image_size=32)
     try:
         obs, _ = env.reset(seed=seed)
-        shadow = ExpertPolicy(env)
+        shadow = ExpertPolicy(env, shadow=True)
         shadow.reset(seed)
         for t in range(start, end):
             np.testing.assert_allclose(shadow.act(obs), labels[t], atol=1e-6)

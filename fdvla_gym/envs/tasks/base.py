@@ -101,9 +101,17 @@ class Expert(ABC):
         self.rng = rng
         self.strategy = strategy
         self.use_force = strategy == "force"
+        # shadow labelling (fdvla_gym.data.engine): something else moves the arm, so every act
+        # first re-derives the phase from the current state (:meth:`sync`)
+        self.shadow = False
 
     def reset(self) -> None:
         """Restart the script (the env must have been reset)."""
+
+    def sync(self) -> None:
+        """Re-derive the script's phase from the current (privileged) state, so that the next
+        action is the expert's action for this state whoever brought the arm here. Called by
+        the experts' ``act`` when :attr:`shadow` is set; the default keeps the own history."""
 
     @abstractmethod
     def act(self, obs: dict) -> np.ndarray:

@@ -242,7 +242,31 @@ class PressButtonExpert(Expert):
                            "blind_constant": best_blind_press_depth(),
                            "deep_press": deep_press_depth()}.get(self.strategy, 0.0)  # fmt: skip
 
+    # the commanded TCP within this lateral distance of the cap's centre is on the cap
+    ON_CAP_M = 0.6 * CAP_RADIUS
+
+    def sync(self) -> None:
+        """Shadow labelling: a latched button is let go of; a press commanded on the cap (by
+        whoever) goes on straight down from the commanded depth and lateral position; off the
+        cap, or after letting go of an unlatched button, the approach starts again."""
+        task, robot = self.task, self.task.robot
+        if task.latched:
+            self.phase = "release"
+            return
+        pos, _ = task.sim.body_pose(task.button)
+        lateral = float(np.linalg.norm(robot.target_pos[:2] - pos[:2]))
+        below_top = task.cap_top_z() - float(robot.target_pos[2])  # > 0: commanded into the cap
+        if self.phase == "release" or (lateral > self.ON_CAP_M and self.phase != "approach"):
+            self.phase, self.peak_force, self.hold_steps = "approach", 0.0, 0
+        elif self.phase in ("approach", "descend") and lateral <= self.ON_CAP_M and below_top > 0:
+            self.phase = "press"
+        if self.phase == "press":  # press where the arm is: no sliding on the cap
+            self.press_offset = max(below_top, 0.0)
+            self.aim = robot.target_pos[:2] - pos[:2]
+
     def act(self, obs: dict) -> np.ndarray:
+        if self.shadow:
+            self.sync()
         task: PressButtonTask = self.task
         pos, _ = task.sim.body_pose(task.button)
         top = task.cap_top_z()
