@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -86,14 +87,17 @@ def main(argv: list[str] | None = None) -> int:
     run = Path(args.out) / args.name
     try:
         summary = train_run(args, {**overrides, "batch_size": args.batch_size}, run)
+        t0 = time.perf_counter()
         report = evaluate(str(run), args.task, episodes=args.episodes,
                           force_sensor=args.force_sensor, out=run / "eval")  # fmt: skip
+        eval_s = time.perf_counter() - t0
     except (OSError, ValueError, KeyError, TypeError) as err:  # bad data, task, override
         print(f"error: {err}", file=sys.stderr)
         return 2
     episodes = report["per_episode"]
     result = {
         "name": args.name, "agent": args.agent, "task": args.task, "overrides": overrides,
+        "seed": args.seed, "data": str(args.data), "steps": args.steps, "eval_s": eval_s,
         **summary, "successes": report["successes"], "episodes": report["episodes"],
         "wilson_95": report["wilson_95"],
         "protective_stops": sum(bool(e["metrics"].get("protective_stop")) for e in episodes),

@@ -1,0 +1,125 @@
+"""The lever table of issue 21: each training lever against the current cpu recipe, paired.
+
+Every cell is one ``benchmarks/smolvla_bisect.py`` run named ``<tag>_<agent>_<lever>_s<seed>``
+(``tag``: pb / ip / cw; ``lever``: ``base`` is the current cpu recipe) under ``--runs``::
+
+    B="python benchmarks/smolvla_bisect.py --out outputs/levers"
+    $B --name pb_smolvla_base_s0   --data data/pb64 --task PressButton --seed 0
+    $B --name pb_smolvla_nas1_s0   --data data/pb64 --task PressButton --seed 0 --set n_action_steps=1
+    $B --name pb_smolvla_dart10_s0 --data data/pb64_dart10 --task PressButton --seed 0
+    $B --name pb_smolvla_shift4_s0 --data data/pb64 --task PressButton --seed 0 --set random_shift_px=4
+    $B --name pb_smolvla_conv_s0   --data data/pb64 --task PressButton --seed 0 --set vision_stem=conv
+    # smolvla_force reads the sensor in evaluation: --agent smolvla_force --force-sensor ur5e
+    python benchmarks/learning_levers.py --runs outputs/levers [--out docs/results/levers]
+
+(``data/pb64``: ``fdvla-gym collect --task PressButton --episodes 50 --image-size 64``;
+``data/pb64_dart10``: the same with ``--noise 0.1``.) For each task and agent the table gives
+every lever's successes per training seed, the paired difference to ``base`` on the training
+seeds both have (percentage points, a bootstrap over seeds and evaluation episodes, 95 %;
+``*``: the interval excludes 0), protective stops, and the training and evaluation minutes of
+one run (one core). Writes ``levers.json`` and ``levers.md`` to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fdvla_gym.benchmark.stats import excludes_zero, interval, paired_replicates
+
+NAME = re.compile(r"^(?P<tag>[a-z]+)_(?P<rest>.+)_s(?P<seed>\d+)$")
+
+
+def load_runs(root: Path) -> dict[tuple[str, str, str], dict[int, dict[str, Any]]]:
+    """{(task, agent, lever): {training seed: bisect.json}} of the finished runs under ``root``."""
+    cells: dict[tuple[str, str, str], dict[int, dict[str, Any]]] = {}
+    for path in sorted(root.glob("*/bisect.json")):
+        run = json.loads(path.read_text())
+        m = NAME.match(run["name"])
+        if m is None or not m["rest"].startswith(run["agent"] + "_"):
+            continue  # not a lever run
+        lever = m["rest"][len(run["agent"]) + 1 :]
+        cells.setdefault((run["task"], run["agent"], lever), {})[int(m["seed"])] = run
+    return cells
+
+
+def outcomes(runs: dict[int, dict[str, Any]], seeds: list[int]) -> np.ndarray:
+    """(training seeds, evaluation seeds) successes, evaluation seeds sorted."""
+    eval_seeds = sorted(int(s) for s in runs[seeds[0]]["success_by_seed"])
+    return np.array(
+        [[bool(runs[t]["success_by_seed"][str(s)]) for s in eval_seeds] for t in seeds], dtype=float
+    )
+
+
+def row(key: tuple[str, str, str], runs: dict[int, dict[str, Any]], base: dict | None) -> dict:
+    """One lever's facts and its paired difference to ``base`` (same task and agent)."""
+    seeds = sorted(runs)
+    out = {
+        "task": key[0], "agent": key[1], "lever": key[2], "seeds": seeds,
+        "overrides": runs[seeds[0]].get("overrides", {}), "data": runs[seeds[0]].get("data"),
+        "successes": [runs[s]["successes"] for s in seeds],
+        "episodes": runs[seeds[0]]["episodes"],
+        "protective_stops": [runs[s].get("protective_stops") for s in seeds],
+        "train_min": float(np.mean([runs[s]["elapsed_s"] for s in seeds])) / 60,
+        "eval_min": _mean_or_none([runs[s].get("eval_s") for s in seeds], 60),
+        "samples_per_s": float(np.mean([runs[s]["samples_per_s"] for s in seeds])),
+    }  # fmt: skip
+    shared = [s for s in seeds if base and s in base]
+    if base and shared and key[2] != "base":
+        a, b = outcomes(runs, shared), outcomes(base, shared)
+        low, high = interval(paired_replicates(a, b, np.random.default_rng(0)))
+        out["paired"] = {"seeds": shared, "diff_pp": 100 * float(a.mean() - b.mean()),
+                         "low_pp": 100 * low, "high_pp": 100 * high}  # fmt: skip
+    return out
+
+
+def _mean_or_none(values: list[Any], scale: float) -> float | None:
+    known = [v for v in values if v is not None]
+    return float(np.mean(known)) / scale if known else None
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    lines = ["| task | agent | lever | success per seed | vs base (pp, 95 %) | protective stops "
+             "| train min | eval min |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        per_seed = ", ".join(f"{s}/{r['episodes']}" for s in r["successes"])
+        p = r.get("paired")
+        diff = "–"
+        if p:
+            star = " *" if excludes_zero(p["low_pp"] / 100, p["high_pp"] / 100) else ""
+            diff = f"{p['diff_pp']:+.1f} ({p['low_pp']:+.1f}, {p['high_pp']:+.1f}){star}"
+        stops = ", ".join("–" if s is None else str(s) for s in r["protective_stops"])
+        ev = "–" if r["eval_min"] is None else f"{r['eval_min']:.1f}"
+        lines.append(f"| {r['task']} | {r['agent']} | {r['lever']} | {per_seed} | {diff} | "
+                     f"{stops} | {r['train_min']:.1f} | {ev} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--runs", default="outputs/levers")
+    ap.add_argument("--out", default="outputs/levers_table")
+    args = ap.parse_args(argv)
+    cells = load_runs(Path(args.runs))
+    if not cells:
+        print(f"error: no lever runs (<tag>_<agent>_<lever>_s<seed>/bisect.json) under {args.runs}",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    order = sorted(cells, key=lambda k: (k[0], k[1], k[2] != "base", k[2]))
+    rows = [row(k, cells[k], cells.get((k[0], k[1], "base"))) for k in order]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "levers.json").write_text(json.dumps(rows, indent=2))
+    (out / "levers.md").write_text(table(rows) + "\n")
+    print(table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

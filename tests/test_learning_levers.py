@@ -1,0 +1,42 @@
+"""The lever table pairs each lever with the base recipe on the same training and eval seeds."""
+
+import json
+
+from tests._scripts import load_script
+
+levers = load_script("benchmarks/learning_levers.py")
+
+
+def _run(root, name, agent, successes, seed_offset=0):
+    by_seed = {str(100000 + i): i < successes for i in range(10)}
+    run = {"name": name, "agent": agent, "task": "PressButton", "overrides": {},
+           "successes": successes, "episodes": 10, "protective_stops": 1, "elapsed_s": 120.0,
+           "eval_s": 60.0, "samples_per_s": 200.0, "success_by_seed": by_seed}  # fmt: skip
+    (root / name).mkdir()
+    (root / name / "bisect.json").write_text(json.dumps(run))
+
+
+def test_levers_are_paired_with_base_and_other_runs_ignored(tmp_path):
+    _run(tmp_path, "pb_smolvla_base_s0", "smolvla", 2)
+    _run(tmp_path, "pb_smolvla_base_s1", "smolvla", 3)
+    _run(tmp_path, "pb_smolvla_dart_s0", "smolvla", 9)
+    _run(tmp_path, "pb_smolvla_dart_s1", "smolvla", 8)
+    _run(tmp_path, "pb_smolvla_force_base_s0", "smolvla_force", 1)
+    _run(tmp_path, "stray", "smolvla", 5)
+    cells = levers.load_runs(tmp_path)
+    assert set(cells) == {("PressButton", "smolvla", "base"), ("PressButton", "smolvla", "dart"),
+                          ("PressButton", "smolvla_force", "base")}  # fmt: skip
+    base = cells[("PressButton", "smolvla", "base")]
+    row = levers.row(
+        ("PressButton", "smolvla", "dart"), cells[("PressButton", "smolvla", "dart")], base
+    )
+    assert row["successes"] == [9, 8] and row["paired"]["seeds"] == [0, 1]
+    assert row["paired"]["diff_pp"] == 60.0  # (17 - 5) / 20
+    assert row["paired"]["low_pp"] > 0  # every pair where they differ favours the lever
+    assert row["train_min"] == 2.0 and row["eval_min"] == 1.0
+    assert "+60.0" in levers.table([row])
+
+
+def test_no_runs_is_a_one_line_error(tmp_path, capsys):
+    assert levers.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert "no lever runs" in capsys.readouterr().err
