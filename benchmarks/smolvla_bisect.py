@@ -60,6 +60,18 @@ def train_run(args: argparse.Namespace, overrides: dict[str, Any], run: Path) ->
     return summary
 
 
+def dagger_run(args: argparse.Namespace, overrides: dict[str, Any], run: Path) -> dict[str, Any]:
+    """``--dagger-rounds``: DAgger rounds from the trained run (fdvla_gym.train.dagger); the
+    evaluated policy is the last round's. Returns {"policy", "dagger_train_s"}."""
+    from fdvla_gym.train.dagger import dagger
+
+    state = dagger(str(run), args.data, args.task, run / "dagger", rounds=args.dagger_rounds,
+                   episodes=args.dagger_episodes, preset="cpu", steps=args.steps, seed=args.seed,
+                   overrides=overrides, progress=False)  # fmt: skip
+    train_s = sum(r["train"]["elapsed_s"] for r in state["rounds"].values())
+    return {"policy": state["last_round"], "dagger_train_s": train_s}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--name", required=True)
@@ -73,6 +85,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--force-sensor", default="none")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="outputs/bisect")
+    ap.add_argument(
+        "--dagger-rounds",
+        type=int,
+        default=0,
+        help="then this many DAgger rounds (--data must be a 'collect --noise' set)",
+    )
+    ap.add_argument("--dagger-episodes", type=int, default=20, help="learner episodes per round")
     args = ap.parse_args(argv)
     try:
         overrides = parse_overrides(args.set)
@@ -82,16 +101,26 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
+    from fdvla_gym.data.errors import DatasetError
     from fdvla_gym.evaluate import evaluate
 
     run = Path(args.out) / args.name
     try:
         summary = train_run(args, {**overrides, "batch_size": args.batch_size}, run)
+        policy = str(run)
+        if args.dagger_rounds:
+            extra = dagger_run(args, {**overrides, "batch_size": args.batch_size}, run)
+            policy = extra.pop("policy")
+            summary = {
+                **summary,
+                **extra,
+                "elapsed_s": summary["elapsed_s"] + extra["dagger_train_s"],
+            }
         t0 = time.perf_counter()
-        report = evaluate(str(run), args.task, episodes=args.episodes,
+        report = evaluate(policy, args.task, episodes=args.episodes,
                           force_sensor=args.force_sensor, out=run / "eval")  # fmt: skip
         eval_s = time.perf_counter() - t0
-    except (OSError, ValueError, KeyError, TypeError) as err:  # bad data, task, override
+    except (OSError, ValueError, KeyError, TypeError, DatasetError) as err:  # bad input
         print(f"error: {err}", file=sys.stderr)
         return 2
     episodes = report["per_episode"]
