@@ -72,7 +72,9 @@ class PressButtonTask(Task):
     # "blind" (the strongest force-blind strategy) presses, looks whether the cap stayed down
     # and presses deeper if not: 32/40 on the calibration seeds 0-39, where one press at the
     # prior's best depth ("blind_constant") latches 15/40
-    expert_strategies = ("force", "blind", "blind_constant", "deep_press")
+    # "proprioceptive": the force strategy with the impedance controller's deflection as its
+    # force estimate (no F/T, no joint torques), and a look after letting go
+    expert_strategies = ("force", "proprioceptive", "blind", "blind_constant", "deep_press")
 
     def build_scene(self) -> None:
         self.button = self.sim.create_slider_body(
@@ -221,6 +223,10 @@ class PressButtonExpert(Expert):
     latches or the episode ends. ``blind_constant``: one press to the depth that latches the
     most buttons of the hidden-parameter prior without the stop (:func:`best_blind_press_depth`),
     hold, let go. ``deep_press``: press deep enough to latch the stiffest button and panel.
+    ``proprioceptive`` (no F/T, no joint torques, no hidden parameter): the force strategy with
+    the push force estimated from the encoders and its own command, ``K * (tcp_z - target_z)``
+    (``K`` the controller's public translational stiffness), tared before touching; after
+    letting go it looks whether the cap stayed down, as ``blind`` does, and presses again if not.
     """
 
     # calibrated on the training seeds 0-39 (first depth / step, mm): 15/4 31, 20/3 26, 12/5 32
@@ -238,9 +244,16 @@ class PressButtonExpert(Expert):
         self.hold_steps = 0
         self.baseline = 0.0
         self.unlatched_depth = 0.0  # blind: the deepest press seen not to latch
+        self.deflections: list[float] = []  # proprioceptive: the last push estimates
         self.goal_depth = {"blind": self.RETRY_FIRST_DEPTH_M,
                            "blind_constant": best_blind_press_depth(),
                            "deep_press": deep_press_depth()}.get(self.strategy, 0.0)  # fmt: skip
+
+    # proprioceptive: (the estimated push where pressing slows, the relative drop that calls the
+    # latch); the deflection estimate reads 1.1-1.35x the true push near the latch, and a soft
+    # panel makes the drop small. Calibrated on the training seeds 0-39: the force expert's
+    # (46, 0.05) 36/40, (50, 0.05) 36/40, (50, 0.03) 40/40
+    PROPRIO_LIMITS = (50.0, 0.03)
 
     # the commanded TCP within this lateral distance of the cap's centre is on the cap
     ON_CAP_M = 0.6 * CAP_RADIUS
@@ -283,6 +296,9 @@ class PressButtonExpert(Expert):
             if abs(robot.target_pos[2] - touch[2]) < 0.001:
                 if self.use_force:  # zero the sensor before touching (UR's "zero F/T sensor")
                     self.baseline = float(task.sensor.measured_window()[:, 2].mean())
+                elif self.strategy == "proprioceptive":  # the free-space deflection (gravity sag)
+                    self.baseline = self._deflection_push()
+                    self.deflections.clear()
                 self.phase = "press"
         elif self.phase == "press":
             self._press_step()
@@ -305,22 +321,39 @@ class PressButtonExpert(Expert):
         if self.task.depth() >= 0.002:  # the cap stayed down (visible): latched
             self.phase = "release"
             return
+        if self.strategy == "proprioceptive":  # a false drop: press again from the top
+            self.press_offset, self.peak_force, self.phase = 0.0, 0.0, "press"
+            self.deflections.clear()
+            return
         self.unlatched_depth = self.goal_depth
         self.goal_depth += self.RETRY_STEP_M
         self.press_offset, self.hold_steps, self.phase = 0.0, 0, "press"
 
+    def _deflection_push(self) -> float:
+        """Push force estimate [N] (> 0 pushing down) from the encoders and the own command."""
+        robot = self.task.robot
+        tcp, _ = robot.tcp_pose()
+        return float(robot.gains.translational_stiffness * (tcp[2] - robot.target_pos[2]))
+
+    def _estimated_push(self) -> float:
+        """Proprioceptive push force, tared (the encoders are noise-free: no averaging, which
+        would smooth the latch's drop away)."""
+        self.deflections = [*self.deflections[-2:], self._deflection_push() - self.baseline]
+        return self.deflections[-1]
+
     def _press_step(self) -> None:
-        if self.use_force:
-            push = -self.contact_force_z()
+        if self.use_force or self.strategy == "proprioceptive":
+            push = -self.contact_force_z() if self.use_force else self._estimated_push()
             self.peak_force = max(self.peak_force, push)
             # slow down near the protective stop: each step adds up to ~stiffness * rate
-            margin = float(np.clip((46.0 - push) / 15.0, 0.15, 1.0))
+            limit, drop = (46.0, 0.05) if self.use_force else self.PROPRIO_LIMITS
+            margin = float(np.clip((limit - push) / 15.0, 0.15, 1.0))
             self.press_offset += self.press_rate * margin
             gave_way = self.peak_force > 8.0 and push < self.peak_force - max(
-                1.5, 0.05 * self.peak_force
+                1.5 if self.use_force else 1.0, drop * self.peak_force
             )
             if gave_way or self.press_offset > 0.06:
-                self.phase = "release"
+                self.phase = "release" if self.use_force else "look"
             return
         retry = self.strategy == "blind"
         # a retry goes quickly down to the depth already seen not to latch
