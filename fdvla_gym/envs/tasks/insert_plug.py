@@ -244,6 +244,7 @@ class InsertPlugExpert(Expert):
         self.seat_start_z = 0.0
         self.peak = 0.0
         self.peak_z = 0.0
+        self._labelled_xy: np.ndarray | None = None  # shadow: where the last label moved to
 
     def estimate(self) -> tuple[np.ndarray, float]:
         """(x, y) and top height of the socket as the cameras resolve them."""
@@ -259,7 +260,142 @@ class InsertPlugExpert(Expert):
         """Measured downward push on the surface (N, > 0 pushing), tare removed."""
         return float(-self.task.sensor.measured_window()[-12:, 2].mean()) - self.baseline
 
+    # shadow labelling (:meth:`sync`): the commanded TCP this far from the estimate, or this
+    # far above the approach's hover pose, is off the socket: the approach starts again
+    FAR_M = 0.02
+    HIGH_M = 0.005
+    # the peg counts as in the hole once its tip is this far below the mouth, within the
+    # clearance (the search's own test: a 3 mm drop)
+    IN_HOLE_M = 0.003
+    RIM_M = 0.003  # a search goes on while the peg is this close above the rim
+    SHADOW_SLIDE_M = 0.002  # the search's largest step on the rim (the spiral's are ~1.5 mm)
+    HOLD_PUSH_M = 6.0 / 8000.0  # the hold's light push: ~6 N at the arm's 8 kN/m
+
+    def sync(self) -> None:
+        """Shadow labelling (``force``; the other strategies keep their own history).
+
+        From the privileged state, in this order: a clicked-in plug in the hole is held with
+        a light push (``hold``); a peg inside the hole (tip >= :attr:`IN_HOLE_M` below the
+        mouth, within the clearance) is inserted and seated from where it is (``insert``, or
+        ``seat`` going on from the commanded height); the peg touching the socket on the rim
+        runs the spiral search from the commanded height (a running search keeps its centre
+        and turn while its own labels move the arm; a new search, centred on the estimate,
+        or one someone else moved resumes the spiral at its point nearest the commanded
+        point, or at the centre when that is outside the spiral); off the socket
+        (commanded TCP > :attr:`FAR_M` from the estimate) or above the hover pose, a
+        descent, search or insertion starts the approach again; in the air just above the
+        socket (more than :attr:`RIM_M` above the rim during a search) a search or insertion
+        feels down again (``descend``). A phase entered here
+        without the expert's own tare gets the tare it would have taken in free air.
+        """
+        if not self.use_force:
+            return
+        robot = self.task.robot
+        tcp, _ = robot.tcp_pose()
+        if self._peg_in_hole():
+            self._sync_in_hole(tcp)
+        elif self._on_socket(tcp):
+            self._sync_on_rim(tcp)
+        else:
+            self._sync_in_air(tcp)
+        if self.phase not in ("approach", "settle") and self.tare_steps < 3:
+            self._privileged_tare()
+
+    def _sync_in_air(self, tcp: np.ndarray) -> None:
+        """Off the socket or high above it: approach again; just above it: feel down again."""
+        robot = self.task.robot
+        est_xy, est_top = self.estimate()
+        above = np.array([est_xy[0], est_xy[1], est_top + self.hover + 0.008])
+        far = np.linalg.norm(robot.target_pos[:2] - est_xy) > self.FAR_M
+        high = tcp[2] > above[2] + self.HIGH_M
+        if self.phase == "settle" and np.linalg.norm(robot.target_pos - above) > 0.002:
+            self._restart_approach()  # moved away from the hover pose before the tare
+        elif self.phase not in ("approach", "settle") and (far or high):
+            self._restart_approach()
+        elif self.phase in ("search", "insert", "seat", "hold"):
+            self.phase = "descend"  # lifted off the rim or out of the hole
+
+    def _peg_in_hole(self) -> bool:
+        """The peg tip at least :attr:`IN_HOLE_M` inside the hole (privileged)."""
+        return self.task.insertion_depth() >= self.IN_HOLE_M
+
+    def _on_socket(self, tcp: np.ndarray) -> bool:
+        """The peg on the socket's top (privileged): touching the socket with the tip not below
+        the rim, or, while a search runs, over the socket within :attr:`RIM_M` above the rim
+        (the peg chatters on the rim: contact comes and goes)."""
+        task = self.task
+        hole = task.socket_position()
+        if tcp[2] < hole[2] - 0.002:
+            return False
+        over = np.max(np.abs(tcp[:2] - hole[:2])) <= SOCKET_HALF
+        if self.phase == "search" and over and tcp[2] <= hole[2] + self.RIM_M:
+            return True
+        return bool(task.sim.contacts(task.robot.body, task.socket))
+
+    def _sync_in_hole(self, tcp: np.ndarray) -> None:
+        """Clicked in: hold lightly; else insert or seat from the current state."""
+        robot = self.task.robot
+        if self.task.clicked:
+            if self.phase != "hold":
+                self.hole_xy, self.push_z = tcp[:2].copy(), float(tcp[2])
+            self.phase = "hold"
+            # a light push a little below the peg: it creeps down to the hole bottom
+            self.push_z = min(self.push_z, float(tcp[2]) - self.HOLD_PUSH_M)
+            return
+        if self.phase not in ("insert", "seat"):
+            self._start_insert(tcp)
+            self.peak, self.peak_z = 0.0, 0.0
+            return
+        if np.max(np.abs(self.hole_xy - tcp[:2])) > CLEARANCE_M:  # moved in the hole
+            self.hole_xy = tcp[:2].copy()
+        self.push_z = float(robot.target_pos[2])  # the push goes on from the commanded height
+
+    def _sync_on_rim(self, tcp: np.ndarray) -> None:
+        """Search on the rim from the commanded height and lateral position: a new search
+        (centred on the estimate, the rim height where the peg is), or a running one whose last
+        label was not what moved the arm, resumes the spiral at its point nearest the
+        commanded one."""
+        robot = self.task.robot
+        self.search_z = float(robot.target_pos[2])
+        if self.phase != "search":
+            est_xy, _ = self.estimate()
+            self.phase, self.center, self.contact_z = "search", est_xy.copy(), float(tcp[2])
+            self._resume_spiral(robot.target_pos[:2])
+            return
+        labelled = self._labelled_xy
+        if labelled is not None and np.linalg.norm(robot.target_pos[:2] - labelled) > 5e-4:
+            self._resume_spiral(robot.target_pos[:2])  # someone else moved the arm
+
+    def _resume_spiral(self, xy: np.ndarray) -> None:
+        """Set :attr:`theta` to the spiral's point (radius pitch * theta / 2 pi around the
+        centre) nearest ``xy``; outside the spiral (> 9 mm) it starts over at the centre."""
+        offset = xy - self.center
+        r = float(np.linalg.norm(offset))
+        if r > 0.009:
+            self.theta = 0.0
+            return
+        angle = float(np.arctan2(offset[1], offset[0])) % (2 * np.pi)
+        candidates = np.array([0.0, *(angle + 2 * np.pi * np.arange(6))])
+        radii = self.spiral_pitch * candidates / (2 * np.pi)
+        self.theta = float(candidates[np.argmin(np.abs(radii - r))])
+
+    def _restart_approach(self) -> None:
+        """Back to the approach, the search, insertion and tare forgotten."""
+        self.phase, self.tare_steps, self.theta = "approach", 0, 0.0
+        self.peak, self.peak_z = 0.0, 0.0
+
+    def _privileged_tare(self) -> None:
+        """Stand-in for the settle's tare the expert did not take: the sensor's offset from the
+        true wrench over the window (drift bias and noise, privileged), so that the push
+        force reads the true contact force."""
+        sensor = self.task.sensor
+        offset = sensor.measured_window()[:, 2] - sensor.true_window()[:, 2]
+        self.baseline = float(-offset.mean())
+        self.tare_steps = 3
+
     def act(self, obs: dict) -> np.ndarray:
+        if self.shadow:
+            self.sync()
         robot = self.task.robot
         est_xy, est_top = self.estimate()
         tcp, _ = robot.tcp_pose()
@@ -303,7 +439,10 @@ class InsertPlugExpert(Expert):
             action = self._seat(tcp)
         else:  # hold: a light push on the seated plug
             action = self.move_toward(np.array([*self.hole_xy, self.push_z]), 0.005)
-        return self.orientation_hold(action)
+        action = self.orientation_hold(action)
+        if self.shadow:
+            self._labelled_xy = robot.target_pos[:2] + action[:2] * robot.max_translation_m
+        return action
 
     def _descend(self, est_xy, est_top, tcp) -> np.ndarray:
         rate = 0.002 if self.task.robot.target_pos[2] > est_top + 0.01 else 0.0004
@@ -343,7 +482,10 @@ class InsertPlugExpert(Expert):
         if r > 0.009:  # searched past any plausible error: start over
             self.theta = 0.0
         xy = self.center + r * np.array([np.cos(self.theta), np.sin(self.theta)])
-        return self.move_toward(np.array([xy[0], xy[1], self.search_z]), 0.006)
+        # in shadow the spiral may start over far from where the arm was brought: slide there
+        # (a jump across the hole catches its edge and trips the protective stop)
+        cap = self.SHADOW_SLIDE_M if self.shadow else 0.006
+        return self.move_toward(np.array([xy[0], xy[1], self.search_z]), cap)
 
     def _insert(self, tcp) -> np.ndarray:
         if not self.use_force:
