@@ -436,6 +436,7 @@ class CleanWhiteboardExpert(Expert):
         self.z_cmd = self.hover_z
         self.waypoints = self._plan_lanes(task.mark_pos[~task.erased])
         self.wp_index = 0
+        self.n_lane_waypoints = len(self.waypoints)  # then the revisit strokes
         depth = {"blind": best_blind_wipe_depth, "blind_constant": best_blind_wipe_depth,
                  "deep_wipe": deep_wipe_depth}.get(self.strategy)  # fmt: skip
         self.blind_press_z = task.surface_z - depth() if depth else task.surface_z
@@ -477,7 +478,117 @@ class CleanWhiteboardExpert(Expert):
         window = np.asarray(self.task.sensor.measured_window(), dtype=float)[-12:]
         return float(-(window[:, 2].mean() - self.tare[2]))
 
+    # shadow labelling (:meth:`sync`)
+    CONTACT_N = 0.5  # the felt touches the board (privileged contact force)
+    LIFTED_M = 0.005  # felt this far above the unloaded surface without contact: lifted off
+    FAR_M = 0.08  # lifted this far from the current stroke (beyond a lane spacing): approach
+    EDGE_M = 0.01  # the felt's centre this close to the board's edge is off the board
+
+    def sync(self) -> None:
+        """Shadow labelling (``force``; the other strategies keep their own history).
+
+        Progress is the board's wiped state: the strokes (lane or revisit pairs of waypoints)
+        with no mark left under them are skipped. Then, from the privileged state: a clean
+        board is lifted off (``lift``); the felt on the board goes on wiping from the
+        commanded height toward the current waypoint (entered without the expert's own
+        touch-down, it tares to the sensor's offset from the true wrench unless it tared, and
+        takes the integral gain from the true compliance here); off the board, above the hover height, or
+        lifted far from the current stroke, a descent or wipe starts the approach again,
+        above the current stroke's start; lifted just off the board near the stroke, it
+        feels down again (``descend``) where it is. A touch-down during the expert's own
+        descent is left to the descent (it calibrates the gain)."""
+        if not self.use_force:
+            return
+        task, robot = self.task, self.task.robot
+        if task.is_success():
+            self.phase = "lift"
+            return
+        self._skip_wiped_strokes()
+        tcp, _ = robot.tcp_pose()
+        on_board = bool(np.all(np.abs(tcp[:2] - task.board_xy) <= _BOARD_HALF_XY - self.EDGE_M))
+        if on_board and task.contact_normal_force() > self.CONTACT_N:
+            self._sync_touching()
+            return
+        wiping = self.phase in ("descend", "wipe", "revisit", "lift")
+        lifted = tcp[2] - float(task.surface_height_at(tcp[:2])) > self.LIFTED_M
+        if self.phase == "tare":
+            if np.linalg.norm(robot.target_pos - self._above_next()) > 0.002:
+                self._restart_approach()  # moved before the tare was taken
+        elif wiping and (not on_board or tcp[2] > self.hover_z + 0.01):
+            self._restart_approach()
+        elif wiping and lifted and self._distance_to_stroke(robot.target_pos[:2]) > self.FAR_M:
+            self._restart_approach()
+        elif self.phase in ("wipe", "revisit", "lift") and lifted:
+            self.phase, self._touch = "descend", None
+
+    def _sync_touching(self) -> None:
+        """The felt is on the board: wipe on from the commanded height."""
+        robot = self.task.robot
+        if self.phase == "descend":
+            return  # the expert's own touch-down
+        if self.phase not in ("wipe", "revisit"):
+            if self.tare_steps < 2:
+                sensor = self.task.sensor
+                self.tare = np.mean(sensor.measured_window() - sensor.true_window(), axis=0)
+                self.tare_steps = 2
+            tcp, _ = robot.tcp_pose()
+            compliance = (
+                1.0 / robot.gains.translational_stiffness
+                + 1.0 / FELT_CONTACT_STIFFNESS
+                + self.task.compliance_at(tcp)
+            )
+            self.gain = float(np.clip(self.gain_fraction * compliance, 2e-5, 3e-4))
+            self.phase = "wipe" if self.wp_index < self.n_lane_waypoints else "revisit"
+        self.z_cmd = float(robot.target_pos[2])
+
+    def _restart_approach(self) -> None:
+        """Back to the approach (then tare and descend), to the current stroke's start."""
+        self.phase, self.tare_steps, self._touch = "approach", 0, None
+        self.wp_index -= self.wp_index % 2
+
+    def _skip_wiped_strokes(self) -> None:
+        """Move :attr:`wp_index` past the strokes with no unerased mark under them."""
+        task = self.task
+        remaining = task.mark_pos[~task.erased, :2]
+        while self.wp_index < len(self.waypoints):
+            first = self.wp_index - self.wp_index % 2
+            start, end = self.waypoints[first], self.waypoints[first + 1]
+            lo, hi = min(start[0], end[0]), max(start[0], end[0])
+            under = (np.abs(remaining[:, 1] - start[1]) <= ERASER_HALF[0] + 0.002) & (
+                (remaining[:, 0] >= lo - ERASER_HALF[1]) & (remaining[:, 0] <= hi + ERASER_HALF[1])
+            )
+            if under.any():
+                return
+            self.wp_index = first + 2
+
+    def _next_xy(self) -> np.ndarray:
+        """The current waypoint, else the nearest remaining mark, else the board centre."""
+        task = self.task
+        if self.wp_index < len(self.waypoints):
+            return self.waypoints[self.wp_index]
+        remaining = task.mark_pos[~task.erased, :2]
+        if len(remaining) == 0:
+            return task.board_xy
+        pos = task.robot.target_pos[:2]
+        return remaining[np.argmin(np.linalg.norm(remaining - pos, axis=1))]
+
+    def _above_next(self) -> np.ndarray:
+        xy = self._next_xy()
+        return np.array([xy[0], xy[1], self.hover_z])
+
+    def _distance_to_stroke(self, xy: np.ndarray) -> float:
+        """Lateral distance from ``xy`` to the current stroke (segment of its two waypoints)."""
+        if self.wp_index >= len(self.waypoints):
+            return float(np.linalg.norm(xy - self._next_xy()))
+        first = self.wp_index - self.wp_index % 2
+        a, b = self.waypoints[first], self.waypoints[first + 1]
+        ab = b - a
+        t = float(np.clip(np.dot(xy - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
+        return float(np.linalg.norm(xy - (a + t * ab)))
+
     def act(self, obs: dict) -> np.ndarray:
+        if self.shadow:
+            self.sync()
         task: CleanWhiteboardTask = self.task
         if self.phase in ("wipe", "revisit") and task.is_success():
             self.phase = "lift"
@@ -491,6 +602,8 @@ class CleanWhiteboardExpert(Expert):
         tcp, _ = robot.tcp_pose()
         first = self.waypoints[0] if self.waypoints else self.task.board_xy
         above = np.array([first[0], first[1], self.hover_z])
+        if self.shadow:  # the current stroke: the approach may start again mid-episode
+            above = self._above_next()
         action = self.move_toward(above, self.speed)
         if np.linalg.norm(robot.target_pos - above) < 0.002 and np.linalg.norm(tcp - above) < 0.004:
             self.phase = "tare" if self.use_force else "descend"
