@@ -11,9 +11,13 @@ from fdvla_gym.spec import TASK_NAMES
 
 def test_smoke_benchmark_writes_all_tables_json_and_chart(smoke_benchmark):
     out, summary = smoke_benchmark
-    learned = [a for a in summary["agents"] if a not in ("scripted", "scripted_blind", "random")]
+    learned = [
+        a
+        for a in summary["agents"]
+        if a not in ("scripted", "scripted_proprioceptive", "scripted_blind", "random")
+    ]
     assert len(summary["activity"]["trained"]) == len(TASK_NAMES) * len(learned)
-    references = {"scripted", "scripted_blind", "random"}
+    references = {"scripted", "scripted_proprioceptive", "scripted_blind", "random"}
     assert summary["failures"] == [] and set(summary["agents"]) - set(learned) == references
     md = (out / "benchmark.md").read_text()
     for heading in (

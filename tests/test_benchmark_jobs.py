@@ -37,10 +37,11 @@ def test_reference_rows_appear_with_their_rates(small_run):
     out, summary = small_run
     assert summary["failures"] == []
     rows = {r["agent"]: r for r in summary["tables"]["reference"]}
-    assert list(rows) == ["scripted", "scripted_blind", "random"]
+    assert list(rows) == ["scripted", "scripted_proprioceptive", "scripted_blind", "random"]
     md = _tables(out)
     for label, agent in (("scripted force expert", "scripted"),
-                         ("strongest force-blind expert", "scripted_blind"), ("random", "random")):  # fmt: skip
+                         ("proprioceptive expert", "scripted_proprioceptive"),
+                         ("vision-only expert", "scripted_blind"), ("random", "random")):  # fmt: skip
         cell = rows[agent]["cells"]["PressButton"]
         raw = json.loads(
             (out / "cells" / f"eval__{agent}__PressButton__default__s0.json").read_text()
@@ -51,10 +52,11 @@ def test_reference_rows_appear_with_their_rates(small_run):
         # same evaluation seeds as the learned agent: the comparisons are paired
         fd = json.loads((out / "cells" / "eval__fdvla__PressButton__default__s0.json").read_text())
         assert [r["seed"] for r in raw["per_episode"]] == [r["seed"] for r in fd["per_episode"]]
-    assert (
-        "| force expert − force-blind expert |" in md
-        and "| fdvla − strongest force-blind expert |" in md
-    )
+    # the ladder's adjacent rungs, and fdvla against the two force-blind experts
+    for diff in ("force expert − proprioceptive expert", "proprioceptive expert − vision-only "
+                 "expert", "vision-only expert − random", "fdvla − proprioceptive expert",
+                 "fdvla − vision-only expert"):  # fmt: skip
+        assert f"| {diff} |" in md
     # the learned agent's row names its parameter count and the FDM's share of it
     assert "| fdvla | 0." in md and " M (FDM " in md
 
@@ -84,7 +86,8 @@ def test_a_failing_cell_is_reported_and_the_others_are_kept(small_run, tmp_path)
     assert [f["job"] for f in summary["failures"]] == ["agent__fdvla__PressButton__s0"]
     assert "neither a checkpoint directory" in summary["failures"][0]["error"]
     assert sorted(summary["activity"]["evaluated"]) == [
-        f"{a}/PressButton/default/s0" for a in ("random", "scripted", "scripted_blind")
+        f"{a}/PressButton/default/s0"
+        for a in ("random", "scripted", "scripted_blind", "scripted_proprioceptive")
     ]
     md = (copy / "benchmark.md").read_text()
     assert "## Failed cells" in md and "`agent__fdvla__PressButton__s0`" in md
@@ -180,9 +183,12 @@ def test_scripted_agent_takes_a_strategy_and_the_blind_one_reads_no_force():
     env = gym.make("fdvla_gym/PressButton-v1", obs_mode="state")
     assert agents.make("scripted", env=env).strategy == "force"
     assert agents.make("scripted_blind", env=env).strategy == "blind"
+    assert agents.make("scripted_proprioceptive", env=env).strategy == "proprioceptive"
     assert agents.make("scripted", env=env, use_force=False).strategy == "blind"
     assert agents.make("scripted", env=env, strategy="deep_press").strategy == "deep_press"
-    with pytest.raises(ValueError, match="unknown expert strategy 'nope'.*valid: force, blind"):
+    with pytest.raises(
+        ValueError, match="unknown expert strategy 'nope'.*valid: force, proprioceptive, blind"
+    ):
         agents.make("scripted", env=env, strategy="nope")
     env.close()
     actions = {}

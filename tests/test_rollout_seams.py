@@ -56,7 +56,7 @@ def test_episode_log_and_video_recorder_are_plain_subscribers(tmp_path):
 
 def test_privileged_agents_come_from_the_registry():
     privileged = {n for n in agents.available() if agents.info(n).privileged}
-    assert privileged == {"scripted", "scripted_blind"}
+    assert privileged == {"scripted", "scripted_proprioceptive", "scripted_blind"}
     assert all(is_privileged(n) for n in privileged)
     assert not is_privileged("random") and not is_privileged("no_such_agent")
     with pytest.raises(ValueError, match="neither a checkpoint directory nor a registered agent"):

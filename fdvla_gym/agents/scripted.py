@@ -20,9 +20,10 @@ class ScriptedAgent:
     the env it is given, so ``requires`` names ``privileged:env`` and it must be built with
     ``agents.make("scripted", env=env)``; call :meth:`reset` after every ``env.reset``.
 
-    Registered twice: ``scripted`` is the force expert (``strategy="force"``) and
-    ``scripted_blind`` the strongest force-blind expert (``strategy="blind"``): the benchmark's
-    reference rows, saying what a perfect user of force and a perfect blind one achieve.
+    Registered three times, the benchmark's reference ladder: ``scripted`` is the force expert
+    (``strategy="force"``), ``scripted_proprioceptive`` senses contact from the encoders and its
+    own commands (``strategy="proprioceptive"``), ``scripted_blind`` the vision-only expert
+    (``strategy="blind"``: visible geometry and a look-and-retry, no contact sensing).
 
     Args:
         env: the (possibly wrapped) fdvla_gym env to act in.
@@ -68,8 +69,8 @@ class ScriptedAgent:
 
 
 class BlindScriptedAgent(ScriptedAgent):
-    """:class:`ScriptedAgent` with ``strategy="blind"`` by default: the strongest force-blind
-    expert (true visible geometry and encoder positions, no force, torque or deformation)."""
+    """:class:`ScriptedAgent` with ``strategy="blind"`` by default: the vision-only expert (true
+    visible geometry and encoder positions, no force, torque, deformation or deflection)."""
 
     name = "scripted_blind"
 
@@ -79,8 +80,25 @@ class BlindScriptedAgent(ScriptedAgent):
         super().__init__(env, strategy=strategy, use_force=use_force)
 
 
+class ProprioceptiveScriptedAgent(ScriptedAgent):
+    """:class:`ScriptedAgent` with ``strategy="proprioceptive"``: contact sensed from the encoders
+    and the own commands (the impedance controller's deflection, stalls), what the vision-only
+    expert sees, no F/T sensor, no joint torques, no hidden parameter (each task's expert
+    docstring says what it reads)."""
+
+    name = "scripted_proprioceptive"
+
+    def __init__(
+        self,
+        env: gym.Env | None = None,
+        strategy: str = "proprioceptive",
+        use_force: bool | None = None,
+    ) -> None:
+        super().__init__(env, strategy=strategy, use_force=use_force)
+
+
 # the registered agents that must be built with the env they act in
-PRIVILEGED_AGENTS: tuple[str, ...] = ("scripted", "scripted_blind")
+PRIVILEGED_AGENTS: tuple[str, ...] = ("scripted", "scripted_proprioceptive", "scripted_blind")
 
 
 class RandomAgent:
@@ -111,9 +129,18 @@ register_agent(
     sensor_free=False,  # it reads the F/T sensor through the env
 )
 register_agent(
+    "scripted_proprioceptive",
+    ProprioceptiveScriptedAgent,
+    description="the task's proprioceptive scripted expert: contact from encoders and commands",
+    kind="scripted",
+    requires=ProprioceptiveScriptedAgent.requires,
+    privileged=True,
+    sensor_free=True,
+)
+register_agent(
     "scripted_blind",
     BlindScriptedAgent,
-    description="the task's strongest force-blind scripted expert (privileged state)",
+    description="the task's vision-only scripted expert (geometry, look-and-retry, no contact sensing)",
     kind="scripted",
     requires=BlindScriptedAgent.requires,
     privileged=True,

@@ -3,7 +3,8 @@
 For every task it collects the demos it lacks, trains every agent it needs on every training
 seed of the preset, evaluates each (agent x task x mode x seed) cell on the preset's fixed
 evaluation seeds (the same for every agent, so comparisons are paired), evaluates the reference
-rows (scripted force expert, strongest force-blind expert, random) on the same seeds, and writes
+rows (the information ladder: scripted force, proprioceptive and vision-only experts, random) on
+the same seeds, and writes
 ``benchmark.md`` (reference, main, ablation and generalisation tables with seed-aggregated
 cells, 95% intervals, paired differences, parameter counts, force-token tracking),
 ``benchmark.json`` and a grouped bar chart ``benchmark.png``. Finished steps are kept on disk

@@ -18,10 +18,13 @@ ABLATION: tuple[tuple[str, str], ...] = (
     ("FDM w/ force token", "fdvla_force_token"),
     ("FDM w/ learnable token", "fdvla"),
 )
-# what 100 % and 0 % mean on a task: nothing is trained, every agent's evaluation seeds
+# the information ladder: what each kind of information allows a careful scripted strategy
+# (F/T sensor; proprioception: encoders and own commands; vision geometry with a look-and-retry,
+# no contact sensing; nothing). Nothing is trained; every agent's evaluation seeds
 REFERENCE_AGENTS: tuple[tuple[str, str], ...] = (
     ("scripted force expert", "scripted"),
-    ("strongest force-blind expert", "scripted_blind"),
+    ("proprioceptive expert", "scripted_proprioceptive"),
+    ("vision-only expert", "scripted_blind"),
     ("random", "random"),
 )
 GENERALISATION_MODES: tuple[str, ...] = ("novel_background", "visual_perturbation")

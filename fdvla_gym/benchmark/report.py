@@ -231,18 +231,20 @@ def build_tables(out: Outcomes, tasks: list[str], cfg: BenchmarkPreset) -> dict[
 
 
 def build_comparisons(out: Outcomes, tasks: list[str], cfg: BenchmarkPreset) -> dict[str, list]:
-    """Paired differences: FD-VLA minus each baseline (and minus the strongest force-blind
-    expert), each ablation row minus the one above it, the force expert minus the blind one."""
-    from fdvla_gym.benchmark.protocol import ABLATION, MAIN_AGENTS
+    """Paired differences: FD-VLA minus each baseline (and minus the proprioceptive and the
+    vision-only expert), each ablation row minus the one above it, each rung of the reference
+    ladder minus the one below it."""
+    from fdvla_gym.benchmark.protocol import ABLATION, MAIN_AGENTS, REFERENCE_AGENTS
 
     def cmp(label: str, a: str, b: str) -> dict[str, Any]:
         return comparison(out, label, a, b, tasks, cfg.bootstrap)
 
     main = [cmp(f"fdvla − {b}", "fdvla", b) for b in MAIN_AGENTS if b != "fdvla"]
-    main.append(cmp("fdvla − strongest force-blind expert", "fdvla", "scripted_blind"))
+    main += [cmp(f"fdvla − {label}", "fdvla", a) for label, a in REFERENCE_AGENTS[1:3]]
     ablation = [cmp(f"{label} − {above}", a, b)
                 for (above, b), (label, a) in zip(ABLATION, ABLATION[1:])]  # fmt: skip
-    reference = [cmp("force expert − force-blind expert", "scripted", "scripted_blind")]
+    ladder = [(label.removeprefix("scripted "), a) for label, a in REFERENCE_AGENTS]
+    reference = [cmp(f"{hi} − {lo}", a, b) for (hi, a), (lo, b) in zip(ladder, ladder[1:])]
     return {"main": main, "ablation": ablation, "reference": reference}
 
 

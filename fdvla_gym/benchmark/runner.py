@@ -42,7 +42,8 @@ AGENT_GROUPS["all"] = (*AGENT_GROUPS["reference"], *AGENT_GROUPS["learned"])
 CPU_COST = {"train_min": {"dp3": 48.0, "pi0": 20.0, "pi0_force": 22.0, "smolvla": 8.0,
                           "smolvla_force": 8.0, "fdvla": 11.0, "fdvla_force_token": 10.0},
             "train_min_vla": 10.0,
-            "episode_s": {"dp3": 4.7, "scripted": 0.15, "scripted_blind": 0.2, "random": 0.2},
+            "episode_s": {"dp3": 4.7, "scripted": 0.15, "scripted_proprioceptive": 0.2,
+                          "scripted_blind": 0.2, "random": 0.2},
             "episode_s_vla": 1.5, "cell_s": 10.0, "collect_min": 2.0}  # fmt: skip
 
 
@@ -119,8 +120,8 @@ def banner(preset: str, agents: list[str], tasks: list[str], jobs: int) -> str:
                 "10 training steps): its rates say nothing about the methods")  # fmt: skip
     elif set(agents) <= set(AGENT_GROUPS["reference"]):
         minutes = expected_minutes(cfg, tasks, agents, jobs)
-        what = (f"preset {preset}, reference rows only (scripted force expert, strongest "
-                f"force-blind expert, random) on the {cfg.episodes} shared evaluation seeds per "
+        what = (f"preset {preset}, reference rows only (scripted force, proprioceptive and "
+                f"vision-only experts, random) on the {cfg.episodes} shared evaluation seeds per "
                 f"task, {_duration(max(minutes, 1))} with --jobs {jobs}")  # fmt: skip
     elif preset == "cpu":
         minutes = expected_minutes(cfg, tasks, agents, jobs)

@@ -324,8 +324,8 @@ class ContactRichEnv(gym.Env):
     ):
         """The task's scripted expert (privileged state). Call after :meth:`reset`.
 
-        ``strategy``: one of ``task.expert_strategies`` (``"force"``, ``"blind"`` = the strongest
-        force-blind expert, then the task's simple blind ones). ``use_force=False`` is an alias
+        ``strategy``: one of ``task.expert_strategies`` (``"force"``, ``"proprioceptive"``,
+        ``"blind"`` = the vision-only expert, then the task's simple blind ones). ``use_force=False`` is an alias
         of ``strategy="blind"``. ``shadow``: the expert labels states something else brought
         the arm to (:meth:`Expert.sync` before every action; the data engine's labeller).
         """

@@ -31,8 +31,9 @@ class Task(ABC):
     name: str = ""
     instruction: str = ""
     tool: str = ""
-    # expert strategies of make_expert: "force" (reads the F/T sensor), "blind" (the strongest
-    # force-blind expert), then the task's simple blind strategies
+    # expert strategies of make_expert: "force" (reads the F/T sensor), "proprioceptive" where a
+    # task has it (contact from the encoders and the own commands), "blind" (vision-only: no
+    # contact sensing), then the task's simple blind strategies
     expert_strategies: tuple[str, ...] = ("force", "blind")
 
     def __init__(self) -> None:
@@ -76,7 +77,9 @@ class Task(ABC):
     def make_expert(self, rng: np.random.Generator, strategy: str = "force") -> Expert:
         """Scripted expert, one of :attr:`expert_strategies`.
 
-        ``"force"`` reads the F/T sensor. ``"blind"`` is the strongest force-blind expert: it
+        ``"force"`` reads the F/T sensor. ``"proprioceptive"`` senses contact from the encoders
+        and its own commands (the impedance deflection, stalls), no F/T, torque or hidden
+        parameter. ``"blind"`` is the vision-only expert: it
         gets what the cameras and joint encoders could give (the true visible geometry, the
         measured TCP pose) but no force, torque or contact deformation, and it does not
         difference its commanded reference against the measured TCP (with the known impedance
