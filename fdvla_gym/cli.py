@@ -337,9 +337,9 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--obs-mode", default="rgb", choices=TableChoices(_collect_obs_modes),
                    metavar="MODE", help="%(choices)s; pointcloud also stores DP3's point clouds")  # fmt: skip
     p.add_argument("--noise", type=UNIT_FLOAT, default=0.0,
-                   help="DART: execute the expert's action plus N(0, s^2) on dx, dy, dz with s ~ "
-                        "U(0, NOISE) per episode (action units, 1.0 = 15 mm per step) and record "
-                        "the clean action (default 0: the expert alone)")  # fmt: skip
+                   help="DART: while the expert approaches, execute its action plus N(0, s^2) on "
+                        "dx, dy, dz with s ~ U(0, NOISE) per episode (action units, 1.0 = 15 mm "
+                        "per step) and record the clean action (default 0: the expert alone)")  # fmt: skip
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_collect)
 

@@ -170,3 +170,7 @@ class ExpertPolicy:
         if self._expert is None:
             raise RuntimeError("ExpertPolicy.act before reset")
         return np.asarray(self._expert.act(obs), dtype=np.float32)
+
+    def expert_phase(self) -> str | None:
+        """The scripted expert's current phase (``"approach"``, ...), None before reset."""
+        return getattr(self._expert, "phase", None)

@@ -36,7 +36,7 @@ def test_one_round_aggregates_learner_episodes_and_trains(setup):
     by = ds.column(EXECUTED_BY_FEATURE).reshape(-1)
     start, _ = ds.episode_range(2)
     assert (by[start:] == EXECUTED_BY["learner"]).all()  # beta 0: the learner moved the arm
-    assert (by[:start] == EXECUTED_BY["noisy_expert"]).all()
+    assert set(by[:start]) == {EXECUTED_BY["expert"], EXECUTED_BY["noisy_expert"]}
     assert state["rounds"]["1"]["train"]["step"] == 3
     assert (out / "round_1" / "checkpoints").is_dir()
     # resuming a finished run records and trains nothing more

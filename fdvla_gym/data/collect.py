@@ -21,6 +21,7 @@ from fdvla_gym.data._io import INFO_PATH
 from fdvla_gym.data.engine import (
     EXECUTED_ACTION_FEATURE,
     EXECUTED_BY_FEATURE,
+    NOISY_PHASES,
     DARTPolicy,
     ShadowedPolicy,
     engine_features,
@@ -282,8 +283,8 @@ def collect(
             observation has one (``obs_mode="pointcloud"``).
         env_factory: ``env_factory(env_id, **make_kwargs) -> env`` (default
             :func:`fdvla_gym.agent_env.make_env`, i.e. ``gym.make``).
-        noise: DART (:class:`fdvla_gym.data.engine.DARTPolicy`): ``> 0`` executes the expert's
-            action plus Gaussian noise on ``dx, dy, dz`` whose std is drawn per episode from
+        noise: DART (:class:`fdvla_gym.data.engine.DARTPolicy`): ``> 0`` executes, while the
+            expert approaches, its action plus Gaussian noise on ``dx, dy, dz``, std drawn per episode from
             ``U(0, noise)`` (action units: 1.0 = the largest step, 15 mm), records the clean
             action as ``action`` and adds the engine's per-frame ``complementary_info.*``
             features. ``0`` (default): the expert alone, no extra features.
@@ -317,7 +318,7 @@ def collect(
     env = (env_factory or make_env)(env_id, **make_kwargs)
     extra_info = {"env_id": env_id, "task": name, "appearance": appearance, "obs_mode": obs_mode,
                   "force_sensor": force_sensor, "joint_torque": joint_torque,
-                  "dart_noise": float(noise)}  # fmt: skip
+                  "dart_noise": float(noise), "dart_phases": list(NOISY_PHASES)}  # fmt: skip
     attempts = max(10, 3 * needed) if max_attempts is None else max_attempts
     if next_seed + attempts > DEMO_SEED_LIMIT:  # demonstrations never use an evaluation seed
         attempts = DEMO_SEED_LIMIT - next_seed

@@ -12,8 +12,8 @@ Two executors (both :class:`~fdvla_gym.rollout.Policy`, so :func:`~fdvla_gym.rol
 drives them like any agent):
 
 - :class:`DARTPolicy` (Laskey et al. 2017, "DART: Noise Injection for Robust Imitation
-  Learning"): execute the expert's action plus Gaussian noise on ``dx, dy, dz``, record the clean
-  action. The noise is in action units (``1.0`` = the env's largest step, 15 mm); each episode
+  Learning"): while the expert approaches the part, execute its action plus Gaussian noise on
+  ``dx, dy, dz``, record the clean action. The noise is in action units (``1.0`` = the env's largest step, 15 mm); each episode
   draws its own scale uniformly from ``[0, noise]`` (the schedule), so a dataset holds clean and
   strongly perturbed episodes alike, and the noise stream is seeded by the episode's seed.
 - :class:`DAggerPolicy` (Ross et al. 2011): execute a trained learner, or with probability
@@ -40,6 +40,11 @@ EXECUTED_BY_FEATURE = "complementary_info.executed_by"
 EXECUTED_BY: dict[str, int] = {"expert": 0, "noisy_expert": 1, "learner": 2}
 # the components DART perturbs: the translation of the target (dx, dy, dz)
 NOISE_DIMS = slice(0, 3)
+# DART perturbs the expert's approach only (its phase "approach": in free space, toward the
+# part): noise in or near contact is not a learner's error but a blow (a 1.5 mm jolt of the stiff
+# arm's target is ~12 N) that trips the experts' contact logic (InsertPlug at noise 0.1 with
+# noise everywhere: 11/30 episodes succeed, 14 protective stops; PressButton 20/30)
+NOISY_PHASES: tuple[str, ...] = ("approach",)
 _DART_STREAM = 0xDA27  # keeps the noise stream apart from every other use of the episode seed
 
 
@@ -87,7 +92,8 @@ class ShadowedPolicy:
 
 
 class DARTPolicy(ShadowedPolicy):
-    """The expert's action plus ``N(0, s^2)`` on ``dx, dy, dz``, ``s ~ U(0, noise)`` per episode.
+    """The expert's action plus ``N(0, s^2)`` on ``dx, dy, dz``, ``s ~ U(0, noise)`` per episode,
+    while the expert approaches the part (its phase in :data:`NOISY_PHASES`).
 
     ``noise`` is in action units (a fraction of the largest step); ``0`` executes the expert.
     """
@@ -107,10 +113,10 @@ class DARTPolicy(ShadowedPolicy):
         self.episode_info = {"noise_scale": self.scale}
 
     def execute(self, obs: Mapping[str, Any], label: np.ndarray) -> tuple[np.ndarray, int]:
-        if self.scale == 0.0:
+        if self.scale == 0.0 or self.shadow.expert_phase() not in NOISY_PHASES:
             return label, EXECUTED_BY["expert"]
         executed = np.array(label, dtype=np.float64)
-        executed[NOISE_DIMS] += self._rng.normal(0.0, self.scale, size=3)
+        executed[NOISE_DIMS] += self._rng.normal(0.0, self.scale, size=len(executed[NOISE_DIMS]))
         return np.clip(executed, -1.0, 1.0), EXECUTED_BY["noisy_expert"]
 
 

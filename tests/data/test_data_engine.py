@@ -35,10 +35,15 @@ def test_dart_labels_are_the_expert_on_the_states_the_noise_reached(dart_dataset
     by = ds.column(EXECUTED_BY_FEATURE)
     start, end = ds.episode_range(0)
     seed = int(ds.episodes["seed"][0])
-    assert (by[start:end] == EXECUTED_BY["noisy_expert"]).all()
+    by = by[start:end].reshape(-1)
+    noisy = by == EXECUTED_BY["noisy_expert"]
+    # the approach is perturbed, the contact phases are not
+    assert noisy[:5].all() and not noisy[-5:].any() and set(by) <= {0, 1}
     # the noise moved the arm: executed translations differ from the labels, rotations do not
-    assert np.abs(executed[start:end, :3] - labels[start:end, :3]).mean() > 1e-3
-    np.testing.assert_array_equal(executed[start:end, 3:], labels[start:end, 3:])
+    ex, lab = executed[start:end], labels[start:end]
+    assert np.abs(ex[noisy, :3] - lab[noisy, :3]).min(axis=1).max() > 1e-3
+    np.testing.assert_array_equal(ex[~noisy], lab[~noisy])
+    np.testing.assert_array_equal(ex[:, 3:], lab[:, 3:])
     env = make_env(ENV_ID, obs_mode="rgb", image_size=32)
     try:
         obs, _ = env.reset(seed=seed)
@@ -56,6 +61,7 @@ def test_dart_records_each_episodes_noise_scale_and_the_setting(dart_dataset):
     scales = [float(s) for s in ds.episodes["noise_scale"]]
     assert all(0.0 <= s <= 0.1 for s in scales) and len(set(scales)) == 2
     assert ds.info["fdvla_gym"]["dart_noise"] == 0.1
+    assert ds.info["fdvla_gym"]["dart_phases"] == ["approach"]
 
 
 def test_resuming_with_another_noise_is_refused(dart_dataset):
