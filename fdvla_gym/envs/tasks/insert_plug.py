@@ -57,7 +57,9 @@ class InsertPlugTask(Task):
     tool = "plug"
     # "blind" (the strongest force-blind strategy) is the plunge: on the calibration seeds 0-39 it
     # succeeds 10/40 where the encoder-only spiral ("blind_spiral") succeeds 0/40
-    expert_strategies = ("force", "blind", "blind_spiral")
+    # "proprioceptive": the force strategy with the impedance controller's deflection as its
+    # force estimate (no F/T, no joint torques)
+    expert_strategies = ("force", "proprioceptive", "blind", "blind_spiral")
 
     def build_scene(self) -> None:
         wall = SOCKET_HALF - HOLE_HALF
@@ -214,10 +216,23 @@ class InsertPlugExpert(Expert):
     height and detect the hole from the measured TCP height (encoder proprioception), then push
     to a fixed depth below the estimated hole bottom and hold (it seated the plug in none of
     the 40 calibration episodes, seeds 0-39).
+
+    ``proprioceptive`` (no F/T sensor, no joint torques, no hidden parameter): the force
+    strategy with every force it reads estimated from the impedance controller's deflection,
+    ``K * (tcp - target)``: ``K`` the controller's public translational stiffness
+    (``robot.gains``), ``tcp`` the measured TCP position (joint encoders, ``robot.tcp_pose()``),
+    ``target`` its own last command (``robot.target_pos``). The push (z) and the lateral force
+    (x, y) are tared on the free-air deflection once the TCP has come to rest above the socket
+    (< 0.05 mm per step); contact is called only once the descent has gone on at one speed for
+    :attr:`STEADY_STEPS` steps (a command that changes speed makes the arm lag by a few
+    newtons' worth). Besides that it reads what every strategy reads: the vision-grade socket
+    estimate (:meth:`estimate`). Calibrated on the training seeds 0-99: 99/100 (one protective
+    stop).
     """
 
     BLIND_SEARCH_DEPTH_M = 0.003  # below the estimated rim
     BLIND_PUSH_M = 0.003  # below the estimated hole bottom
+    STEADY_STEPS = 3  # proprioceptive: descent steps at one speed before contact is called
 
     def reset(self) -> None:
         rng = self.rng
@@ -236,6 +251,9 @@ class InsertPlugExpert(Expert):
         self.seat_n = rng.uniform(5.0, 7.0)
         self.theta = 0.0
         self.baseline = 0.0
+        self.lateral_tare = np.zeros(2)  # proprioceptive: the free-air lateral deflection
+        self.steady_steps, self.last_rate = 0, 0.0  # proprioceptive: the descent's speed
+        self._last_tcp = np.zeros(3)  # proprioceptive: the settle's last TCP position
         self.tare_steps = 0
         self.contact_z = 0.0
         self.search_z = 0.0
@@ -253,11 +271,36 @@ class InsertPlugExpert(Expert):
 
     def lateral_force(self) -> np.ndarray:
         """(2,) measured lateral force on the tool in the world frame [N]."""
+        if self.strategy == "proprioceptive":
+            return self.deflection_force()[:2] - self.lateral_tare
         wrench = self.task.sensor.measured_window()[-12:, :3].mean(axis=0)
         return (self.task.robot.tool_frame_rotation() @ wrench)[:2]
 
+    @property
+    def feels_contact(self) -> bool:
+        """The strategy senses contact: from the F/T sensor or from the arm's deflection."""
+        return self.use_force or self.strategy == "proprioceptive"
+
+    def deflection_force(self) -> np.ndarray:
+        """(3,) force on the tool estimated from the encoders and the own command [N]:
+        ``K * (tcp - target)`` (``K`` the controller's public translational stiffness)."""
+        robot = self.task.robot
+        tcp, _ = robot.tcp_pose()
+        return robot.gains.translational_stiffness * (tcp - robot.target_pos)
+
+    def _still(self, tcp: np.ndarray) -> bool:
+        """Proprioceptive: the TCP has come to rest (< 0.05 mm since the last step), so that
+        the tare is the free-air deflection, not the approach's lag; other strategies: True."""
+        if self.strategy != "proprioceptive":
+            return True
+        moved = float(np.linalg.norm(tcp - self._last_tcp))
+        self._last_tcp = tcp.copy()
+        return moved < 5e-5
+
     def push_force(self) -> float:
         """Measured downward push on the surface (N, > 0 pushing), tare removed."""
+        if self.strategy == "proprioceptive":
+            return float(self.deflection_force()[2] - self.baseline)
         return float(-self.task.sensor.measured_window()[-12:, 2].mean()) - self.baseline
 
     # shadow labelling (:meth:`sync`): the commanded TCP this far from the estimate, or this
@@ -411,12 +454,14 @@ class InsertPlugExpert(Expert):
         elif phase == "settle":  # let the arm settle; with force, zero the sensor (drift bias)
             action = self.move_toward(above, self.speed)
             self.tare_steps += 1
-            if self.tare_steps >= 3:
+            if self.tare_steps >= 3 and self._still(tcp):
                 if self.use_force:
                     self.baseline = float(-self.task.sensor.measured_window()[:, 2].mean())
-                self.phase = {"force": "descend", "blind_spiral": "blind_descend"}.get(
-                    self.strategy, "plunge"
-                )
+                elif self.strategy == "proprioceptive":  # the free-air deflection (sag)
+                    tare = self.deflection_force()
+                    self.baseline, self.lateral_tare = float(tare[2]), tare[:2].copy()
+                feel = "descend" if self.feels_contact else "plunge"
+                self.phase = {"blind_spiral": "blind_descend"}.get(self.strategy, feel)
         elif phase == "plunge":
             goal = np.array([est_xy[0], est_xy[1], est_top - HOLE_DEPTH_M - self.BLIND_PUSH_M])
             action = self.move_toward(goal, 0.002)
@@ -448,7 +493,12 @@ class InsertPlugExpert(Expert):
         rate = 0.002 if self.task.robot.target_pos[2] > est_top + 0.01 else 0.0004
         goal = np.array([est_xy[0], est_xy[1], est_top - HOLE_DEPTH_M - 0.02])
         action = self.move_toward(goal, rate)
-        if self.push_force() > self.contact_n:
+        # proprioceptive: the arm lags a command that changed speed (a few newtons of
+        # deflection without contact); call contact only once the descent's speed is steady
+        self.steady_steps = self.steady_steps + 1 if rate == self.last_rate else 0
+        self.last_rate = rate
+        steady = self.use_force or self.steady_steps >= self.STEADY_STEPS
+        if steady and self.push_force() > self.contact_n:
             self.contact_z = float(tcp[2])
             self.search_z = float(self.task.robot.target_pos[2])
             if self.contact_z < est_top - 0.01:  # went straight into the hole: seat it
@@ -460,7 +510,7 @@ class InsertPlugExpert(Expert):
 
     def _search(self, tcp) -> np.ndarray:
         drop = self.contact_z - float(tcp[2])
-        if self.use_force:
+        if self.feels_contact:
             push = self.push_force()
             # hold a light push on the rim: integral law on the target height
             self.search_z -= float(np.clip(1.2e-4 * (self.search_n - push), -5e-4, 5e-4))
@@ -470,7 +520,7 @@ class InsertPlugExpert(Expert):
         if in_hole:
             self._start_insert(tcp)
             return self.move_toward(np.array([tcp[0], tcp[1], self.push_z]), 0.01)
-        if self.use_force:  # a rim edge pushes the peg sideways: yield to it, don't advance
+        if self.feels_contact:  # a rim edge pushes the peg sideways: yield to it, don't advance
             lateral = self.lateral_force()
             if drop > 0.0015 or np.linalg.norm(lateral) > 6.0:  # sinking in: centre, no spiral
                 self.center = self.center + lateral * 1.5e-4
@@ -488,7 +538,7 @@ class InsertPlugExpert(Expert):
         return self.move_toward(np.array([xy[0], xy[1], self.search_z]), cap)
 
     def _insert(self, tcp) -> np.ndarray:
-        if not self.use_force:
+        if not self.feels_contact:
             _, est_top = self.estimate()
             self.push_z = est_top - HOLE_DEPTH_M - self.BLIND_PUSH_M
             self.phase = "hold"
