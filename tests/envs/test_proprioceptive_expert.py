@@ -5,7 +5,7 @@ import pytest
 from fdvla_gym.agent_env import make_env
 from fdvla_gym.rollout import ExpertPolicy, run_episode
 
-PROPRIOCEPTIVE_TASKS = ["PressButton", "InsertPlug"]
+PROPRIOCEPTIVE_TASKS = ["PressButton", "InsertPlug", "CleanWhiteboard"]
 
 
 class _NoSensor(Exception):

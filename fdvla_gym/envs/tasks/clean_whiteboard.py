@@ -95,7 +95,9 @@ class CleanWhiteboardTask(Task):
     # "blind" (the strongest force-blind strategy found) re-wipes the marks it sees remain at
     # other depths: 19/40 on the calibration seeds 0-39, where the constant depth
     # ("blind_constant") erases every mark on 15/40 boards
-    expert_strategies = ("force", "blind", "blind_constant", "deep_wipe")
+    # "proprioceptive": the force strategy with the impedance controller's deflection as its
+    # force estimate (no F/T, no joint torques)
+    expert_strategies = ("force", "proprioceptive", "blind", "blind_constant", "deep_wipe")
 
     def build_scene(self) -> None:
         sim = self.sim
@@ -409,6 +411,21 @@ class CleanWhiteboardExpert(Expert):
     force-blind strategy found): ``blind_constant``, but each revisit of a mark it sees remain
     presses at the next depth of :attr:`RETRY_DEPTH_OFFSETS_M` (deeper, then shallower, ...).
     ``deep_wipe``: a press depth that reaches the band even on the softest mounts.
+
+    ``proprioceptive`` (no F/T sensor, no joint torques, no hidden parameter): the force
+    strategy with the push estimated from the impedance controller's deflection,
+    ``K * (tcp_z - target_z)``: ``K`` the controller's public translational stiffness
+    (``robot.gains``), ``tcp`` the measured TCP (joint encoders, ``robot.tcp_pose()``),
+    ``target`` its own last command (``robot.target_pos``); tared on the free-air deflection
+    once the TCP rests above the first stroke (< 0.05 mm per step). Besides that it reads
+    what every strategy reads: the visible board pose and surface height, the marks'
+    positions and which of them are still there (visible). The arm lags a command that
+    changes speed, and the z deflection reads that lag as push, so: the slow feel for the
+    board starts :attr:`PROPRIO_FEEL_FROM_M` above the visible surface and contact is called
+    only after 3 steps at the feel speed; the strokes ramp their lateral speed up over
+    :attr:`PROPRIO_RAMP_STEPS` steps and brake toward each waypoint; the integral law uses the
+    estimate averaged over the last 3 steps and holds the height while the lateral step
+    changes. Calibrated on the training seeds 0-99: 100/100.
     """
 
     # below the constant blind depth, per revisit of a mark (the lane pass is the first, 0);
@@ -432,6 +449,10 @@ class CleanWhiteboardExpert(Expert):
         self.feel_speed = rng.uniform(0.0008, 0.0012)
         self.hover_z = task.surface_z + rng.uniform(0.025, 0.035)
         self.tare = np.zeros(6)
+        self._last_tcp = np.zeros(3)  # proprioceptive: the tare waits for the TCP to rest
+        self._feel_steps = 0  # proprioceptive: descent steps at the feel speed
+        self._lateral_steps: list[float] = []  # proprioceptive: the last lateral steps [m]
+        self._pushes: list[float] = []  # proprioceptive: the last push estimates [N]
         self.tare_steps = 0
         self.z_cmd = self.hover_z
         self.waypoints = self._plan_lanes(task.mark_pos[~task.erased])
@@ -472,8 +493,22 @@ class CleanWhiteboardExpert(Expert):
 
     # ------------------------------------------------------------------ control
 
+    @property
+    def feels_contact(self) -> bool:
+        """The strategy senses contact: from the F/T sensor or from the arm's deflection."""
+        return self.use_force or self.strategy == "proprioceptive"
+
+    def deflection_push(self) -> float:
+        """Push on the board [N] estimated from the encoders and the own command:
+        ``K * (tcp_z - target_z)`` (``K`` the controller's public translational stiffness)."""
+        robot = self.task.robot
+        tcp, _ = robot.tcp_pose()
+        return float(robot.gains.translational_stiffness * (tcp[2] - robot.target_pos[2]))
+
     def push_force(self) -> float:
         """Measured push (N, positive into the board) from the sensor window minus the tare."""
+        if self.strategy == "proprioceptive":
+            return self.deflection_push() - self.tare[2]
         # the newest control step (12 samples at 240 Hz): little lag, noise ~1.2 / sqrt(12) N
         window = np.asarray(self.task.sensor.measured_window(), dtype=float)[-12:]
         return float(-(window[:, 2].mean() - self.tare[2]))
@@ -606,7 +641,7 @@ class CleanWhiteboardExpert(Expert):
             above = self._above_next()
         action = self.move_toward(above, self.speed)
         if np.linalg.norm(robot.target_pos - above) < 0.002 and np.linalg.norm(tcp - above) < 0.004:
-            self.phase = "tare" if self.use_force else "descend"
+            self.phase = "tare" if self.feels_contact else "descend"
         return action
 
     def _tare(self) -> np.ndarray:
@@ -614,7 +649,14 @@ class CleanWhiteboardExpert(Expert):
         robot = self.task.robot
         action = self.move_toward(robot.target_pos, 0.0)
         self.tare_steps += 1
-        if self.tare_steps >= 2:
+        if self.strategy == "proprioceptive":  # the free-air deflection, once at rest
+            tcp, _ = robot.tcp_pose()
+            moved = float(np.linalg.norm(tcp - self._last_tcp))
+            self._last_tcp = tcp.copy()
+            if self.tare_steps >= 2 and moved < 5e-5:
+                self.tare[2] = self.deflection_push()
+                self.phase = "descend"
+        elif self.tare_steps >= 2:
             self.tare = np.asarray(self.task.sensor.measured_window(), dtype=float).mean(axis=0)
             self.phase = "descend"
         return action
@@ -624,17 +666,22 @@ class CleanWhiteboardExpert(Expert):
         shows contact. Blind: straight down to the press depth."""
         task, robot = self.task, self.task.robot
         goal = robot.target_pos.copy()
-        if not self.use_force:
+        if not self.feels_contact:
             goal[2] = self.blind_press_z
             action = self.move_toward(goal, 0.003)
             if abs(robot.target_pos[2] - goal[2]) < 1e-3:
                 self.z_cmd = self.blind_press_z
                 self.phase = "wipe"
             return action
-        near = task.surface_z + 0.005
-        goal[2] -= 0.006 if goal[2] > near else self.feel_speed
+        proprio = self.strategy == "proprioceptive"
+        near = task.surface_z + (self.PROPRIO_FEEL_FROM_M if proprio else 0.005)
+        fast = goal[2] > near
+        goal[2] -= 0.006 if fast else self.feel_speed
         action = self.move_toward(goal, 0.006)
-        push = self.push_force()
+        # proprioceptive: the arm lags a command that changed speed; trust the deflection only
+        # after a few steps at the feel speed
+        self._feel_steps = 0 if fast else self._feel_steps + 1
+        push = self.push_force() if not proprio or self._feel_steps >= 3 else 0.0
         if self._touch is None and push > 1.0:
             self._touch = (float(robot.target_pos[2]), push)
         if push > 3.0:
@@ -648,7 +695,9 @@ class CleanWhiteboardExpert(Expert):
         integral law); lift once no waypoint is left."""
         robot = self.task.robot
         tcp, _ = robot.tcp_pose()
-        if self.use_force:
+        if self.strategy == "proprioceptive":
+            self._regulate_from_deflection()
+        elif self.use_force:
             error = self.push_force() - self.force_target
             self.z_cmd += np.clip(self.gain * error, -0.001, 0.001)
         waypoint = self._current_waypoint()
@@ -660,11 +709,41 @@ class CleanWhiteboardExpert(Expert):
         action = self.move_toward(np.array([*robot.target_pos[:2], goal[2]]), 0.004)
         dist = np.linalg.norm(lateral)
         if dist > 1e-9:
-            move = lateral * min(1.0, self.wipe_speed / dist)
+            speed = self._ramped_speed(dist) if self.strategy == "proprioceptive" else None
+            move = lateral * min(1.0, (speed or self.wipe_speed) / dist)
             action[:2] = move / robot.max_translation_m
         if dist < 1e-3 and np.linalg.norm(tcp[:2] - waypoint) < 0.006:
             self.wp_index += 1
         return action
+
+    # proprioceptive: the slow feel starts this far above the visible surface (the tilt puts
+    # the board up to ~2 mm above it); the lateral speed ramps up over this many steps and
+    # slows down to this fraction of the distance left near a waypoint
+    PROPRIO_FEEL_FROM_M = 0.008
+    PROPRIO_RAMP_STEPS = 3
+    PROPRIO_BRAKE = 0.6
+
+    def _ramped_speed(self, dist: float) -> float:
+        """Proprioceptive: the lateral step, ramped up and braked so that the arm's lag (which
+        the z deflection reads as push) stays small; remembers the last steps."""
+        ramp = self.wipe_speed / self.PROPRIO_RAMP_STEPS
+        last = self._lateral_steps[-1] if self._lateral_steps else 0.0
+        speed = min(self.wipe_speed, last + ramp, max(self.PROPRIO_BRAKE * dist, 0.001))
+        self._lateral_steps = [*self._lateral_steps[-2:], min(speed, dist)]
+        return speed
+
+    def _regulate_from_deflection(self) -> None:
+        """Proprioceptive integral law: the push estimated from the deflection, averaged over
+        the last 3 steps, updates the commanded height only while the lateral step is steady
+        (a change of speed makes the arm lag, read as push)."""
+        self._pushes = [*self._pushes[-2:], self.push_force()]
+        steps = self._lateral_steps
+        if len(steps) >= 2 and max(steps) - min(steps) > self.PROPRIO_STEADY_M:
+            return
+        error = float(np.mean(self._pushes)) - self.force_target
+        self.z_cmd += np.clip(self.gain * error, -0.001, 0.001)
+
+    PROPRIO_STEADY_M = 0.0015  # lateral steps within this of each other are steady
 
     def _lift(self) -> np.ndarray:
         """Lift off and stay clear."""
