@@ -451,17 +451,8 @@ class InsertPlugExpert(Expert):
                 and np.linalg.norm(tcp - above) < 0.002
             ):
                 self.phase = "settle"
-        elif phase == "settle":  # let the arm settle; with force, zero the sensor (drift bias)
-            action = self.move_toward(above, self.speed)
-            self.tare_steps += 1
-            if self.tare_steps >= 3 and self._still(tcp):
-                if self.use_force:
-                    self.baseline = float(-self.task.sensor.measured_window()[:, 2].mean())
-                elif self.strategy == "proprioceptive":  # the free-air deflection (sag)
-                    tare = self.deflection_force()
-                    self.baseline, self.lateral_tare = float(tare[2]), tare[:2].copy()
-                feel = "descend" if self.feels_contact else "plunge"
-                self.phase = {"blind_spiral": "blind_descend"}.get(self.strategy, feel)
+        elif phase == "settle":
+            action = self._settle(above, tcp)
         elif phase == "plunge":
             goal = np.array([est_xy[0], est_xy[1], est_top - HOLE_DEPTH_M - self.BLIND_PUSH_M])
             action = self.move_toward(goal, 0.002)
@@ -487,6 +478,21 @@ class InsertPlugExpert(Expert):
         action = self.orientation_hold(action)
         if self.shadow:
             self._labelled_xy = robot.target_pos[:2] + action[:2] * robot.max_translation_m
+        return action
+
+    def _settle(self, above: np.ndarray, tcp: np.ndarray) -> np.ndarray:
+        """Let the arm settle above the socket; with force, zero the sensor (drift bias);
+        proprioceptive, once at rest, tare the free-air deflection (sag)."""
+        action = self.move_toward(above, self.speed)
+        self.tare_steps += 1
+        if self.tare_steps >= 3 and self._still(tcp):
+            if self.use_force:
+                self.baseline = float(-self.task.sensor.measured_window()[:, 2].mean())
+            elif self.strategy == "proprioceptive":
+                tare = self.deflection_force()
+                self.baseline, self.lateral_tare = float(tare[2]), tare[:2].copy()
+            feel = "descend" if self.feels_contact else "plunge"
+            self.phase = {"blind_spiral": "blind_descend"}.get(self.strategy, feel)
         return action
 
     def _descend(self, est_xy, est_top, tcp) -> np.ndarray:
