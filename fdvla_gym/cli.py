@@ -13,6 +13,7 @@ import os
 import sys
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures.process import BrokenProcessPool
+from typing import Any
 
 from fdvla_gym.spec import (
     APPEARANCE_MODES,
@@ -126,12 +127,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         **{
             k: v
-            for k in ("save_every", "keep_last", "keep_every")
+            for k in ("save_every", "keep_last", "keep_every", "batch_size", "lr")
             if (v := getattr(args, k)) is not None
         },
     )
     result.pop("agent", None)  # the live object; the checkpoint path says where it is
-    print(json.dumps(result, indent=2, default=str))
+    if os.environ.get("RANK", "0") == "0":  # torchrun / accelerate launch: rank 0 reports
+        print(json.dumps(result, indent=2, default=str))
     return 0
 
 
@@ -151,6 +153,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         videos=args.videos,
         out=args.out,
         force_tracking_episodes=args.force_tracking,
+        backend=args.backend,
+        ray=_ray_options(args),
     )
     low, high = report["wilson_95"]
     print(
@@ -178,6 +182,8 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         report_only=args.report_only,
         jobs=args.jobs,
+        backend=args.backend,
+        ray=_ray_options(args),
     )
     if summary["failures"]:
         print(f"{len(summary['failures'])} benchmark job(s) failed (the others' cells are kept; "
@@ -185,6 +191,41 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
               f"{summary['failures'][0]['error']}", file=sys.stderr)  # fmt: skip
         return 1
     return 0
+
+
+def _ray_options(args: argparse.Namespace) -> Any:
+    """The ``--backend ray`` options given (``None``: none given)."""
+    from fdvla_gym._ray import RayOptions
+
+    given = {k: getattr(args, k, None) for k in ("address", "storage", "gpus_per_training")}
+    given = {k: v for k, v in given.items() if v is not None}
+    return RayOptions(**given) if given or args.backend == "ray" else None
+
+
+def _add_backend(p: argparse.ArgumentParser, what: str, benchmark: bool = False) -> None:
+    from fdvla_gym._ray import BACKENDS, INSTALL_HINT
+
+    p.add_argument("--backend", default="local", choices=BACKENDS,
+                   help=f"local: this machine's processes; ray: {what} as Ray tasks on a cluster "
+                   f"({INSTALL_HINT})")  # fmt: skip
+    p.add_argument("--address", default=None, metavar="auto|ray://HOST:PORT",
+                   help="--backend ray: the cluster to join (default: start a local one)")  # fmt: skip
+    if benchmark:
+        p.add_argument("--storage", default=None, metavar="PATH",
+                       help="--backend ray: a directory every node sees, for demos, checkpoints "
+                       "and cells (default: --out)")  # fmt: skip
+        p.add_argument("--gpus-per-training", type=_non_negative_float, default=None, metavar="N",
+                       help="--backend ray: GPUs each training task requests (default 0: 1 CPU)")  # fmt: skip
+
+
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
@@ -377,6 +418,12 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--steps", type=POSITIVE, default=None, help="optimizer steps (default: the preset's)"
     )
+    p.add_argument("--batch-size", type=POSITIVE, default=None, metavar="B",
+                   help="samples per step and process (default: the preset's); the effective "
+                   "batch is B x the processes of torchrun / accelerate launch")  # fmt: skip
+    p.add_argument("--lr", type=float, default=None,
+                   help="peak learning rate (default: the agent's preset), used as given for "
+                   "any number of processes")  # fmt: skip
     p.add_argument("--timesteps", type=POSITIVE, default=20_000, help="env steps for RL agents")
     p.add_argument(
         "--save-every",
@@ -422,6 +469,7 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="directory for eval.json (and videos/)")
     p.add_argument("--force-tracking", type=NON_NEGATIVE, default=0, metavar="N",
                    help="force-distilling agents: N extra rollouts comparing predicted and real force tokens")  # fmt: skip
+    _add_backend(p, "episodes (--workers shards)")
     p.set_defaults(func=_cmd_eval)
 
 
@@ -447,6 +495,7 @@ def _add_benchmark(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="write the tables from finished cells; run nothing",
     )
+    _add_backend(p, "every cell (trainings before their evaluations)", benchmark=True)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_benchmark)
 
@@ -461,10 +510,12 @@ def _add_check(sub: argparse._SubParsersAction) -> None:
 
 def _expected_errors() -> tuple[type[BaseException], ...]:
     """The errors a user can cause (bad inputs, paths, locks); anything else is a bug."""
+    from fdvla_gym._ray import MissingExtraError
     from fdvla_gym.agents.base import MissingObservationKeyError
     from fdvla_gym.data.errors import DatasetLockedError
 
-    return (ValueError, OSError, MissingObservationKeyError, DatasetLockedError, BrokenProcessPool)
+    return (ValueError, OSError, MissingObservationKeyError, DatasetLockedError, BrokenProcessPool,
+            MissingExtraError)  # fmt: skip
 
 
 def one_line(err: BaseException) -> str:

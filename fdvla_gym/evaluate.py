@@ -222,16 +222,20 @@ def _check_counts(
 
 
 def _run_sharded(
-    agent: str, task: str, seeds: list[int], workers: int, kwargs: dict[str, Any]
-) -> list[dict[str, Any]]:
-    """Episodes in this process (``workers == 1``) or in spawned worker processes.
+    agent: str, task: str, seeds: list[int], workers: int, kwargs: dict[str, Any],
+    ray: Any = None,
+) -> list[dict[str, Any]]:  # fmt: skip
+    """Episodes in this process (``workers == 1``), in spawned worker processes, or (``ray``: a
+    :class:`~fdvla_gym._ray.RayOptions`) in ``workers`` Ray tasks of one CPU each.
 
     A worker's exception (e.g. a force agent in the sensor-free profile) is re-raised here as
     itself, once; the other shards are cancelled.
     """
+    shards = [seeds[i::workers] for i in range(workers) if seeds[i::workers]]
+    if ray is not None:
+        return _run_on_ray(agent, task, shards, kwargs, ray)
     if workers == 1:
         return run_episodes(agent, task, seeds, **kwargs)
-    shards = [seeds[i::workers] for i in range(workers) if seeds[i::workers]]
     with ProcessPoolExecutor(max_workers=len(shards), mp_context=get_context("spawn")) as pool:
         futures = [pool.submit(run_episodes, agent, task, shard, **kwargs) for shard in shards]
         try:
@@ -239,6 +243,27 @@ def _run_sharded(
         except BaseException:
             pool.shutdown(wait=True, cancel_futures=True)
             raise
+    return sorted(records, key=lambda r: r["seed"])
+
+
+def _run_on_ray(
+    agent: str, task: str, shards: list[list[int]], kwargs: dict[str, Any], options: Any
+) -> list[dict[str, Any]]:
+    """The shards as Ray tasks (a shard is a list of seeds; the agent a path or name): the same
+    records as local workers. A lost worker is retried (``options.max_retries``); a task's own
+    exception is re-raised here as itself."""
+    from fdvla_gym._ray import connect, task_error
+
+    ray = connect(options)
+    remote = ray.remote(run_episodes).options(num_cpus=1, max_retries=options.max_retries)
+    refs = [remote.remote(str(agent), task, shard, **kwargs) for shard in shards]
+    try:
+        records = [r for part in ray.get(refs) for r in part]
+    except Exception as err:
+        for ref in refs:
+            ray.cancel(ref, force=True)
+        _, inner = task_error(err)
+        raise inner from None
     return sorted(records, key=lambda r: r["seed"])
 
 
@@ -257,6 +282,8 @@ def evaluate(
     agent_overrides: dict | None = None,
     max_episode_steps: int | None = None,
     force_tracking_episodes: int = 0,
+    backend: str = "local",
+    ray: Any = None,
 ) -> dict[str, Any]:
     """Evaluate ``agent`` (checkpoint dir or name) on ``episodes`` fixed seeds of ``task``.
 
@@ -269,11 +296,14 @@ def evaluate(
     ``force_tracking_episodes``: for force-distilling agents, that many extra rollouts measure
     how well the predicted force token tracks the real one (see :mod:`fdvla_gym.force_tracking`);
     the summary goes into the report and the plot to ``out/force_tracking.png``.
+    ``backend="ray"``: the ``workers`` shards run as Ray tasks (``ray``: a
+    :class:`~fdvla_gym._ray.RayOptions`, default a local cluster); the same seeds and records.
     """
     from fdvla_gym.envs.registration import env_id_for
 
     env_id_for(task)  # clear error for an unknown task before any work
     _check_counts(episodes, workers, image_size, videos, force_tracking_episodes, seed_start)
+    ray = _ray_options(backend, ray)
     seeds = list(range(seed_start, seed_start + episodes))
     kwargs = dict(
         appearance=appearance,
@@ -286,7 +316,7 @@ def evaluate(
         max_episode_steps=max_episode_steps,
     )
     started = time.perf_counter()
-    records = _run_sharded(agent, task, seeds, workers, kwargs)
+    records = _run_sharded(agent, task, seeds, workers, kwargs, ray)
     protocol = {"episodes": episodes, "seed_start": seed_start, "appearance": appearance,
                 "force_sensor": force_sensor, "image_size": records[0]["image_size"],
                 "max_episode_steps": max_episode_steps}  # fmt: skip
@@ -301,6 +331,20 @@ def evaluate(
     if out is not None:
         atomic_write_json(Path(out) / "eval.json", report, indent=2)
     return report
+
+
+def _ray_options(backend: str, ray: Any) -> Any:
+    """The Ray options of ``backend`` (``None``: local); ``ValueError`` for other backends or
+    Ray options without ``backend="ray"``."""
+    from fdvla_gym._ray import BACKENDS, RayOptions
+
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose one of {list(BACKENDS)}")
+    if backend == "local":
+        if ray is not None and ray != RayOptions():
+            raise ValueError("--address needs --backend ray")
+        return None
+    return ray or RayOptions()
 
 
 def _report(

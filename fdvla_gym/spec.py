@@ -137,3 +137,9 @@ def example_observation(
         "force": rng.standard_normal((DEFAULT_FORCE_WINDOW, 6)).astype(np.float32),
         "instruction": instruction,
     }
+
+
+# a training batch's per-sample noise seeds, (B,) int64, added by the trainer
+# (fdvla_gym.train.data_order.PositionedDataset): an agent that draws training noise draws each
+# sample's from its seed, so the noise is the same however the batch is split over processes
+SAMPLE_SEED_KEY = "train.sample_seed"

@@ -92,15 +92,21 @@ def tracking_is_stale(cell: dict[str, Any]) -> bool:
     return bool(tracking) and tracking.get("code_version") != tracking_code_version()
 
 
+def _no_activity() -> dict[str, list[str]]:
+    return {"collected": [], "trained": [], "evaluated": [], "evaluated_again": [],
+            "retracked": [], "skipped": []}  # fmt: skip
+
+
 def run_job(job: dict[str, Any], ctx: dict[str, Any]) -> dict[str, list[str]]:
     """Do one job (skipping its finished steps); returns what it did, by activity.
 
     ``ctx``: ``{"preset", "out", "workers", "progress"}`` (``workers``: evaluation worker
-    processes). Raises whatever the step raises; the cells finished before stay on disk.
+    processes). A trained agent's job may name its ``"phase"``: ``"train"`` (the training cell
+    only) or ``"evaluate"`` (its evaluations, from the finished training cell; the Ray backend's
+    split); without one it does both. Raises whatever the step raises; the cells finished before
+    stay on disk.
     """
-    activity: dict[str, list[str]] = {"collected": [], "trained": [], "evaluated": [],
-                                      "evaluated_again": [], "retracked": [],
-                                      "skipped": []}  # fmt: skip
+    activity = _no_activity()
     if job["kind"] == "collect":
         if _collect(job["task"], ctx):
             activity["collected"].append(job["task"])
@@ -110,7 +116,10 @@ def run_job(job: dict[str, Any], ctx: dict[str, Any]) -> dict[str, list[str]]:
                  "parameters": {"total": 0, "trainable": 0}}  # fmt: skip
         modes = ["default"]
     else:
-        train = _train(job, ctx, activity)
+        phase = job.get("phase", "all")
+        train = _train(job, ctx, activity if phase != "evaluate" else _no_activity())
+        if phase == "train":
+            return activity
         cfg = PRESETS[ctx["preset"]]
         extra = list(GENERALISATION_MODES) if job["agent"] in cfg.generalisation_agents else []
         modes = ["default", *extra]

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from fdvla_gym._fs import atomic_write_text
+from fdvla_gym._ray import BACKENDS, RayOptions
 from fdvla_gym.benchmark import render, report
 from fdvla_gym.benchmark.jobs import job_key, reference_is_stale, run_job, run_jobs
 from fdvla_gym.benchmark.protocol import (
@@ -143,6 +144,8 @@ def run_benchmark(
     progress: bool = True,
     report_only: bool = False,
     jobs: int = 1,
+    backend: str = "local",
+    ray: RayOptions | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) the benchmark; returns the summary that ``benchmark.json`` holds.
 
@@ -151,7 +154,11 @@ def run_benchmark(
     full ``preset="cpu"`` run in the same ``out``. ``agents``: names or groups (``reference``,
     ``learned``, ``all``; ``None``: all). ``jobs``: cells run in that many processes (one torch
     thread each); a failing cell is reported in ``summary["failures"]`` (and the tables) and
-    does not stop the others. ``report_only`` writes the tables, JSON and chart from the cells
+    does not stop the others. ``backend="ray"`` runs every cell as a Ray task instead
+    (:mod:`fdvla_gym.benchmark.ray_jobs`; ``ray``: the cluster, shared storage, GPUs per training,
+    retries); the tasks write demos, checkpoints and cells under ``ray.storage`` (default ``out``),
+    and this process copies the cells into ``out`` and writes the failures, tables, JSON and
+    chart there, so ``out`` has the same layout as a local run. ``report_only`` writes the tables, JSON and chart from the cells
     finished so far and runs nothing. :class:`BenchmarkError` for an ``out`` holding cells of
     another preset or protocol, or (``report_only``) no finished cells.
     """
@@ -161,13 +168,16 @@ def run_benchmark(
         raise ValueError(f"unknown benchmark preset {preset!r}; choose one of {sorted(PRESETS)}")
     if jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {jobs}")
+    _check_backend(backend, jobs, ray)
     from fdvla_gym.envs.registration import task_name_for
 
     cfg, out = PRESETS[preset], Path(out)
     task_names = [task_name_for(t) for t in (tasks or TASK_NAMES)]
     agent_names = resolve_agents(agents)
     protocol = protocol_of(preset)
-    load_cells(out / "cells", protocol, "train")  # refuse foreign cells before any work
+    storage = Path(ray.storage) if backend == "ray" and ray and ray.storage else out
+    for root in {out, storage}:  # refuse foreign cells before any work
+        load_cells(root / "cells", protocol, "train")
     if not load_cells(out / "cells", protocol, "eval") and report_only:
         raise BenchmarkError(
             f"{out / 'cells'} holds no finished evaluation cells, nothing to report; run "
@@ -176,13 +186,23 @@ def run_benchmark(
     if progress:
         print(banner(preset, agent_names, task_names, jobs), flush=True)
     started = time.perf_counter()
-    activity = (
-        {} if report_only else _execute(cfg, preset, out, task_names, agent_names, jobs, progress)
-    )
+    run = {"jobs": jobs, "backend": backend, "ray": ray or RayOptions(), "storage": storage}
+    activity = {} if report_only else _execute(cfg, preset, out, task_names, agent_names, run,
+                                               progress)  # fmt: skip
     summary = _summarise(preset, out, task_names, agent_names, activity)
     summary["wall_time_s"] = time.perf_counter() - started
     _write_outputs(out, summary, progress)
     return summary
+
+
+def _check_backend(backend: str, jobs: int, ray: RayOptions | None) -> None:
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose one of {list(BACKENDS)}")
+    if backend == "ray" and jobs != 1:
+        raise ValueError("--jobs is the local backend's; with --backend ray the cluster's resources "
+                         "decide how many cells run at once")  # fmt: skip
+    if backend == "local" and ray is not None and ray != RayOptions():
+        raise ValueError("--address, --storage and --gpus-per-training need --backend ray")
 
 
 def _write_outputs(out: Path, summary: dict[str, Any], progress: bool) -> None:
@@ -200,35 +220,54 @@ ACTIVITIES = ("collected", "trained", "evaluated", "evaluated_again", "retracked
 
 def _execute(
     cfg: BenchmarkPreset, preset: str, out: Path, tasks: list[str], agents: list[str],
-    jobs: int, progress: bool,
+    run: dict[str, Any], progress: bool,
 ) -> dict[str, list[str]]:  # fmt: skip
     """Collect the demos the trained agents need, then run every other job; a job that needs
-    a task whose collection failed fails with that reason."""
-    ctx = {"preset": preset, "out": str(out), "workers": cfg.workers if jobs == 1 else 1,
-           "progress": progress and jobs == 1}  # fmt: skip
+    a task whose collection failed fails with that reason. ``run``: ``{"jobs", "backend",
+    "ray", "storage"}``."""
+    serial = run["jobs"] == 1 and run["backend"] == "local"
+    ctx = {"preset": preset, "out": str(run["storage"]),
+           "workers": cfg.workers if serial or run["backend"] == "ray" else 1,
+           "progress": progress and serial}  # fmt: skip
     planned = plan_jobs(cfg, tasks, agents)
     collect = [{"kind": "collect", "task": t} for t in tasks
                if any(j["kind"] == "agent" and j["task"] == t for j in planned)]  # fmt: skip
     activity: dict[str, list[str]] = {k: [] for k in ACTIVITIES}
-    done = _run_and_record(collect, ctx, jobs, out, activity, progress)
+    done = _run_and_record(collect, ctx, run, out, activity, progress)
     missing = {j["task"]: o["error"] for j, o in zip(collect, done) if not o["ok"]}
     runnable = [j for j in planned if j["kind"] == "reference" or j["task"] not in missing]
     for job in planned:
         if job not in runnable:
             _record_failure(out, job, f"no demos for {job['task']}: {missing[job['task']]}")
-    _run_and_record(runnable, ctx, jobs, out, activity, progress)
+    _run_and_record(runnable, ctx, run, out, activity, progress)
+    if run["storage"] != out:
+        _copy_cells(run["storage"], out)
     return activity
 
 
+def _copy_cells(storage: Path, out: Path) -> None:
+    """The finished cells of the shared storage, copied (atomically) into ``out/cells``."""
+    for path in sorted((storage / "cells").glob("*.json")):
+        target = out / "cells" / path.name
+        text = path.read_text()
+        if not target.is_file() or target.read_text() != text:
+            atomic_write_text(target, text)
+
+
 def _run_and_record(
-    jobs_list: list[dict], ctx: dict, jobs: int, out: Path, activity: dict, progress: bool
+    jobs_list: list[dict], ctx: dict, run: dict, out: Path, activity: dict, progress: bool
 ) -> list[dict[str, Any]]:
     def on_done(job: dict[str, Any], outcome: dict[str, Any]) -> None:
         if progress:
             state = "done" if outcome["ok"] else f"FAILED: {outcome['error']}"
             print(f"[{job_key(job)}] {state} ({outcome['wall_s']:.0f} s)", flush=True)
 
-    outcomes = run_jobs(run_job, jobs_list, ctx, jobs, on_done)
+    if run["backend"] == "ray":
+        from fdvla_gym.benchmark.ray_jobs import run_jobs_ray
+
+        outcomes = run_jobs_ray(run_job, jobs_list, ctx, run["ray"], on_done)
+    else:
+        outcomes = run_jobs(run_job, jobs_list, ctx, run["jobs"], on_done)
     for job, outcome in zip(jobs_list, outcomes):
         if outcome["ok"]:
             (out / "failures" / f"{job_key(job)}.json").unlink(missing_ok=True)

@@ -7,7 +7,9 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import Sampler
+from torch.utils.data import Dataset, Sampler
+
+from fdvla_gym.spec import SAMPLE_SEED_KEY
 
 
 class StreamSampler(Sampler[int]):
@@ -15,16 +17,21 @@ class StreamSampler(Sampler[int]):
 
     Global position k of the stream is element ``k % n`` of epoch ``k // n``'s permutation, so
     resuming at position ``step * global_batch`` reproduces the uninterrupted order exactly. With
-    several processes, process ``rank`` takes its slice of every global batch.
+    several processes, process ``rank`` takes its slice of every global batch (``batch_size`` is
+    the per-process batch), so ``world`` processes of batch B read the same samples per step as
+    one process of batch ``world * B``. ``positions``: yield ``(index, position)`` pairs (for
+    :class:`PositionedDataset`).
     """
 
     def __init__(
-        self, n: int, seed: int, start: int, batch_size: int, rank: int = 0, world: int = 1
-    ) -> None:
+        self, n: int, seed: int, start: int, batch_size: int, rank: int = 0, world: int = 1,
+        positions: bool = False,
+    ) -> None:  # fmt: skip
         if n <= 0:
             raise ValueError("the dataset is empty")
         self.n, self.seed, self.start = n, seed, start
         self.batch_size, self.rank, self.world = batch_size, rank, world
+        self.positions = positions
 
     def _perm(self, epoch: int) -> torch.Tensor:
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
@@ -41,8 +48,31 @@ class StreamSampler(Sampler[int]):
                 epoch = pos // self.n
                 if epoch != perm_epoch:
                     perm_epoch, perm = epoch, self._perm(epoch)
-                yield int(perm[pos % self.n])
+                index = int(perm[pos % self.n])
+                yield (index, pos) if self.positions else index
             k += gb
+
+
+class PositionedDataset(Dataset):
+    """``dataset`` read by ``(index, stream position)`` pairs: each sample gains
+    :data:`SAMPLE_SEED_KEY`, a seed that depends only on the run's seed and the sample's position
+    in the stream. An agent draws that sample's training noise from it, so the noise does not
+    depend on how the global batch is split over processes, nor on a resume."""
+
+    def __init__(self, dataset: Dataset, seed: int) -> None:
+        self.dataset, self.seed = dataset, int(seed)
+
+    def __len__(self) -> int:
+        return len(self.dataset)  # type: ignore[arg-type]
+
+    def __getitem__(self, item: tuple[int, int]) -> dict[str, Any]:
+        index, position = item
+        return {**self.dataset[index], SAMPLE_SEED_KEY: sample_seed(self.seed, position)}
+
+
+def sample_seed(seed: int, position: int) -> int:
+    """The training-noise seed of the sample at ``position`` of a run seeded ``seed``."""
+    return (int(seed) * 1_000_003 + int(position) * 7_919 + 12_345) % 2**62
 
 
 def collate(samples: list[Mapping[str, Any]]) -> dict[str, Any]:

@@ -23,7 +23,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from fdvla_gym._fs import atomic_write
 from fdvla_gym.agents.base import ImitationAgent
-from fdvla_gym.train.data_order import StreamSampler, collate
+from fdvla_gym.train.data_order import PositionedDataset, StreamSampler, collate
 from fdvla_gym.train.layout import (
     AGENT_DIR,
     CHECKPOINTS_DIR,
@@ -173,7 +173,13 @@ def _start(
     run.params, optimizer, run.scheduler = make_optimizer(agent, cfg, warm, decay)
     if resume:
         run.start_step, run.elapsed_before_s = restore(
-            latest_checkpoint(out_dir), agent, optimizer, run.scheduler, batch_size, seed
+            latest_checkpoint(out_dir),
+            agent,
+            optimizer,
+            run.scheduler,
+            batch_size,
+            seed,
+            acc.num_processes,
         )
     # DDP under `accelerate launch`; the same module on one process
     run.wrapped, run.optimizer = acc.prepare(agent.module(), optimizer)
@@ -195,8 +201,9 @@ def _accelerator(accelerator: Any) -> Any:
 def _loader(run: _Run, dataset: Dataset, start: int, num_workers: int) -> DataLoader:
     acc, bs = run.acc, run.batch_size
     sampler = StreamSampler(len(dataset), run.seed, start * bs * acc.num_processes, bs,
-                            acc.process_index, acc.num_processes)  # fmt: skip
-    return DataLoader(dataset, batch_size=bs, sampler=sampler, num_workers=num_workers,
+                            acc.process_index, acc.num_processes, positions=True)  # fmt: skip
+    return DataLoader(PositionedDataset(dataset, run.seed), batch_size=bs, sampler=sampler,
+                      num_workers=num_workers,
                       collate_fn=collate, persistent_workers=False,
                       generator=torch.Generator().manual_seed(run.seed))  # fmt: skip
 
@@ -232,7 +239,7 @@ def _run_steps(
             losses, grad_norm = _optimizer_step(run, next(data))
             step += 1
             n_last += run.batch_size * run.acc.num_processes
-            last = {k: float(v.detach()) for k, v in losses.items() if v.dim() == 0}
+            last = _logged_losses(run, losses)
             if step % log_every == 0 or step == run.steps:
                 now = time.perf_counter()
                 sps = n_last / max(now - t_last, 1e-9)
@@ -248,6 +255,16 @@ def _run_steps(
         bar.close()
         module.eval()
     return step, last
+
+
+def _logged_losses(run: _Run, losses: dict[str, torch.Tensor]) -> dict[str, float]:
+    """The step's scalar losses; with several processes the mean over processes (all-reduced),
+    which for a batch-mean loss over equal per-process batches is the global batch's loss."""
+    names = [k for k, v in losses.items() if v.dim() == 0]
+    values = torch.stack([losses[k].detach().float() for k in names])
+    if run.acc.num_processes > 1:
+        values = run.acc.reduce(values, reduction="mean")
+    return dict(zip(names, values.tolist()))
 
 
 def _optimizer_step(run: _Run, batch: dict[str, Any]) -> tuple[dict[str, torch.Tensor], Any]:
@@ -273,7 +290,8 @@ def _checkpoint(run: _Run, step: int) -> Path:
         (tmp / STATE_DIR).mkdir(parents=True)
         run.agent.save(tmp / AGENT_DIR)
         files = save_training_state(tmp / STATE_DIR, run.optimizer, run.scheduler)
-        write_json(dict(step=step, seed=run.seed, batch_size=run.batch_size, steps=run.steps,
+        write_json(dict(step=step, seed=run.seed, batch_size=run.batch_size,
+                        num_processes=run.acc.num_processes, steps=run.steps,
                         settings=run.cfg, warmup_steps=run.warm, decay_steps=run.decay,
                         elapsed_s=run.elapsed(), dataset=run.dataset_id, files=files),
                    tmp / STATE_DIR / "train.json")  # fmt: skip

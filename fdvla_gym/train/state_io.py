@@ -147,14 +147,22 @@ def restore(
     scheduler: Any,
     batch_size: int,
     seed: int,
+    num_processes: int = 1,
 ) -> tuple[int, float]:
-    """Load weights, optimizer, scheduler and RNG state of ``ckpt``; (step, seconds trained)."""
+    """Load weights, optimizer, scheduler and RNG state of ``ckpt``; (step, seconds trained).
+
+    The global batch (``batch_size * num_processes``) and the seed must be the checkpoint's
+    (:class:`TrainingRunError` else): the data order and per-sample noise follow the global
+    stream, so a run may resume on another number of processes with the same global batch.
+    """
     st = ckpt / STATE_DIR
     info = read_json(st / "train.json")
-    if int(info.get("batch_size", batch_size)) != batch_size or int(info.get("seed", seed)) != seed:
+    was = int(info.get("batch_size", batch_size)) * int(info.get("num_processes", 1))
+    if was != batch_size * num_processes or int(info.get("seed", seed)) != seed:
         raise TrainingRunError(
-            f"resuming with batch_size={batch_size}, seed={seed} but the checkpoint was trained "
-            f"with batch_size={info.get('batch_size')}, seed={info.get('seed')}"
+            f"resuming with a global batch of {batch_size} x {num_processes} process(es), "
+            f"seed={seed} but the checkpoint was trained with batch_size={info.get('batch_size')}"
+            f" x {info.get('num_processes', 1)}, seed={info.get('seed')}"
         )
     verify_state_files(st, info)
     agent.load_weights(ckpt / AGENT_DIR)

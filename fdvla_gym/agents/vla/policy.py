@@ -61,7 +61,7 @@ from fdvla_gym.agents.vla.flow import (
 from fdvla_gym.agents.vla.masks import directional_mask, positions, suffix_mask
 from fdvla_gym.agents.vla.replan import TemporalEnsembler
 from fdvla_gym.agents.vla.tokenizer import InstructionEncoder, make_tokenizer
-from fdvla_gym.spec import ACTION_FEATURE, FORCE_FEATURE, STATE_FEATURE
+from fdvla_gym.spec import ACTION_FEATURE, FORCE_FEATURE, SAMPLE_SEED_KEY, STATE_FEATURE
 
 PerceptCache = dict[str, Any]
 
@@ -447,6 +447,9 @@ class VLAAgent(ImitationAgent):
             out["actions"] = self.normalizer.normalize(ACTION_FEATURE, actions)
             if "action_is_pad" in batch:
                 out["action_is_pad"] = torch.as_tensor(batch["action_is_pad"]).to(dev, torch.bool)
+            if SAMPLE_SEED_KEY in batch:
+                out["noise"], out["time"] = per_sample_noise(batch[SAMPLE_SEED_KEY],
+                                                             out["actions"].shape[1:], dev)  # fmt: skip
         if cfg.has_force_token if training else cfg.uses_force_input:
             force = _last_step(_require(batch, FORCE_FEATURE, self), 3, dev)
             out["force"] = self.normalizer.normalize(FORCE_FEATURE, force)
@@ -545,6 +548,19 @@ class VLAAgent(ImitationAgent):
                 f"config.json: {err}"
             ) from err
         return agent
+
+
+def per_sample_noise(
+    seeds: Any, shape: tuple[int, ...], device: torch.device | str
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The flow-matching noise (B, *shape) and time (B,) of a batch, each sample's drawn from its
+    own seed (:data:`~fdvla_gym.spec.SAMPLE_SEED_KEY`): independent of the batch's split."""
+    noise, time = [], []
+    for seed in torch.as_tensor(seeds).reshape(-1).tolist():
+        g = torch.Generator().manual_seed(int(seed))
+        noise.append(torch.randn(tuple(shape), generator=g))
+        time.append(sample_time(1, generator=g))
+    return torch.stack(noise).to(device), torch.cat(time).to(device)
 
 
 def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:
