@@ -260,3 +260,18 @@ def test_a_training_run_directory_loads_as_its_latest_checkpoint(tmp_path):
     assert all(torch.equal(v, weights(agent)[k]) for k, v in weights(loaded).items())
     served = weights(agent_factory(str(tmp_path))())
     assert all(torch.equal(v, weights(agent)[k]) for k, v in served.items())
+
+
+def test_two_processes_read_the_global_batch_of_one_with_the_same_sample_seeds():
+    from itertools import islice
+
+    from fdvla_gym.spec import SAMPLE_SEED_KEY
+    from fdvla_gym.train.data_order import PositionedDataset, StreamSampler, sample_seed
+
+    one = list(islice(iter(StreamSampler(7, 3, 8, 4, positions=True)), 12))
+    ranks = [list(islice(iter(StreamSampler(7, 3, 8, 2, r, 2, positions=True)), 6)) for r in (0, 1)]
+    # step by step, rank 0's half then rank 1's half is the one-process batch
+    split = [x for s in range(3) for r in ranks for x in r[2 * s : 2 * s + 2]]
+    assert split == one and [p for _, p in one] == list(range(8, 20))
+    sample = PositionedDataset(SyntheticDemos(n=7), seed=3)[one[5]]
+    assert sample[SAMPLE_SEED_KEY] == sample_seed(3, one[5][1]) != sample_seed(3, one[6][1])

@@ -187,9 +187,12 @@ def _start(
 
 
 def _accelerator(accelerator: Any) -> Any:
-    from accelerate import Accelerator
+    from accelerate import Accelerator, DistributedDataParallelKwargs
 
-    acc = accelerator or Accelerator(cpu=not torch.cuda.is_available())
+    # some agents' modules hold parameters a training step does not use (e.g. inference-only
+    # heads): DDP must look for them, else its second step fails waiting for their gradients
+    ddp = DistributedDataParallelKwargs(find_unused_parameters=True)
+    acc = accelerator or Accelerator(cpu=not torch.cuda.is_available(), kwargs_handlers=[ddp])
     if acc.device.type == "cpu" and "OMP_NUM_THREADS" not in os.environ:
         # small models on a 2-core machine: an OpenMP pool that waits on a core busy with the
         # data loader or the simulator makes tiny ops up to ~100x slower; set OMP_NUM_THREADS
