@@ -155,11 +155,12 @@ def run_benchmark(
     ``learned``, ``all``; ``None``: all). ``jobs``: cells run in that many processes (one torch
     thread each); a failing cell is reported in ``summary["failures"]`` (and the tables) and
     does not stop the others. ``backend="ray"`` runs every cell as a Ray task instead
-    (:mod:`fdvla_gym.benchmark.ray_jobs`; ``ray``: the cluster, shared storage, GPUs per training,
-    retries); the tasks write demos, checkpoints and cells under ``ray.storage`` (default ``out``),
-    and this process copies the cells into ``out`` and writes the failures, tables, JSON and
-    chart there, so ``out`` has the same layout as a local run. ``report_only`` writes the tables, JSON and chart from the cells
-    finished so far and runs nothing. :class:`BenchmarkError` for an ``out`` holding cells of
+    (:mod:`fdvla_gym.benchmark.ray_jobs`; ``ray``: the cluster, shared storage, GPUs per
+    training, retries); the tasks write demos, checkpoints and cells under ``ray.storage``
+    (default ``out``), and this process copies the cells into ``out`` as each job ends and writes
+    the failures, tables, JSON and chart there, so ``out`` has the same layout as a local run.
+    ``report_only`` writes the tables, JSON and chart from the cells finished so far and runs
+    nothing. :class:`BenchmarkError` for an ``out`` holding cells of
     another preset or protocol, or (``report_only``) no finished cells.
     """
     if preset is None:
@@ -240,8 +241,6 @@ def _execute(
         if job not in runnable:
             _record_failure(out, job, f"no demos for {job['task']}: {missing[job['task']]}")
     _run_and_record(runnable, ctx, run, out, activity, progress)
-    if run["storage"] != out:
-        _copy_cells(run["storage"], out)
     return activity
 
 
@@ -258,6 +257,8 @@ def _run_and_record(
     jobs_list: list[dict], ctx: dict, run: dict, out: Path, activity: dict, progress: bool
 ) -> list[dict[str, Any]]:
     def on_done(job: dict[str, Any], outcome: dict[str, Any]) -> None:
+        if run["storage"] != out:  # a Ray run's shared storage: its cells into out as they end
+            _copy_cells(run["storage"], out)
         if progress:
             state = "done" if outcome["ok"] else f"FAILED: {outcome['error']}"
             print(f"[{job_key(job)}] {state} ({outcome['wall_s']:.0f} s)", flush=True)
