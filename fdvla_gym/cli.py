@@ -127,7 +127,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         **{
             k: v
-            for k in ("save_every", "keep_last", "keep_every", "batch_size", "lr")
+            for k in (
+                "save_every",
+                "keep_last",
+                "keep_every",
+                "batch_size",
+                "lr",
+                "per_sample_noise",
+            )
             if (v := getattr(args, k)) is not None
         },
     )
@@ -424,6 +431,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, default=None,
                    help="peak learning rate (default: the agent's preset), used as given for "
                    "any number of processes")  # fmt: skip
+    p.add_argument("--per-sample-noise", action="store_true", default=None,
+                   help="draw each sample's training noise from its stream position (on by "
+                   "itself with several processes; a one-process run with it matches them)")  # fmt: skip
     p.add_argument("--timesteps", type=POSITIVE, default=20_000, help="env steps for RL agents")
     p.add_argument(
         "--save-every",

@@ -31,9 +31,11 @@ def demos(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def one_process(demos):
-    """The smoke training in this process with batch 4."""
+    """The smoke training in this process with batch 4 (per-sample noise, as several processes
+    draw it by themselves)."""
     out = demos.parent / "one"
-    assert main([*TRAIN, "--data", str(demos), "--batch-size", "4", "--out", str(out)]) == 0
+    assert main([*TRAIN, "--data", str(demos), "--batch-size", "4", "--per-sample-noise",
+                 "--out", str(out)]) == 0  # fmt: skip
     return out
 
 

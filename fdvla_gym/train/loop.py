@@ -9,6 +9,7 @@ changes an attribute of the agent.
 from __future__ import annotations
 
 import csv
+import json
 import os
 import random
 import shutil
@@ -66,6 +67,7 @@ class _Run:
     scheduler: Any = None
     log_rows: list[dict[str, Any]] = field(default_factory=list)
     start_step: int = 0  # the resumed checkpoint's step
+    per_sample_noise: bool = False  # samples carry position seeds for their training noise
     last_ckpt: Path | None = None  # the last checkpoint this call wrote
     elapsed_before_s: float = 0.0  # training time of the runs this one resumes
     t0: float = field(default_factory=time.perf_counter)
@@ -102,12 +104,17 @@ def train(
     overwrite: bool = False,
     keep_last: int | None = None,
     keep_every: int | None = None,
+    per_sample_noise: bool | None = None,
 ) -> dict[str, Any]:
     """Train ``agent`` on ``dataset`` for ``steps`` optimiser steps; returns a summary dict.
 
     An ``out_dir`` that already holds a run needs ``resume=True`` (same agent, config and
     dataset, else :class:`TrainingRunError`) or ``overwrite=True``. ``keep_last`` /
-    ``keep_every``: checkpoint retention (default: keep every checkpoint).
+    ``keep_every``: checkpoint retention (default: keep every checkpoint). ``per_sample_noise``:
+    each sample carries a seed from its stream position and the agent draws its training noise
+    from it, so the noise does not depend on how the global batch is split over processes
+    (None: on with several processes, off in one, which keeps one-process runs bitwise as
+    before; a one-process run with it on matches a multi-process run of the same global batch).
 
     ``dataset`` yields dicts in the :mod:`fdvla_gym.spec` training format (images (3, H, W) in
     [0, 1], "observation.state" (26,), "action" (chunk, 7), "action_is_pad" (chunk,), "task"
@@ -120,7 +127,8 @@ def train(
                      warmup_steps=warmup_steps, decay_steps=decay_steps, decay_lr=decay_lr)  # fmt: skip
     run = _start(agent, dataset, steps, batch_size, Path(out_dir), resume, overwrite, seed,
                  overrides, accelerator, keep_last, keep_every)  # fmt: skip
-    loader = _loader(run, dataset, run.start_step, num_workers)
+    run.per_sample_noise = _per_sample_noise(run, resume, per_sample_noise)
+    loader = _loader(run, dataset, run.start_step, num_workers, run.per_sample_noise)
     _open_log(run, resume, overwrite, run.start_step)
     resumed = latest_checkpoint(run.out_dir) if resume else None
     step, last = _run_steps(run, loader, save_every or max(1, steps), log_every, progress)
@@ -201,11 +209,26 @@ def _accelerator(accelerator: Any) -> Any:
     return acc
 
 
-def _loader(run: _Run, dataset: Dataset, start: int, num_workers: int) -> DataLoader:
+def _per_sample_noise(run: _Run, resume: bool, asked: bool | None) -> bool:
+    """``asked``, else what the resumed run used (so that a resume goes on drawing its noise
+    the same way on any number of processes), else on with several processes."""
+    if asked is not None:
+        return bool(asked)
+    if resume and (last := latest_checkpoint(run.out_dir)) is not None:
+        stored = json.loads((last / STATE_DIR / "train.json").read_text())
+        if "per_sample_noise" in stored:
+            return bool(stored["per_sample_noise"])
+    return run.acc.num_processes > 1
+
+
+def _loader(
+    run: _Run, dataset: Dataset, start: int, num_workers: int, positions: bool
+) -> DataLoader:
     acc, bs = run.acc, run.batch_size
     sampler = StreamSampler(len(dataset), run.seed, start * bs * acc.num_processes, bs,
-                            acc.process_index, acc.num_processes, positions=True)  # fmt: skip
-    return DataLoader(PositionedDataset(dataset, run.seed), batch_size=bs, sampler=sampler,
+                            acc.process_index, acc.num_processes, positions=positions)  # fmt: skip
+    data = PositionedDataset(dataset, run.seed) if positions else dataset
+    return DataLoader(data, batch_size=bs, sampler=sampler,
                       num_workers=num_workers,
                       collate_fn=collate, persistent_workers=False,
                       generator=torch.Generator().manual_seed(run.seed))  # fmt: skip
@@ -295,6 +318,7 @@ def _checkpoint(run: _Run, step: int) -> Path:
         files = save_training_state(tmp / STATE_DIR, run.optimizer, run.scheduler)
         write_json(dict(step=step, seed=run.seed, batch_size=run.batch_size,
                         num_processes=run.acc.num_processes, steps=run.steps,
+                        per_sample_noise=run.per_sample_noise,
                         settings=run.cfg, warmup_steps=run.warm, decay_steps=run.decay,
                         elapsed_s=run.elapsed(), dataset=run.dataset_id, files=files),
                    tmp / STATE_DIR / "train.json")  # fmt: skip
