@@ -286,36 +286,35 @@ def test_force_expert_succeeds_on_held_out_seeds(task):
     assert _success_rate(task, "force", range(5000, 5004)) == 1.0
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize(
-    "task",
-    [
-        pytest.param(
-            "PressButton",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="PressButton-v1: a force-blind press that looks whether the cap stayed "
-                "down and presses deeper if not latches ~80 % (seeds 5000-5099: 79 %)",
-            ),
-        ),
-        "CleanWhiteboard",
-        "InsertPlug",
-    ],
-)
-def test_force_decides_success(task):
-    seeds = range(5000, 5060)
-    assert _success_rate(task, "force", seeds) >= 0.95
-    for strategy in gym.make(env_id_for(task)).unwrapped.task.expert_strategies[1:]:
-        assert _success_rate(task, strategy, seeds) <= 0.45, strategy
+# the information ladder's measured margins (percentage points on the evaluation seeds
+# 100000-100099, `fdvla-gym benchmark`): proprioceptive minus vision-only expert; the slow test
+# below holds half of each on held-out seeds
+PROPRIOCEPTION_OVER_VISION_PP = {"InsertPlug": 76, "CleanWhiteboard": 46, "PressButton": 18}
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("task", ["PressButton", "CleanWhiteboard", "InsertPlug"])
-def test_blind_is_the_strongest_force_blind_strategy(task):
-    """``strategy="blind"`` (the benchmark's "strongest force-blind expert" row) succeeds at
-    least as often as every other force-blind strategy of the task on the calibration seeds."""
+def test_the_information_ladder_is_ordered(task):
+    """force >= proprioceptive >= vision-only > random (random never succeeds: tested in
+    test_experts). The F/T sensor buys speed more than success over proprioception, so force and
+    proprioception are equal within 3 of 60 episodes; contact sensing of either kind buys at
+    least half the measured margin over vision alone."""
+    seeds = range(5000, 5060)
+    force, proprio, vision = (
+        _success_rate(task, s, seeds) for s in ("force", "proprioceptive", "blind")
+    )
+    assert force >= 0.95 and force >= proprio - 0.05, (force, proprio)
+    assert proprio - vision >= PROPRIOCEPTION_OVER_VISION_PP[task] / 200, (proprio, vision)
+    assert vision > 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["PressButton", "CleanWhiteboard", "InsertPlug"])
+def test_blind_is_the_strongest_vision_only_strategy(task):
+    """``strategy="blind"`` (the benchmark's "vision-only expert" row) succeeds at least as often
+    as every other strategy without contact sensing of the task on the calibration seeds."""
     strategies = gym.make(env_id_for(task)).unwrapped.task.expert_strategies
-    others = [s for s in strategies if s not in ("force", "blind")]
+    others = [s for s in strategies if s not in ("force", "proprioceptive", "blind")]
     seeds = range(40)
     blind = _success_rate(task, "blind", seeds)
     assert others
