@@ -17,7 +17,9 @@ Every cell is one ``benchmarks/smolvla_bisect.py`` run named ``<tag>_<agent>_<le
 every lever's successes per training seed, the paired difference to ``base`` on the training
 seeds both have (percentage points, a bootstrap over seeds and evaluation episodes, 95 %;
 ``*``: the interval excludes 0), protective stops, and the training and evaluation minutes of
-one run (one core). Writes ``levers.json`` and ``levers.md`` to ``--out``.
+one run (one core). Writes ``levers.json`` and ``levers.md`` to ``--out``, and a copy of each
+run's ``bisect.json`` under ``--out/runs/<name>/`` (a few KB each, the per-seed outcomes later
+runs pair with: ``--runs docs/results/levers/runs`` reads them back).
 """
 
 from __future__ import annotations
@@ -117,6 +119,11 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "levers.json").write_text(json.dumps(rows, indent=2))
     (out / "levers.md").write_text(table(rows) + "\n")
+    for runs in cells.values():
+        for run in runs.values():
+            dest = out / "runs" / run["name"]
+            dest.mkdir(parents=True, exist_ok=True)
+            (dest / "bisect.json").write_text(json.dumps(run, indent=2))
     print(table(rows))
     return 0
 

@@ -37,6 +37,15 @@ def test_levers_are_paired_with_base_and_other_runs_ignored(tmp_path):
     assert "+60.0" in levers.table([row])
 
 
+def test_the_table_and_the_runs_are_written_and_read_back(tmp_path):
+    _run(tmp_path, "pb_smolvla_base_s0", "smolvla", 2)
+    _run(tmp_path, "pb_smolvla_dart_s0", "smolvla", 9)
+    out = tmp_path / "out"
+    assert levers.main(["--runs", str(tmp_path), "--out", str(out)]) == 0
+    assert "| PressButton | smolvla | dart | 9/10 |" in (out / "levers.md").read_text()
+    assert set(levers.load_runs(out / "runs")) == set(levers.load_runs(tmp_path))
+
+
 def test_no_runs_is_a_one_line_error(tmp_path, capsys):
     assert levers.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     assert "no lever runs" in capsys.readouterr().err
