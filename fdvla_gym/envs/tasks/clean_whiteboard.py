@@ -92,7 +92,7 @@ class CleanWhiteboardTask(Task):
     name = "CleanWhiteboard"
     instruction = "clean the whiteboard"
     tool = "eraser"
-    # "blind" (the strongest force-blind strategy found) re-wipes the marks it sees remain at
+    # "blind" (the strongest vision-only strategy found) re-wipes the marks it sees remain at
     # other depths: 19/40 on the calibration seeds 0-39, where the constant depth
     # ("blind_constant") erases every mark on 15/40 boards
     # "proprioceptive": the force strategy with the impedance controller's deflection as its

@@ -55,7 +55,7 @@ class InsertPlugTask(Task):
     name = "InsertPlug"
     instruction = "insert the plug into the socket"
     tool = "plug"
-    # "blind" (the strongest force-blind strategy) is the plunge: on the calibration seeds 0-39 it
+    # "blind" (the strongest vision-only strategy) is the plunge: on the calibration seeds 0-39 it
     # succeeds 10/40 where the encoder-only spiral ("blind_spiral") succeeds 0/40
     # "proprioceptive": the force strategy with the impedance controller's deflection as its
     # force estimate (no F/T, no joint torques)
@@ -210,7 +210,7 @@ class InsertPlugExpert(Expert):
     the sensor above the socket, descend until the push force shows contact, run a spiral
     search holding a light force on the rim until the peg drops into the hole, push down,
     ramp the push until the contacts click in (the push force drops), then hold lightly.
-    ``blind`` (the strongest force-blind strategy): plunge at the estimate to the estimated full
+    ``blind`` (the strongest vision-only strategy: no contact sensing): plunge at the estimate to the estimated full
     depth and hold; it succeeds when the estimate falls within the clearance. ``blind_spiral``:
     descend to a fixed depth below the estimated rim, run the force strategy's spiral at that
     height and detect the hole from the measured TCP height (encoder proprioception), then push

@@ -69,7 +69,7 @@ class PressButtonTask(Task):
     name = "PressButton"
     instruction = "press the emergency stop button"
     tool = "pusher"
-    # "blind" (the strongest force-blind strategy) presses, looks whether the cap stayed down
+    # "blind" (the strongest vision-only strategy) presses, looks whether the cap stayed down
     # and presses deeper if not: 32/40 on the calibration seeds 0-39, where one press at the
     # prior's best depth ("blind_constant") latches 15/40
     # "proprioceptive": the force strategy with the impedance controller's deflection as its
@@ -216,7 +216,7 @@ class PressButtonExpert(Expert):
 
     ``force``: lower the target slowly (more slowly as the push force nears the protective
     stop) while watching the measured push force; the latch giving shows as a sudden force
-    drop, then let go. ``blind`` (the strongest force-blind strategy): press to
+    drop, then let go. ``blind`` (the strongest vision-only strategy: no contact sensing): press to
     :attr:`RETRY_FIRST_DEPTH_M` below the visible cap top, hold, lift clear and look: a cap
     that stayed down has latched; one that came back up is pressed again
     :attr:`RETRY_STEP_M` deeper (quickly down to the depth known not to latch), until it
