@@ -22,19 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-
-def parse_overrides(pairs: list[str]) -> dict[str, Any]:
-    """``["key=json", ...]`` -> {key: value}; a value that is not JSON is kept as a string."""
-    out: dict[str, Any] = {}
-    for pair in pairs:
-        key, sep, raw = pair.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set takes key=value, got {pair!r}")
-        try:
-            out[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            out[key] = raw
-    return out
+from fdvla_gym.cli import parse_overrides
 
 
 def train_run(args: argparse.Namespace, overrides: dict[str, Any], run: Path) -> dict[str, Any]:

@@ -63,18 +63,25 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_dagger(args: argparse.Namespace) -> int:
-    from fdvla_gym.train.dagger import dagger
-
-    overrides = {}
-    for pair in args.set:
+def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
+    """``--set`` pairs ``["key=json", ...]`` -> {key: value}; a value that is not JSON is kept as
+    a string; ValueError naming a pair without ``=``."""
+    out: dict[str, Any] = {}
+    for pair in pairs:
         key, sep, raw = pair.partition("=")
         if not sep or not key:
             raise ValueError(f"--set takes KEY=VALUE, got {pair!r}")
         try:
-            overrides[key] = json.loads(raw)
+            out[key] = json.loads(raw)
         except json.JSONDecodeError:
-            overrides[key] = raw
+            out[key] = raw
+    return out
+
+
+def _cmd_dagger(args: argparse.Namespace) -> int:
+    from fdvla_gym.train.dagger import dagger
+
+    overrides = parse_overrides(args.set)
     state = dagger(args.agent, args.data, args.task, args.out, rounds=args.rounds,
                    episodes=args.episodes, beta=args.beta, beta_decay=args.beta_decay,
                    preset=args.preset, steps=args.steps, seed=args.seed, overrides=overrides,
