@@ -133,7 +133,7 @@ def test_interrupt_mid_episode_keeps_finished_episodes_and_resumes(tmp_path, sig
                 pytest.fail("collection never reached the pause")
             time.sleep(0.05)
         os.kill(proc.pid, sig)
-        rc = proc.wait(timeout=120)  # a loaded CI machine can take a while to unwind
+        rc = proc.wait(timeout=30)
         log = proc.stdout.read().decode()
         assert rc == -sig, log
         if sig == signal.SIGINT:
