@@ -570,11 +570,12 @@ def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:
     b, n, c, h, w = images.shape
     flat = F.pad(images.reshape(b * n, c, h, w), (pad, pad, pad, pad), mode="replicate")
     dy, dx = torch.randint(0, 2 * pad + 1, (2, b * n, 1), device=images.device)
-    rows = (dy + torch.arange(h, device=images.device))[:, None, :, None]  # (BN, 1, H, 1)
-    cols = (dx + torch.arange(w, device=images.device))[:, None, None, :]  # (BN, 1, 1, W)
-    idx = torch.arange(b * n, device=images.device)[:, None, None, None]
-    chans = torch.arange(c, device=images.device)[None, :, None, None]
-    return flat[idx, chans, rows, cols].reshape(b, n, c, h, w)
+    # one slice per image: a gather over (BN, C, H, W) indices cost ~10x more on cpu
+    crops = [
+        f[:, y : y + h, x : x + w]
+        for f, y, x in zip(flat, dy.flatten().tolist(), dx.flatten().tolist())
+    ]
+    return torch.stack(crops).reshape(b, n, c, h, w)
 
 
 def obs_to_batch(obs: Mapping[str, Any], cameras: tuple[str, ...]) -> dict[str, Any]:
