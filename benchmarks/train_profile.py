@@ -138,10 +138,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker:
         print(json.dumps(measure(args)))
         return 0
+    out = Path(args.out)
+    try:  # before the minutes of measuring, not after
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        ap.error(f"--out {out}: {err.strerror}")
     runs = rounds(args)
     medians = {n: {k: statistics.median(r[k] for r in rs) for k in rs[0]} for n, rs in runs.items()}
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     result = {"agent": args.agent, "data": args.data, "steps": args.steps, "set": args.set,
               "compare_ref": args.compare_ref, "rounds": runs, "median": medians}  # fmt: skip
     (out / "train_profile.json").write_text(json.dumps(result, indent=2))
