@@ -172,3 +172,50 @@ def test_identical_benchmarks_give_identical_cells_checkpoints_and_tables(tmp_pa
     weights = {d: {k: v for k, v in tree_hash(d / "checkpoints").items() if "safetensors" in k}
                for d in (a, b)}  # fmt: skip
     assert weights[a] and weights[a] == weights[b]
+
+
+# ----------------------------------------------------------------------------- issue 21
+
+
+def test_a_cell_written_before_demo_noise_counts_as_clean_demos(tmp_path, monkeypatch):
+    import dataclasses
+
+    from fdvla_gym.benchmark import BenchmarkError, protocol
+    from fdvla_gym.benchmark.protocol import load_cells, protocol_of
+
+    legacy = {k: v for k, v in protocol_of("smoke").items() if k != "demo_noise"}
+    cells = tmp_path / "cells"
+    cells.mkdir()
+    (cells / "eval__x.json").write_text(json.dumps({"benchmark_protocol": legacy}))
+    assert len(load_cells(cells, protocol_of("smoke"))) == 1  # made with clean demos: the same
+    noisy = dataclasses.replace(PRESETS["smoke"], demo_noise=0.2)
+    monkeypatch.setitem(protocol.PRESETS, "smoke", noisy)
+    with pytest.raises(BenchmarkError, match=r"demo_noise=0.0 \(now 0.2\)"):
+        load_cells(cells, protocol_of("smoke"))
+
+
+def test_the_benchmark_collects_its_demos_with_the_presets_dart_noise(tmp_path, monkeypatch):
+    import dataclasses
+
+    from fdvla_gym.benchmark import jobs, protocol
+    from fdvla_gym.data.reader import read_info
+
+    noisy = dataclasses.replace(PRESETS["smoke"], demo_noise=0.2)
+    monkeypatch.setitem(protocol.PRESETS, "smoke", noisy)
+    ctx = {"preset": "smoke", "out": str(tmp_path), "workers": 1, "progress": False}
+    assert jobs.run_job({"kind": "collect", "task": "PressButton"}, ctx)["collected"]
+    assert read_info(tmp_path / "data" / "PressButton")["fdvla_gym"]["dart_noise"] == 0.2
+
+
+def test_expected_training_minutes_follow_the_presets_steps():
+    import dataclasses
+
+    from fdvla_gym.benchmark.runner import CPU_COST, expected_minutes
+
+    cpu = PRESETS["cpu"]  # 6000 steps, the steps CPU_COST's trainings were measured at
+    tasks = list(TASK_NAMES)
+    once = expected_minutes(cpu, tasks, ["smolvla"], jobs=2)
+    thrice = expected_minutes(dataclasses.replace(cpu, train_steps=18000), tasks, ["smolvla"], 2)
+    trainings = len(tasks) * len(cpu.seeds_for("smolvla"))
+    extra = 2 * CPU_COST["train_min"]["smolvla"] * trainings / 2  # two more runs' worth, 2 jobs
+    assert thrice - once == pytest.approx(extra)

@@ -80,6 +80,8 @@ class BenchmarkPreset:
     generalisation_agents: tuple[str, ...]
     max_episode_steps: int | None = None  # None: the registered limit
     train_steps: int | None = None  # None: the training preset's
+    # DART (the data engine, fdvla_gym.data.engine): the demos' approach noise scale, 0: clean
+    demo_noise: float = 0.0
     train_seeds: tuple[int, ...] = (0,)
     family_seeds: tuple[tuple[str, tuple[int, ...]], ...] = ()
     headline_episodes: int | None = None  # None: all ``episodes``
@@ -115,7 +117,9 @@ PRESETS: dict[str, BenchmarkPreset] = {
 # size and the seed lists do not change a cell: the seeds say which cells a run plans and
 # reports, a cell of training seed s is the same whatever the others are)
 PROTOCOL_KEYS = ("train_preset", "demos", "episodes", "image_size", "max_episode_steps",
-                 "train_steps", "eval_seed_start")  # fmt: skip
+                 "train_steps", "eval_seed_start", "demo_noise")  # fmt: skip
+# keys added after cells were first written: a cell that lacks one was made with this value
+PROTOCOL_DEFAULTS: dict[str, Any] = {"demo_noise": 0.0}
 
 
 def protocol_of(preset: str) -> dict[str, Any]:
@@ -130,6 +134,7 @@ def _mismatch(cell: dict, protocol: dict[str, Any]) -> str | None:
         return "records no preset (written by an older fdvla-gym)"
     if recorded.get("preset") != protocol["preset"]:
         return f"is of preset {recorded.get('preset')!r}"
+    recorded = {**PROTOCOL_DEFAULTS, **recorded}
     diff = [
         f"{k}={recorded.get(k)!r} (now {v!r})" for k, v in protocol.items() if recorded.get(k) != v
     ]

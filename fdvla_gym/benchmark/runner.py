@@ -45,11 +45,17 @@ CPU_COST = {"train_min": {"dp3": 48.0, "pi0": 20.0, "pi0_force": 22.0, "smolvla"
             "train_min_vla": 10.0,
             "episode_s": {"dp3": 4.7, "scripted": 0.15, "scripted_proprioceptive": 0.2,
                           "scripted_blind": 0.2, "random": 0.2},
-            "episode_s_vla": 1.5, "cell_s": 10.0, "collect_min": 2.0}  # fmt: skip
+            "episode_s_vla": 1.5, "cell_s": 10.0, "collect_min": 2.0,
+            "measured_at_steps": 6000}  # fmt: skip
 
 
-def _train_minutes(agent: str) -> float:
-    return CPU_COST["train_min"].get(agent, CPU_COST["train_min_vla"])
+def _train_minutes(agent: str, cfg: BenchmarkPreset) -> float:
+    """A training's expected minutes: the measured cost, in proportion to the preset's steps."""
+    from fdvla_gym.train.presets import train_preset
+
+    steps = cfg.train_steps or train_preset(cfg.train_preset).steps
+    per_run = CPU_COST["train_min"].get(agent, CPU_COST["train_min_vla"])
+    return per_run * steps / CPU_COST["measured_at_steps"]
 
 
 def resolve_agents(agents: list[str] | None) -> list[str]:
@@ -80,7 +86,7 @@ def plan_jobs(cfg: BenchmarkPreset, tasks: list[str], agents: list[str]) -> list
 
     def order(job: dict[str, Any]) -> tuple:
         agent = job["agent"]
-        return (cfg.seeds_for(agent).index(job["seed"]), _train_minutes(agent),
+        return (cfg.seeds_for(agent).index(job["seed"]), _train_minutes(agent, cfg),
                 tasks.index(job["task"]), learned.index(agent))  # fmt: skip
 
     return jobs + sorted(trainings, key=order)
@@ -99,7 +105,7 @@ def expected_minutes(
         modes = 1 + 2 * (agent in cfg.generalisation_agents and job["kind"] == "agent")
         evaluation += modes * (cfg.episodes * episode_s + CPU_COST["cell_s"]) / 60
         if job["kind"] == "agent":
-            train += _train_minutes(agent)
+            train += _train_minutes(agent, cfg)
     if any(a not in AGENT_GROUPS["reference"] for a in agents):
         train += len(tasks) * CPU_COST["collect_min"]
     return train / jobs + evaluation / (jobs if jobs > 1 else min(cfg.workers, 2))
