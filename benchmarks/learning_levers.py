@@ -9,11 +9,19 @@ Every cell is one ``benchmarks/smolvla_bisect.py`` run named ``<tag>_<agent>_<le
     $B --name pb_smolvla_dart10_s0 --data data/pb64_dart10 --task PressButton --seed 0
     $B --name pb_smolvla_shift4_s0 --data data/pb64 --task PressButton --seed 0 --set random_shift_px=4
     $B --name pb_smolvla_conv_s0   --data data/pb64 --task PressButton --seed 0 --set vision_stem=conv
+    $B --name pb_smolvla_st18k_s0  --data data/pb64 --task PressButton --seed 0 --steps 18000
+    # replanning on the same weights (no training):
+    $B --name pb_smolvla_shift4dartA20nas2_s0 --weights-from outputs/levers/pb_smolvla_shift4dartA20_s0 \
+        --data data/pb64_dartA20 --task PressButton --seed 0 --set n_action_steps=2
     # smolvla_force reads the sensor in evaluation: --agent smolvla_force --force-sensor ur5e
     python benchmarks/learning_levers.py --runs outputs/levers [--out docs/results/levers]
 
 (``data/pb64``: ``fdvla-gym collect --task PressButton --episodes 50 --image-size 64``;
-``data/pb64_dart10``: the same with ``--noise 0.1``.) For each task and agent the table gives
+``data/pb64_dart10``: the same with ``--noise 0.1``; ``pb64_dartA20``: ``--noise 0.2``, the
+approach-only engine; ``pb64_dartA20n200``: that with ``--episodes 200``.) A lever name joins
+its parts: ``shift4`` ``--set random_shift_px=4``, ``dartA20`` the ``pb64_dartA20`` demos,
+``st18k`` ``--steps 18000``, ``n200`` 200 demos, ``nas2`` / ``ens`` replanning every 2 steps /
+ACT's temporal ensemble (``--weights-from``), ``img96`` 96-px images. For each task and agent the table gives
 every lever's successes per training seed, the paired difference to ``base`` on the training
 seeds both have (percentage points, a bootstrap over seeds and evaluation episodes, 95 %;
 ``*``: the interval excludes 0), protective stops, and the training and evaluation minutes of

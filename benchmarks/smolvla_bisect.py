@@ -10,13 +10,16 @@ one is not trained again), then evaluates it on ``--episodes`` seeds from 100000
 ``--force-sensor`` (default ``none``: the sensor-free profile). Writes ``<name>/bisect.json``
 (overrides, trainable parameters, train samples/s, successes, protective stops, the per-seed
 successes for paired comparisons) and prints one line. The same name and overrides give the
-same numbers (the training is seeded; evaluation seeds are fixed).
+same numbers (the training is seeded; evaluation seeds are fixed). ``--weights-from RUN``
+trains nothing: the run evaluates RUN's final weights with acting-only overrides (replanning:
+``--set n_action_steps=2``, ``--set n_action_steps=1 --set temporal_ensemble_coeff=0.01``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -46,6 +49,34 @@ def train_run(args: argparse.Namespace, overrides: dict[str, Any], run: Path) ->
     }
     done.write_text(json.dumps(summary, indent=2))
     return summary
+
+
+ACTING_KEYS = ("n_action_steps", "temporal_ensemble_coeff")  # what --weights-from may change
+
+
+def copy_weights(src: Path, run: Path, overrides: dict[str, Any]) -> None:
+    """``--weights-from``: ``run`` gets ``src``'s final checkpoint and training summary with the
+    acting-only ``overrides`` written into the checkpoint's config (the same weights, another
+    replanning rule; training never reads these keys)."""
+    from fdvla_gym.train.layout import latest_checkpoint
+
+    if (run / "train_summary.json").is_file():
+        return
+    bad = sorted(set(overrides) - set(ACTING_KEYS))
+    if bad:
+        raise ValueError(f"--weights-from takes only acting overrides {ACTING_KEYS}, not {bad}")
+    last = latest_checkpoint(src)
+    if last is None or not (src / "train_summary.json").is_file():
+        raise ValueError(f"--weights-from {src}: not a finished run")
+    shutil.copytree(last, run / "checkpoints" / last.name, dirs_exist_ok=True)
+    link = run / "checkpoints" / "last"
+    if not link.is_symlink():
+        link.symlink_to(last.name)
+    cfg_path = run / "checkpoints" / last.name / "agent" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    cfg["config"].update(overrides)
+    cfg_path.write_text(json.dumps(cfg, indent=2))
+    shutil.copy(src / "train_summary.json", run / "train_summary.json")
 
 
 def dagger_run(args: argparse.Namespace, overrides: dict[str, Any], run: Path) -> dict[str, Any]:
@@ -80,6 +111,14 @@ def main(argv: list[str] | None = None) -> int:
         help="then this many DAgger rounds (--data must be a 'collect --noise' set)",
     )
     ap.add_argument("--dagger-episodes", type=int, default=20, help="learner episodes per round")
+    ap.add_argument(
+        "--weights-from",
+        type=Path,
+        default=None,
+        metavar="RUN",
+        help="no training: evaluate RUN's final weights with acting-only --set overrides "
+        f"({', '.join(ACTING_KEYS)})",
+    )
     args = ap.parse_args(argv)
     try:
         overrides = parse_overrides(args.set)
@@ -94,6 +133,8 @@ def main(argv: list[str] | None = None) -> int:
 
     run = Path(args.out) / args.name
     try:
+        if args.weights_from is not None:
+            copy_weights(args.weights_from, run, overrides)
         summary = train_run(args, {**overrides, "batch_size": args.batch_size}, run)
         policy = str(run)
         if args.dagger_rounds:
@@ -115,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "name": args.name, "agent": args.agent, "task": args.task, "overrides": overrides,
         "seed": args.seed, "data": str(args.data), "steps": args.steps, "eval_s": eval_s,
+        "weights_from": None if args.weights_from is None else str(args.weights_from),
         **summary, "successes": report["successes"], "episodes": report["episodes"],
         "wilson_95": report["wilson_95"],
         "protective_stops": sum(bool(e["metrics"].get("protective_stop")) for e in episodes),

@@ -49,3 +49,28 @@ def test_the_table_and_the_runs_are_written_and_read_back(tmp_path):
 def test_no_runs_is_a_one_line_error(tmp_path, capsys):
     assert levers.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     assert "no lever runs" in capsys.readouterr().err
+
+
+def test_weights_from_copies_the_final_weights_with_only_acting_overrides(tmp_path):
+    import pytest
+
+    from fdvla_gym import agents
+
+    bisect = load_script("benchmarks/smolvla_bisect.py")
+    src = tmp_path / "src"
+    agent = agents.make("smolvla", preset="smoke")
+    agent.save(src / "checkpoints" / "000010" / "agent")
+    (src / "checkpoints" / "last").symlink_to("000010")
+    (src / "train_summary.json").write_text(json.dumps({"step": 10, "trainable": 1}))
+    run = tmp_path / "variant"
+    with pytest.raises(ValueError, match="only acting overrides.*'lr'"):
+        bisect.copy_weights(src, run, {"lr": 1e-3})
+    overrides = {"n_action_steps": 1, "temporal_ensemble_coeff": 0.01}
+    bisect.copy_weights(src, run, overrides)
+    copied = agents.load(run / "checkpoints" / "last" / "agent")
+    assert copied.config.n_action_steps == 1 and copied.config.temporal_ensemble_coeff == 0.01
+    original = agents.load(src / "checkpoints" / "000010" / "agent")
+    assert original.config.temporal_ensemble_coeff is None  # the source is untouched
+    for name, tensor in original.model.state_dict().items():
+        assert tensor.equal(copied.model.state_dict()[name]), name
+    assert json.loads((run / "train_summary.json").read_text())["step"] == 10
