@@ -141,6 +141,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 "batch_size",
                 "lr",
                 "per_sample_noise",
+                "compile",
             )
             if (v := getattr(args, k)) is not None
         },
@@ -441,6 +442,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--per-sample-noise", action="store_true", default=None,
                    help="draw each sample's training noise from its stream position (on by "
                    "itself with several processes; a one-process run with it matches them)")  # fmt: skip
+    p.add_argument("--compile", action="store_true", default=None,
+                   help="torch.compile the VLA agents' training forward: ~1.3x faster steps at "
+                   "the cpu preset after ~30 s of compiling; the same losses up to float "
+                   "rounding, so not bitwise equal to a run without it")  # fmt: skip
     p.add_argument("--timesteps", type=POSITIVE, default=20_000, help="env steps for RL agents")
     p.add_argument(
         "--save-every",

@@ -275,3 +275,25 @@ def test_two_processes_read_the_global_batch_of_one_with_the_same_sample_seeds()
     assert split == one and [p for _, p in one] == list(range(8, 20))
     sample = PositionedDataset(SyntheticDemos(n=7), seed=3)[one[5]]
     assert sample[SAMPLE_SEED_KEY] == sample_seed(3, one[5][1]) != sample_seed(3, one[6][1])
+
+
+@pytest.mark.slow  # inductor compiles for a minute or more on 2 busy cores
+def test_compile_gives_the_eager_losses_up_to_rounding(tmp_path):
+    logs = []
+    for i, compile_ in enumerate([False, True]):
+        agent = make_agent(freeze_vlm=False)  # fdvla: the distillation losses are compiled too
+        train(agent, SyntheticDemos(), steps=3, out_dir=tmp_path / str(i), seed=5,
+              compile=compile_, **KW)  # fmt: skip
+        rows = list(csv.DictReader((tmp_path / str(i) / "train_log.csv").open()))
+        logs.append([float(r["loss"]) for r in rows])
+    np.testing.assert_allclose(logs[1], logs[0], rtol=1e-4)
+
+
+def test_an_agent_without_compile_support_is_refused_before_the_run_starts(tmp_path):
+    from fdvla_gym.agents.dp3 import DP3Agent
+
+    agent = agents.make("dp3", preset="smoke")
+    assert isinstance(agent, DP3Agent)
+    with pytest.raises(ValueError, match="DP3Agent does not support compile=True"):
+        train(agent, SyntheticDemos(), steps=1, out_dir=tmp_path / "run", compile=True, **KW)
+    assert not (tmp_path / "run").exists()

@@ -164,6 +164,12 @@ class ImitationAgent(ABC):
     def after_optimizer_step(self) -> None:
         """Called by the trainer after every ``optimizer.step()`` (e.g. DP3's EMA); no-op."""
 
+    def compile_training(self) -> None:
+        """Compile what :meth:`compute_loss` runs with ``torch.compile`` (the trainer's
+        ``compile=True``): the same losses up to float rounding, faster steps after a compile of
+        tens of seconds. ``ValueError`` for an agent that does not support it."""
+        raise ValueError(f"{type(self).__name__} does not support compile=True")
+
     def to(self, device: str | torch.device) -> ImitationAgent:
         """Move everything the agent computes with to ``device``."""
         self.module().to(device)

@@ -16,7 +16,7 @@ from fdvla_gym.train.run_safety import check_run_dir, seed_everything
 TRAIN_KEYS = frozenset({
     "batch_size", "lr", "save_every", "log_every", "num_workers", "warmup_steps", "decay_steps",
     "decay_lr", "weight_decay", "betas", "grad_clip_norm", "progress", "overwrite", "keep_last",
-    "keep_every", "per_sample_noise",
+    "keep_every", "per_sample_noise", "compile",
 })  # fmt: skip
 
 

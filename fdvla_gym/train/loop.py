@@ -105,6 +105,7 @@ def train(
     keep_last: int | None = None,
     keep_every: int | None = None,
     per_sample_noise: bool | None = None,
+    compile: bool = False,
 ) -> dict[str, Any]:
     """Train ``agent`` on ``dataset`` for ``steps`` optimiser steps; returns a summary dict.
 
@@ -115,6 +116,8 @@ def train(
     from it, so the noise does not depend on how the global batch is split over processes
     (None: on with several processes, off in one, which keeps one-process runs bitwise as
     before; a one-process run with it on matches a multi-process run of the same global batch).
+    ``compile``: :meth:`~ImitationAgent.compile_training` first (the same losses up to float
+    rounding, not bitwise; off by default).
 
     ``dataset`` yields dicts in the :mod:`fdvla_gym.spec` training format (images (3, H, W) in
     [0, 1], "observation.state" (26,), "action" (chunk, 7), "action_is_pad" (chunk,), "task"
@@ -123,6 +126,8 @@ def train(
     Returns {"step", "last_losses", "checkpoint" (the last agent checkpoint dir), "log" (CSV
     path), "elapsed_s", "resumed_elapsed_s"}.
     """
+    if compile:  # before the run directory is touched: an agent without it is refused first
+        agent.compile_training()
     overrides = dict(lr=lr, weight_decay=weight_decay, betas=betas, grad_clip_norm=grad_clip_norm,
                      warmup_steps=warmup_steps, decay_steps=decay_steps, decay_lr=decay_lr)  # fmt: skip
     run = _start(agent, dataset, steps, batch_size, Path(out_dir), resume, overwrite, seed,
