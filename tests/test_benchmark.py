@@ -212,7 +212,7 @@ def test_expected_training_minutes_follow_the_presets_steps():
 
     from fdvla_gym.benchmark.runner import CPU_COST, expected_minutes
 
-    cpu = PRESETS["cpu"]  # 6000 steps, the steps CPU_COST's trainings were measured at
+    cpu = dataclasses.replace(PRESETS["cpu"], train_steps=6000)  # CPU_COST was measured at 6000
     tasks = list(TASK_NAMES)
     once = expected_minutes(cpu, tasks, ["smolvla"], jobs=2)
     thrice = expected_minutes(dataclasses.replace(cpu, train_steps=18000), tasks, ["smolvla"], 2)
