@@ -219,3 +219,25 @@ def test_expected_training_minutes_follow_the_presets_steps():
     trainings = len(tasks) * len(cpu.seeds_for("smolvla"))
     extra = 2 * CPU_COST["train_min"]["smolvla"] * trainings / 2  # two more runs' worth, 2 jobs
     assert thrice - once == pytest.approx(extra)
+
+
+def test_a_reference_cell_outlives_a_new_training_recipe_and_a_trained_one_does_not(tmp_path):
+    from fdvla_gym.benchmark import BenchmarkError
+    from fdvla_gym.benchmark.protocol import load_cells, protocol_of
+
+    earlier = {**protocol_of("cpu"), "train_steps": None, "demo_noise": 0.0, "demos": 10}
+    cells = tmp_path / "cells"
+    cells.mkdir()
+    reference = {"agent": "random", "trained": False, "benchmark_protocol": earlier}
+    (cells / "eval__random.json").write_text(json.dumps(reference))
+    assert len(load_cells(cells, protocol_of("cpu"))) == 1
+    (cells / "eval__random.json").write_text(
+        json.dumps({**reference, "benchmark_protocol": {**earlier, "episodes": 7}})
+    )
+    with pytest.raises(BenchmarkError, match="episodes=7"):  # evaluation keys still count
+        load_cells(cells, protocol_of("cpu"))
+    (cells / "eval__random.json").unlink()
+    trained = {"agent": "smolvla", "trained": True, "benchmark_protocol": earlier}
+    (cells / "eval__smolvla.json").write_text(json.dumps(trained))
+    with pytest.raises(BenchmarkError, match="demos=10"):
+        load_cells(cells, protocol_of("cpu"))

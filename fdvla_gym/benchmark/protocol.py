@@ -103,10 +103,12 @@ PRESETS: dict[str, BenchmarkPreset] = {
     "smoke": BenchmarkPreset("smoke", demos=2, episodes=2, image_size=32, workers=1,
                              generalisation_agents=("fdvla",), max_episode_steps=40),
     # sized for a 2-core machine (hours; resumable, --jobs 2): 100 episodes, 2 seeds; one for
-    # DP3, too slow for two (44-52 min per training in the run; the 7x larger pi0 takes ~20)
+    # DP3, too slow for two (44-52 min per 6000 steps in the last run; the 7x larger pi0 ~20).
+    # The data engine's DART demos (approach noise 0.2) and the training preset's 12000 steps,
+    # named here so that cells of the earlier recipe (clean demos, 6000 steps) are refused
     "cpu": BenchmarkPreset("cpu", demos=50, episodes=100, image_size=64, workers=2,
                            generalisation_agents=("fdvla", "smolvla"), train_seeds=(0, 1),
-                           family_seeds=(("dp3", (0,)),)),
+                           family_seeds=(("dp3", (0,)),), train_steps=12000, demo_noise=0.2),
     # the paper's protocol (50 demos, 30 episodes) at paper scale (GPU), 3 seeds, + 100 episodes
     "paper": BenchmarkPreset("paper", demos=50, episodes=100, image_size=128, workers=8,
                              generalisation_agents=("fdvla", "smolvla", "pi0"),
@@ -120,6 +122,9 @@ PROTOCOL_KEYS = ("train_preset", "demos", "episodes", "image_size", "max_episode
                  "train_steps", "eval_seed_start", "demo_noise")  # fmt: skip
 # keys added after cells were first written: a cell that lacks one was made with this value
 PROTOCOL_DEFAULTS: dict[str, Any] = {"demo_noise": 0.0}
+# what only a trained agent's cells depend on: a reference row's cell (``"trained": false``, a
+# scripted strategy or random) is the same whatever the demos and the training are
+TRAINING_KEYS = frozenset({"train_preset", "demos", "train_steps", "demo_noise"})
 
 
 def protocol_of(preset: str) -> dict[str, Any]:
@@ -135,8 +140,11 @@ def _mismatch(cell: dict, protocol: dict[str, Any]) -> str | None:
     if recorded.get("preset") != protocol["preset"]:
         return f"is of preset {recorded.get('preset')!r}"
     recorded = {**PROTOCOL_DEFAULTS, **recorded}
+    keys = [k for k in protocol if cell.get("trained", True) or k not in TRAINING_KEYS]
     diff = [
-        f"{k}={recorded.get(k)!r} (now {v!r})" for k, v in protocol.items() if recorded.get(k) != v
+        f"{k}={recorded.get(k)!r} (now {protocol[k]!r})"
+        for k in keys
+        if recorded.get(k) != protocol[k]
     ]
     return (
         f"was made with preset {protocol['preset']!r} as it was then: {', '.join(diff)}"

@@ -189,10 +189,12 @@ _OPTIM: dict[str, dict[str, Any]] = {
 # TrainPreset). cpu: measured on PressButton, 50 demos (fdvla, 30 eval episodes): frozen random
 # VLM, lr 1e-4, 3000 steps 3.3%; trained VLM 23.3%; + lr 3e-4, 6000 steps 36.7%; + 64 image
 # tokens per camera (scale_factor 1) 63.3%. Replanning: execute 5 actions (0.25 s at 20 Hz) of
-# each chunk, then query again.
+# each chunk, then query again (the lever table: every 1 or 2 steps and ACT's temporal ensemble
+# did worse). random_shift_px 4: DrQ's shift, which with the data engine's DART demos and longer
+# training lifted smolvla on PressButton from 27 / 20 % to 55 / 63 % (docs/results/levers).
 _TRAIN_PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
     "smoke": {},
-    "cpu": {"scale_factor": 1, "n_action_steps": 5, "lr": 3e-4},
+    "cpu": {"scale_factor": 1, "n_action_steps": 5, "lr": 3e-4, "random_shift_px": 4},
     "paper": {"n_action_steps": 5},
 }
 
