@@ -58,6 +58,7 @@ def copy_weights(src: Path, run: Path, overrides: dict[str, Any]) -> None:
     """``--weights-from``: ``run`` gets ``src``'s final checkpoint and training summary with the
     acting-only ``overrides`` written into the checkpoint's config (the same weights, another
     replanning rule; training never reads these keys)."""
+    from fdvla_gym.agents.base import write_checkpoint_config
     from fdvla_gym.train.layout import latest_checkpoint
 
     if (run / "train_summary.json").is_file():
@@ -72,10 +73,10 @@ def copy_weights(src: Path, run: Path, overrides: dict[str, Any]) -> None:
     link = run / "checkpoints" / "last"
     if not link.is_symlink():
         link.symlink_to(last.name)
-    cfg_path = run / "checkpoints" / last.name / "agent" / "config.json"
-    cfg = json.loads(cfg_path.read_text())
-    cfg["config"].update(overrides)
-    cfg_path.write_text(json.dumps(cfg, indent=2))
+    agent_dir = run / "checkpoints" / last.name / "agent"
+    cfg = json.loads((agent_dir / "config.json").read_text())
+    write_checkpoint_config(agent_dir, cfg["agent"], {**cfg["config"], **overrides},
+                            files=list(cfg["files"]))  # fmt: skip
     shutil.copy(src / "train_summary.json", run / "train_summary.json")
 
 
