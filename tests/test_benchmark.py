@@ -69,13 +69,17 @@ def test_rerun_skips_finished_cells(smoke_benchmark, monkeypatch):
     assert again["activity"]["collected"] == []
 
 
-def test_report_only_runs_nothing(smoke_benchmark, tmp_path):
+def test_report_only_runs_nothing(smoke_benchmark, tmp_path, capsys):
     out, _ = smoke_benchmark
     import shutil
 
     copy = tmp_path / "results"
     shutil.copytree(out / "cells", copy / "cells")
-    summary = run_benchmark("smoke", copy, progress=False, report_only=True)
+    summary = run_benchmark("smoke", copy, report_only=True)
+    n_eval = len(list((out / "cells").glob("eval__*.json")))
+    first = capsys.readouterr().out.splitlines()[0]
+    # the banner says what a report-only run does, not what a full run would cost
+    assert f"report only: the tables from the {n_eval} finished" in first and " h " not in first
     assert not (copy / "data").exists() and not (copy / "checkpoints").exists()
     assert len(summary["cells"]) == len(list((out / "cells").glob("eval__*.json")))
     assert "## Main results" in (copy / "benchmark.md").read_text()

@@ -55,3 +55,13 @@ def test_plain_demos_are_refused(tmp_path):
     collect("PressButton", 1, plain, image_size=32, progress=False)
     with pytest.raises(DatasetError, match="collect --noise"):
         dagger("unused", plain, "PressButton", tmp_path / "run", rounds=1, episodes=1)
+
+
+def test_an_unknown_learner_or_task_is_refused_before_the_demos_are_copied(setup, tmp_path):
+    _, demos = setup
+    with pytest.raises(ValueError, match="unknown task"):
+        dagger(str(demos), demos, "PressTheButton", tmp_path / "a", rounds=1, episodes=1)
+    with pytest.raises((ValueError, FileNotFoundError)):
+        dagger(str(tmp_path / "no_such_run"), demos, "PressButton", tmp_path / "b", rounds=1,
+               episodes=1)  # fmt: skip
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

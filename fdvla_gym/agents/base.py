@@ -214,6 +214,13 @@ def check_required_keys(agent_name: str, requires: frozenset[str], obs: Mapping[
         )
 
 
+def owned_array(x: Any, dtype: Any = None) -> np.ndarray:
+    """``x`` as a C-contiguous, writable array (copied only when it is not one already): an
+    observation decoded from the wire or a dataset is a read-only view, and a tensor made from
+    it with ``torch.from_numpy`` would alias memory torch may not write."""
+    return np.require(np.asarray(x, dtype=dtype), requirements=("C", "W"))
+
+
 def _module_counts(module: Any) -> dict[str, int]:
     params = list(module.parameters()) if module is not None else []
     return {

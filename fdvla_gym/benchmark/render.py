@@ -247,7 +247,8 @@ def plot_results(summary: dict[str, Any], path: str | Path) -> Path:
     ax.set_ylabel("success rate [%]")
     ax.set_ylim(0, 105)
     ax.set_title(f"fdvla-gym benchmark ({summary['preset']})")
-    ax.legend(fontsize=6, ncol=3, loc="upper right")
+    if rows:  # no cells yet: an empty chart, not a legend without entries
+        ax.legend(fontsize=6, ncol=3, loc="upper right")
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path)

@@ -186,13 +186,17 @@ def run_benchmark(
     storage = Path(ray.storage) if backend == "ray" and ray and ray.storage else out
     for root in {out, storage}:  # refuse foreign cells before any work
         load_cells(root / "cells", protocol, "train")
-    if not load_cells(out / "cells", protocol, "eval") and report_only:
+    finished = load_cells(out / "cells", protocol, "eval")
+    if not finished and report_only:
         raise BenchmarkError(
             f"{out / 'cells'} holds no finished evaluation cells, nothing to report; run "
             f"'fdvla-gym benchmark --preset {preset} --out {out}' first"
         )
     if progress:
-        print(banner(preset, agent_names, task_names, jobs), flush=True)
+        line = (f"preset {preset}, report only: the tables from the {len(finished)} finished "
+                f"evaluation cell(s) in {out / 'cells'}; nothing is trained or evaluated"
+                if report_only else banner(preset, agent_names, task_names, jobs))  # fmt: skip
+        print(line, flush=True)
     started = time.perf_counter()
     run = {"jobs": jobs, "backend": backend, "ray": ray or RayOptions(), "storage": storage}
     activity = {} if report_only else _execute(cfg, preset, out, task_names, agent_names, run,

@@ -56,9 +56,16 @@ def dagger(
     demos, a data-engine dataset (``fdvla-gym collect --noise``); ``overrides``: agent config
     and training fields passed to :func:`fdvla_gym.train.train_agent` every round.
     """
+    from fdvla_gym.agent_env import build_agent
+    from fdvla_gym.envs.registration import task_name_for
+
     if rounds < 1 or episodes < 1:
         raise ValueError(f"rounds and episodes must be >= 1, got {rounds} and {episodes}")
+    task = task_name_for(task)
     out = Path(out)
+    if not (out / DATA_DIR).exists():
+        _check_engine_dataset(Path(data))
+    build_agent(agent)  # an unknown learner is refused before the demos are copied
     aggregate = _aggregate(Path(data), out / DATA_DIR)
     state = _load_state(out)
     learner = agent
@@ -77,17 +84,22 @@ def dagger(
     return state
 
 
-def _aggregate(data: Path, target: Path) -> Path:
-    """The aggregate dataset: ``data`` copied once to ``target`` (an engine dataset)."""
+def _check_engine_dataset(data: Path) -> None:
+    """DatasetError unless ``data`` is a readable data-engine dataset."""
     from fdvla_gym.data.reader import LeRobotV3Dataset
 
+    meta = LeRobotV3Dataset(data, load_data=False)
+    if EXECUTED_BY_FEATURE not in meta.features:
+        raise DatasetError(
+            f"{data} is not a data-engine dataset (no {EXECUTED_BY_FEATURE}); record the "
+            "demos with 'fdvla-gym collect --noise N' (N > 0)"
+        )
+
+
+def _aggregate(data: Path, target: Path) -> Path:
+    """The aggregate dataset: ``data`` copied once to ``target`` (an engine dataset)."""
     if not target.exists():
-        meta = LeRobotV3Dataset(data, load_data=False)
-        if EXECUTED_BY_FEATURE not in meta.features:
-            raise DatasetError(
-                f"{data} is not a data-engine dataset (no {EXECUTED_BY_FEATURE}); record the "
-                "demos with 'fdvla-gym collect --noise N' (N > 0)"
-            )
+        _check_engine_dataset(data)
         tmp = target.with_name(target.name + ".partial")
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.copytree(data, tmp)

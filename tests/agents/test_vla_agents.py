@@ -66,6 +66,21 @@ def test_fdvla_is_sensor_free(tiny_agents):
     np.testing.assert_array_equal(a_none, a_real)
 
 
+def test_read_only_observations_are_copied_not_aliased():
+    """A wire- or dataset-decoded observation is a read-only view; the batch must own its data."""
+    from fdvla_gym.agents.vla.policy import obs_to_batch
+
+    obs = make_obs()
+    originals = {"state": obs["state"].copy(), "force": obs["force"].copy()}
+    for arr in (obs["state"], obs["force"], *obs["images"].values()):
+        arr.flags.writeable = False
+    batch = obs_to_batch(obs, ("main", "wrist"))
+    batch["observation.state"].add_(1.0)
+    batch["observation.force"].add_(1.0)
+    np.testing.assert_array_equal(obs["state"], originals["state"])
+    np.testing.assert_array_equal(obs["force"], originals["force"])
+
+
 @pytest.mark.parametrize("name", NEEDS_FORCE)
 def test_force_agents_refuse_obs_without_force(tiny_agents, name):
     with pytest.raises(MissingObservationKeyError, match="force"):

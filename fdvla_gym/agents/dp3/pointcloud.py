@@ -12,6 +12,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from fdvla_gym.agents.base import owned_array
+
 Bounds = tuple[Sequence[float], Sequence[float]]
 
 
@@ -129,7 +131,7 @@ def farthest_point_sample(
     Deterministic given ``start_index``. Returns the same type (and dtype) as ``points``.
     """
     is_numpy = not isinstance(points, torch.Tensor)
-    tensor = torch.from_numpy(np.ascontiguousarray(points)) if is_numpy else points
+    tensor = torch.from_numpy(owned_array(points)) if is_numpy else points
     if tensor.ndim != 2 or tensor.shape[-1] < 3:
         raise ValueError(f"points must have shape (N, 3), got {tuple(tensor.shape)}")
     out = farthest_point_sample_batch(tensor[None], n, start_index=start_index)[0]

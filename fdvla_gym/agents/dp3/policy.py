@@ -43,6 +43,7 @@ from fdvla_gym.agents.base import (
     check_required_keys,
     config_from_checkpoint,
     load_safetensors_checked,
+    owned_array,
     require_file,
     save_checkpoint,
 )
@@ -427,8 +428,8 @@ class DP3Agent(ImitationAgent):
         """One action (7,) float32 in [-1, 1]; samples a new chunk every ``n_action_steps`` calls."""
         check_required_keys(self.name, self.requires, obs)
         cfg = self.config
-        points = np.asarray(obs["point_cloud"], dtype=np.float32)
-        state = np.asarray(obs["state"], dtype=np.float32).reshape(-1)
+        points = owned_array(obs["point_cloud"], np.float32)
+        state = owned_array(obs["state"], np.float32).reshape(-1)
         if points.ndim != 2 or points.shape[-1] < 3 or points.shape[0] == 0:
             raise ValueError(f'obs["point_cloud"] must be (N, 3) with N > 0, got {points.shape}')
         if state.shape != (cfg.state_dim,):

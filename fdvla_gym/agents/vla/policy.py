@@ -37,6 +37,7 @@ from fdvla_gym.agents.base import (
     check_required_keys,
     config_from_checkpoint,
     load_safetensors_checked,
+    owned_array,
     require_file,
     save_checkpoint,
 )
@@ -602,14 +603,14 @@ def obs_to_batch(obs: Mapping[str, Any], cameras: tuple[str, ...]) -> dict[str, 
     for cam in cameras:
         if cam not in images:
             raise KeyError(f"obs['images'] lacks camera {cam!r}; it has {sorted(images)}")
-        arr = np.asarray(images[cam])
+        arr = owned_array(images[cam])
         if arr.ndim != 3 or arr.shape[-1] != 3:
             raise ValueError(f"obs['images'][{cam!r}] must be (H, W, 3), got {arr.shape}")
-        img = torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1)[None].float()
+        img = torch.from_numpy(arr).permute(2, 0, 1)[None].float()
         batch[f"observation.images.{cam}"] = img / 255.0 if arr.dtype == np.uint8 else img
-    batch[STATE_FEATURE] = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32))[None]
+    batch[STATE_FEATURE] = torch.from_numpy(owned_array(obs["state"], np.float32))[None]
     if "force" in obs:
-        batch[FORCE_FEATURE] = torch.as_tensor(np.asarray(obs["force"], dtype=np.float32))[None]
+        batch[FORCE_FEATURE] = torch.from_numpy(owned_array(obs["force"], np.float32))[None]
     return batch
 
 
