@@ -12,7 +12,8 @@ one is not trained again), then evaluates it on ``--episodes`` seeds from 100000
 successes for paired comparisons) and prints one line. The same name and overrides give the
 same numbers (the training is seeded; evaluation seeds are fixed). ``--weights-from RUN``
 trains nothing: the run evaluates RUN's final weights with acting-only overrides (replanning:
-``--set n_action_steps=2``, ``--set n_action_steps=1 --set temporal_ensemble_coeff=0.01``).
+``--set n_action_steps=2``, ``--set n_action_steps=1 --set temporal_ensemble_coeff=0.01``;
+sampling: ``--set sample_noise_scale=0``).
 """
 
 from __future__ import annotations
@@ -51,7 +52,11 @@ def train_run(args: argparse.Namespace, overrides: dict[str, Any], run: Path) ->
     return summary
 
 
-ACTING_KEYS = ("n_action_steps", "temporal_ensemble_coeff")  # what --weights-from may change
+ACTING_KEYS = (
+    "n_action_steps",
+    "temporal_ensemble_coeff",
+    "sample_noise_scale",
+)  # what --weights-from may change
 
 
 def copy_weights(src: Path, run: Path, overrides: dict[str, Any]) -> None:

@@ -99,6 +99,22 @@ def test_force_agents_read_force(tiny_agents):
         assert not np.allclose(a1, a2), name
 
 
+def test_sample_noise_scale_zero_makes_the_chunk_a_function_of_the_observation():
+    torch.manual_seed(0)
+    sampled = agents.make("smolvla", preset="tiny")
+    centred = agents.make("smolvla", preset="tiny", sample_noise_scale=0.0)
+    centred.core.load_state_dict(sampled.core.state_dict())
+    obs = make_obs()
+    chunks = {}
+    for name, agent in (("sampled", sampled), ("centred", centred)):
+        for seed in (1, 2):
+            agent.reset(seed=seed)
+            chunks[name, seed] = agent.predict_chunk(obs)
+    assert not np.allclose(chunks["sampled", 1], chunks["sampled", 2])
+    np.testing.assert_array_equal(chunks["centred", 1], chunks["centred", 2])
+    assert not np.allclose(chunks["centred", 1], chunks["sampled", 1])
+
+
 def test_action_queue_replans_every_n_action_steps():
     agent = agents.make("smolvla", preset="tiny", chunk_size=6, n_action_steps=3)
     calls = []
@@ -186,6 +202,8 @@ def test_stats_normalisation_roundtrip_and_effect():
         ({"vlm_layers": 9}, "vlm_layers"),
         ({"lr": -1.0}, "lr"),
         ({"state_norm": "zscore"}, "state_norm"),
+        ({"sample_noise_scale": -0.5}, "sample_noise_scale"),
+        ({"sample_noise_scale": float("nan")}, "sample_noise_scale"),
     ],
 )
 def test_config_validation_names_the_field(kwargs, field):

@@ -310,6 +310,11 @@ class VLAConfig:
     # weights exp(-m * i), i = 0 the oldest (ACT: m = 0.01). None: off. Needs n_action_steps 1
     temporal_ensemble_coeff: float | None = None
     num_steps: int = 10
+    # acting only: the flow's initial noise is sample_noise_scale * N(0, I). 1.0 samples the
+    # learned action distribution (training's noise); 0.0 integrates from its centre, the same
+    # chunk for the same observation (a lower-variance action; every step of an action is a
+    # delta of the arm's target, so sampling noise in contact adds up as a random walk)
+    sample_noise_scale: float = 1.0
     # flow loss over the chunk's padded steps (past the episode end, where the dataset repeats
     # the episode's last action): True trains on them, as LeRobot's SmolVLA (it reads
     # "actions_id_pad", a key no dataset has) and diffusion_policy do, so a demo's last action
@@ -454,6 +459,13 @@ class VLAConfig:
             raise ValueError(f"betas must be two numbers in [0, 1), got {self.betas!r}")
         if self.warmup_steps < 0 or self.decay_steps <= 0:
             raise ValueError("warmup_steps must be >= 0 and decay_steps > 0")
+        scale = self.sample_noise_scale
+        if (
+            isinstance(scale, bool)
+            or not isinstance(scale, (int, float))
+            or not 0 <= scale < math.inf
+        ):
+            raise ValueError(f"sample_noise_scale must be a finite number >= 0, got {scale!r}")
 
     # --------------------------------------------------------------- training contract
     def optimizer_preset(self) -> OptimizerPreset:

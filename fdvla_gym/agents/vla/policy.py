@@ -310,6 +310,8 @@ class VLAModel(nn.Module):
             noise = torch.randn(
                 b, cfg.chunk_size, cfg.action_dim, generator=generator, device=images.device
             ).to(images.dtype)
+            if cfg.sample_noise_scale != 1.0:
+                noise = noise * cfg.sample_noise_scale
         return euler_sample(
             lambda x, t: self.velocity(kv, valid, state, x, t), noise, cfg.num_steps
         )
