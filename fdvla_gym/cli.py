@@ -21,6 +21,7 @@ from fdvla_gym.spec import (
     FORCE_SENSOR_PROFILES,
     JOINT_TORQUE_PROFILES,
     TASK_NAMES,
+    TEACHERS,
 )
 
 
@@ -58,6 +59,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         obs_mode=args.obs_mode,
         progress=not args.quiet,
         noise=args.noise,
+        teacher=args.teacher,
     )
     print(json.dumps(report, indent=2, default=str))
     return 0
@@ -396,6 +398,10 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
                    help="DART: while the expert approaches, execute its action plus N(0, s^2) on "
                         "dx, dy, dz with s ~ U(0, NOISE) per episode (action units, 1.0 = 15 mm "
                         "per step) and record the clean action (default 0: the expert alone)")  # fmt: skip
+    p.add_argument("--teacher", default="vision", choices=TEACHERS,
+                   help="who labels: vision (default) the force expert with its camera-grade "
+                        "estimate of the part, as the benchmark's reference row; exact the same "
+                        "expert knowing the part's true pose (InsertPlug's socket)")  # fmt: skip
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_collect)
 

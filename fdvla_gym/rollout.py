@@ -156,14 +156,18 @@ def seed_episode(seed: int) -> None:
 class ExpertPolicy:
     """The env's scripted expert as a :class:`Policy` (built at ``reset``, after the env reset)."""
 
-    def __init__(self, env: Any, strategy: str = "force", shadow: bool = False) -> None:
+    def __init__(
+        self, env: Any, strategy: str = "force", shadow: bool = False, exact: bool = False
+    ) -> None:
         self.env = env
         self.strategy = strategy
         self.shadow = shadow  # label states others brought the arm to (Expert.sync)
+        self.exact = exact  # the part's true pose instead of the camera-grade estimate
         self._expert = None
 
     def reset(self, seed: int | None = None) -> None:
-        kwargs = {"shadow": True} if self.shadow else {}  # custom envs need not know it
+        # custom envs need not know the engine's options
+        kwargs = {k: True for k in ("shadow", "exact") if getattr(self, k)}
         self._expert = self.env.unwrapped.make_expert(seed=seed, strategy=self.strategy, **kwargs)
 
     def act(self, obs: Mapping[str, Any]) -> np.ndarray:

@@ -42,6 +42,8 @@ ROBOT_TYPE = "ur5e"
 # observation modes ``fdvla-gym collect`` offers (the recorder needs the cameras; pointcloud
 # also stores DP3's point clouds)
 COLLECT_OBS_MODES: tuple[str, ...] = ("rgb", "pointcloud")
+# the value of a recording setting in a dataset written before the setting existed
+SETTING_DEFAULTS: dict[str, Any] = {"teacher": "vision"}
 # Steps an episode may take when the env has no TimeLimit of its own.
 FALLBACK_MAX_STEPS = 2000
 
@@ -261,6 +263,7 @@ def collect(
     noise: float = 0.0,
     executor: Callable[[Any], ShadowedPolicy] | None = None,
     keep_failures: bool = False,
+    teacher: str = "vision",
 ) -> dict[str, Any]:
     """Record ``episodes`` successful scripted-expert episodes of ``task`` into ``out``.
 
@@ -290,6 +293,11 @@ def collect(
             features. ``0`` (default): the expert alone, no extra features.
         executor: ``executor(env) -> ShadowedPolicy`` replaces the DART executor (DAgger's
             :class:`~fdvla_gym.data.engine.DAggerPolicy`; the dataset must be an engine one).
+        teacher: who labels (:data:`fdvla_gym.spec.TEACHERS`): ``"vision"`` the force
+            expert as the benchmark's reference row runs it, ``"exact"`` the same expert
+            knowing the part's true pose (InsertPlug's socket; the other tasks' experts read no
+            estimate, so their labels do not change). ``"exact"`` records through the engine
+            (its per-frame features) even without ``noise``; stored in ``meta/info.json``.
         keep_failures: save failed episodes too (DAgger: the labels of a failed rollout teach
             the recovery); the episodes table's ``success`` column tells them apart.
 
@@ -303,10 +311,12 @@ def collect(
     name, env_id = resolve_task(task)
     episodes = _check_counts(episodes, max_attempts, seed_start)
     out = Path(out)
+    if teacher not in spec.TEACHERS:
+        raise ValueError(f"unknown teacher {teacher!r}; choose one of {list(spec.TEACHERS)}")
     _check_writable(out)
     _check_noise(noise)
     settings = {"env_id": env_id, "appearance": appearance, "force_sensor": force_sensor,
-                "joint_torque": joint_torque, "dart_noise": float(noise)}  # fmt: skip
+                "joint_torque": joint_torque, "dart_noise": float(noise), "teacher": teacher}  # fmt: skip
     existing_eps, next_seed = _resume_point(out, settings, int(seed_start))
     needed = max(0, episodes - existing_eps)
     report = _new_report(name, env_id, out, episodes, existing_eps)
@@ -318,11 +328,14 @@ def collect(
     env = (env_factory or make_env)(env_id, **make_kwargs)
     extra_info = {"env_id": env_id, "task": name, "appearance": appearance, "obs_mode": obs_mode,
                   "force_sensor": force_sensor, "joint_torque": joint_torque,
-                  "dart_noise": float(noise), "dart_phases": list(NOISY_PHASES)}  # fmt: skip
+                  "dart_noise": float(noise), "dart_phases": list(NOISY_PHASES),
+                  "teacher": teacher}  # fmt: skip
     attempts = max(10, 3 * needed) if max_attempts is None else max_attempts
     if next_seed + attempts > DEMO_SEED_LIMIT:  # demonstrations never use an evaluation seed
         attempts = DEMO_SEED_LIMIT - next_seed
-    policy = executor(env) if executor else DARTPolicy(env, noise) if noise else ExpertPolicy(env)
+    exact = teacher == "exact"
+    policy = (executor(env) if executor else DARTPolicy(env, noise, exact=exact)
+              if noise or exact else ExpertPolicy(env))  # fmt: skip
     frames_stepped = _record(env, policy, out, report, needed, attempts, next_seed, extra_info,
                              record_depth=record_depth, progress=progress,
                              keep_failures=keep_failures)  # fmt: skip
@@ -374,7 +387,8 @@ def _resume_point(out: Path, settings: Mapping[str, Any], seed_start: int) -> tu
             f"--out {out} is not empty and is not a LeRobot dataset ({INFO_PATH} is missing)"
         )
     meta = LeRobotV3Dataset(out, load_data=False)
-    stored = dict(meta.info.get("fdvla_gym") or {})
+    # a dataset recorded before a setting existed was recorded with its default
+    stored = {**SETTING_DEFAULTS, **(meta.info.get("fdvla_gym") or {})}
     seeds = [int(s) for s in meta.episodes["seed"]] if "seed" in meta.episodes else []
     clash = {k: (stored[k], v) for k, v in settings.items() if k in stored and stored[k] != v}
     if clash:

@@ -71,8 +71,8 @@ class ShadowedPolicy:
     :class:`ShadowStep` in :attr:`last` for the recorder; :attr:`episode_info` holds the
     episode's own settings (stored in the episodes table)."""
 
-    def __init__(self, env: Any, strategy: str = "force") -> None:
-        self.shadow = ExpertPolicy(env, strategy, shadow=True)
+    def __init__(self, env: Any, strategy: str = "force", exact: bool = False) -> None:
+        self.shadow = ExpertPolicy(env, strategy, shadow=True, exact=exact)
         self.last: ShadowStep | None = None
         self.episode_info: dict[str, Any] = {}
 
@@ -98,10 +98,12 @@ class DARTPolicy(ShadowedPolicy):
     ``noise`` is in action units (a fraction of the largest step); ``0`` executes the expert.
     """
 
-    def __init__(self, env: Any, noise: float, strategy: str = "force") -> None:
+    def __init__(
+        self, env: Any, noise: float, strategy: str = "force", exact: bool = False
+    ) -> None:
         if not np.isfinite(noise) or noise < 0:
             raise ValueError(f"noise must be a finite number >= 0, got {noise!r}")
-        super().__init__(env, strategy)
+        super().__init__(env, strategy, exact)
         self.noise = float(noise)
         self.scale = 0.0
         self._rng = np.random.default_rng(0)
@@ -135,10 +137,11 @@ class DAggerPolicy(ShadowedPolicy):
         beta: float,
         strategy: str = "force",
         tags: Mapping[str, Any] | None = None,
+        exact: bool = False,
     ) -> None:
         if not 0.0 <= beta <= 1.0:
             raise ValueError(f"beta must be in [0, 1], got {beta!r}")
-        super().__init__(env, strategy)
+        super().__init__(env, strategy, exact)
         self.learner = learner
         self.beta = float(beta)
         self.tags = dict(tags or {})  # extra episode columns (fdvla-gym dagger: its round)

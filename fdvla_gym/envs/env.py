@@ -321,6 +321,7 @@ class ContactRichEnv(gym.Env):
         strategy: str = "force",
         use_force: bool | None = None,
         shadow: bool = False,
+        exact: bool = False,
     ):
         """The task's scripted expert (privileged state). Call after :meth:`reset`.
 
@@ -328,12 +329,15 @@ class ContactRichEnv(gym.Env):
         ``"blind"`` = the vision-only expert, then the task's simple blind ones). ``use_force=False`` is an alias
         of ``strategy="blind"``. ``shadow``: the expert labels states something else brought
         the arm to (:meth:`Expert.sync` before every action; the data engine's labeller).
+        ``exact``: the expert knows the part's true pose instead of its camera-grade estimate
+        (:attr:`Expert.exact_estimate`; the data engine's exact teacher).
         """
         if use_force is not None:
             strategy = "force" if use_force else "blind"
         rng = np.random.default_rng(seed)
         expert = self.task.make_expert(rng, strategy=strategy)
         expert.shadow = bool(shadow)
+        expert.exact_estimate = bool(exact)
         expert.reset()
         return expert
 

@@ -124,8 +124,10 @@ def _collect_round(
     stored = dict(meta.info.get("fdvla_gym") or {})
     policy_agent = build_agent(learner)
 
+    exact = stored.get("teacher", "vision") == "exact"  # the demos' labeller labels every round
+
     def executor(env: Any) -> DAggerPolicy:
-        return DAggerPolicy(env, policy_agent, beta, tags={"dagger_round": k})
+        return DAggerPolicy(env, policy_agent, beta, tags={"dagger_round": k}, exact=exact)
 
     shape = meta.features["observation.images." + _first_camera(meta.features)]["shape"]
     report = collect(task, meta.total_episodes + episodes - done, aggregate, image_size=int(shape[0]),
@@ -133,6 +135,7 @@ def _collect_round(
                      force_sensor=stored.get("force_sensor", "ur5e"),
                      joint_torque=stored.get("joint_torque", "ur5e"),
                      noise=float(stored.get("dart_noise", 0.0)), executor=executor,
+                     teacher=stored.get("teacher", "vision"),
                      keep_failures=True)  # fmt: skip
     return {"episodes": done + report["episodes_saved"], "seeds": report["saved_seeds"],
             "learner_success": report["success_rate"], "complete": report["complete"]}  # fmt: skip

@@ -132,3 +132,37 @@ def test_bad_noise_and_beta_are_refused():
         DARTPolicy(None, noise=float("nan"))
     with pytest.raises(ValueError, match="beta"):
         DAggerPolicy(None, _Still(), beta=1.5)
+
+
+def test_the_exact_teacher_knows_the_socket_and_labels_like_it():
+    """InsertPlug's expert reads the socket off by 0.5-5 mm; the exact teacher reads it true,
+    with every other parameter of the episode unchanged (the same draws)."""
+    env = make_env("fdvla_gym/InsertPlug-v1", obs_mode="state")
+    try:
+        env.reset(seed=7)
+        vision = env.unwrapped.make_expert(seed=7, shadow=True)
+        exact = env.unwrapped.make_expert(seed=7, shadow=True, exact=True)
+        socket = env.unwrapped.task.socket_position()
+        assert np.linalg.norm(vision.estimate()[0] - socket[:2]) >= 0.0005
+        np.testing.assert_array_equal(exact.estimate()[0], socket[:2])
+        assert exact.estimate()[1] == socket[2]
+        assert (exact.speed, exact.search_n, exact.seat_n) == (
+            vision.speed,
+            vision.search_n,
+            vision.seat_n,
+        )
+    finally:
+        env.close()
+
+
+def test_collect_records_the_teacher_and_refuses_to_mix_teachers(tmp_path):
+    out = tmp_path / "exact"
+    collect("InsertPlug", 1, out, image_size=32, progress=False, teacher="exact")
+    ds = LeRobotV3Dataset(out)
+    assert ds.info["fdvla_gym"]["teacher"] == "exact"
+    assert EXECUTED_BY_FEATURE in ds.features  # recorded through the engine, noise or not
+    with pytest.raises(DatasetError, match="teacher"):
+        collect("InsertPlug", 2, out, image_size=32, progress=False)
+    with pytest.raises(ValueError, match="unknown teacher"):
+        collect("InsertPlug", 1, tmp_path / "x", image_size=32, progress=False, teacher="oracle")
+    assert not (tmp_path / "x").exists()

@@ -107,6 +107,10 @@ class Expert(ABC):
         # shadow labelling (fdvla_gym.data.engine): something else moves the arm, so every act
         # first re-derives the phase from the current state (:meth:`sync`)
         self.shadow = False
+        # the data engine's exact teacher: the expert knows the part's true pose where it would
+        # otherwise read a camera-grade estimate (InsertPlug's socket); the experts that read
+        # no estimate ignore it. The ladder's reference rows never set it
+        self.exact_estimate = False
 
     def reset(self) -> None:
         """Restart the script (the env must have been reset)."""

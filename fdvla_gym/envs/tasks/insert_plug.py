@@ -240,6 +240,8 @@ class InsertPlugExpert(Expert):
         magnitude = rng.uniform(*ESTIMATE_ERROR_RANGE)
         self.estimate_error = magnitude * np.array([np.cos(angle), np.sin(angle)])
         self.top_error = float(np.clip(rng.normal(0.0, ESTIMATE_TOP_STD), -0.008, 0.008))
+        if self.exact_estimate:  # drawn all the same: the other parameters keep their values
+            self.estimate_error, self.top_error = np.zeros(2), 0.0
         self.phase = "approach"
         self.speed = rng.uniform(0.008, 0.013)
         self.hover = rng.uniform(0.012, 0.02)
