@@ -1,0 +1,69 @@
+"""The localisation probe replays recorded demos exactly and labels each frame with the part's offset."""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from fdvla_gym.agent_env import make_env
+from fdvla_gym.data.collect import collect
+from tests._scripts import load_script
+
+lp = load_script("benchmarks/localisation_probe.py")
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    root = tmp_path_factory.mktemp("loc") / "ip"
+    collect("InsertPlug", 2, root, image_size=32, progress=False, noise=0.1)
+    return root
+
+
+def test_replay_re_renders_every_frame_at_another_size_with_the_true_offset(demos):
+    frames = lp.load_frames(str(demos), 40)
+    from fdvla_gym.data.reader import LeRobotV3Dataset
+
+    ds = LeRobotV3Dataset(demos)
+    assert frames["images"].shape == (ds.total_frames, 2, 40, 40, 3)
+    assert frames["offsets"].shape == (ds.total_frames, 2)
+    env = make_env("InsertPlug", obs_mode="state")
+    env.reset(seed=0)  # episode 0's seed
+    task, robot = env.unwrapped.task, env.unwrapped.robot
+    start = (
+        np.array([task.params["socket_x"], task.params["socket_y"]]) - robot.tcp_pose()[0][:2]
+    ) * 1000
+    env.close()
+    np.testing.assert_allclose(frames["offsets"][0], start, atol=1e-3)
+    # the episode ends over the socket (the expert seats the plug): mm, not cm
+    last0 = np.flatnonzero(frames["episode"] == 0)[-1]
+    assert np.linalg.norm(frames["offsets"][last0]) < 5.0 < np.linalg.norm(start)
+
+
+def test_a_replay_that_leaves_the_recording_is_refused(demos):
+    from fdvla_gym.data.reader import LeRobotV3Dataset
+
+    ds = LeRobotV3Dataset(demos)
+    lo, hi = ds.episode_range(0)
+    actions = ds.column("complementary_info.executed_action")[lo:hi].copy()
+    actions[:, 0] = -actions[:, 0]  # another trajectory than the recorded states
+    env = make_env("InsertPlug", obs_mode="rgb", image_size=32)
+    with pytest.raises(ValueError, match="left the recording"):
+        lp.replay_episode(
+            env, 0, actions, ds.column("observation.state")[lo:hi], lp.PART_KEYS["InsertPlug"]
+        )
+    env.close()
+
+
+def test_probe_trains_and_reports_held_out_errors(demos, tmp_path):
+    frames = lp.load_frames(str(demos), 32)
+    args = argparse.Namespace(seed=0, agent="smolvla", image_size=32, test_episodes=1, steps=3,
+                              batch_size=4, lr=1e-3)  # fmt: skip
+    out = lp.train_probe(frames, args, {"random_shift_px": 2})
+    assert out["test_frames"] == int((frames["episode"] == 1).sum())
+    assert out["near_frames"] <= out["test_frames"]
+    assert np.isfinite([out["rmse_mm"], out["floor_rmse_mm"], out["far_rmse_mm"]]).all()
+    (tmp_path / "r.json").write_text(
+        json.dumps({"name": "r", "task": "InsertPlug", "image_size": 32, "overrides": {}, **out})
+    )
+    assert "| r | InsertPlug | 32 |" in lp.table(tmp_path)
