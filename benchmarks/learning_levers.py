@@ -21,7 +21,9 @@ Every cell is one ``benchmarks/smolvla_bisect.py`` run named ``<tag>_<agent>_<le
 approach-only engine; ``pb64_dartA20n200``: that with ``--episodes 200``.) A lever name joins
 its parts: ``shift4`` ``--set random_shift_px=4``, ``dartA20`` the ``pb64_dartA20`` demos,
 ``st18k`` ``--steps 18000``, ``n200`` 200 demos, ``nas2`` / ``ens`` replanning every 2 steps /
-ACT's temporal ensemble (``--weights-from``), ``img96`` 96-px images. For each task and agent the table gives
+ACT's temporal ensemble (``--weights-from``), ``nz0`` sampling from the flow's centre
+(``--weights-from RUN --set sample_noise_scale=0``), ``conv`` ``--set vision_stem=conv``,
+``exactA20`` the ``ip64_exactA20`` demos (``--noise 0.2 --teacher exact``), ``img96`` 96-px images. For each task and agent the table gives
 every lever's successes per training seed, the paired difference to ``base`` on the training
 seeds both have (percentage points, a bootstrap over seeds and evaluation episodes, 95 %;
 ``*``: the interval excludes 0), protective stops, and the training and evaluation minutes of

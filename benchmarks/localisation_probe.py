@@ -195,11 +195,12 @@ def _rms(x: np.ndarray) -> float:
 
 def table(folder: Path) -> str:
     rows = [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))]
-    lines = ["| name | task | image | overrides | near RMSE mm (floor) | far RMSE mm (floor) | "
-             "median mm | samples/s |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = ["| name | task | image | overrides | steps | near RMSE mm (floor) | "
+             "far RMSE mm (floor) | median mm | samples/s |",
+             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in sorted(rows, key=lambda r: (r["task"], r["image_size"], r["name"])):
         sets = ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or "–"
-        lines.append(f"| {r['name']} | {r['task']} | {r['image_size']} | {sets} | "
+        lines.append(f"| {r['name']} | {r['task']} | {r['image_size']} | {sets} | {r['steps']} | "
                      f"{r['near_rmse_mm']:.1f} ({r['near_floor_rmse_mm']:.1f}) | "
                      f"{r['far_rmse_mm']:.1f} ({r['far_floor_rmse_mm']:.1f}) | "
                      f"{r['median_mm']:.1f} | {r['samples_per_s']:.0f} |")  # fmt: skip
@@ -212,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--agent", default="smolvla")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--steps", type=int, default=10000)  # 3000 left the tower undertrained
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--test-episodes", type=int, default=10)

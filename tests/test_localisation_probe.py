@@ -64,6 +64,15 @@ def test_probe_trains_and_reports_held_out_errors(demos, tmp_path):
     assert out["near_frames"] <= out["test_frames"]
     assert np.isfinite([out["rmse_mm"], out["floor_rmse_mm"], out["far_rmse_mm"]]).all()
     (tmp_path / "r.json").write_text(
-        json.dumps({"name": "r", "task": "InsertPlug", "image_size": 32, "overrides": {}, **out})
+        json.dumps(
+            {
+                "name": "r",
+                "task": "InsertPlug",
+                "image_size": 32,
+                "overrides": {},
+                "steps": 3,
+                **out,
+            }
+        )
     )
-    assert "| r | InsertPlug | 32 |" in lp.table(tmp_path)
+    assert "| r | InsertPlug | 32 | – | 3 |" in lp.table(tmp_path)
