@@ -14,6 +14,10 @@ same numbers (the training is seeded; evaluation seeds are fixed). ``--weights-f
 trains nothing: the run evaluates RUN's final weights with acting-only overrides (replanning:
 ``--set n_action_steps=2``, ``--set n_action_steps=1 --set temporal_ensemble_coeff=0.01``;
 sampling: ``--set sample_noise_scale=0``).
+
+The lever table's ``base`` is the earlier cpu recipe, so a run trains with :data:`BASE_RECIPE`
+under its ``--set`` overrides: the settings the cpu preset has gained since (the 4-px random
+shift) are off unless a lever sets them (``--set random_shift_px=4`` is ``shift4``).
 """
 
 from __future__ import annotations
@@ -52,6 +56,8 @@ def train_run(args: argparse.Namespace, overrides: dict[str, Any], run: Path) ->
     return summary
 
 
+# what the cpu preset changed since the lever table's base recipe, undone for every run
+BASE_RECIPE: dict[str, Any] = {"random_shift_px": 0}
 ACTING_KEYS = (
     "n_action_steps",
     "temporal_ensemble_coeff",
@@ -141,10 +147,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.weights_from is not None:
             copy_weights(args.weights_from, run, overrides)
-        summary = train_run(args, {**overrides, "batch_size": args.batch_size}, run)
+        recipe = {**BASE_RECIPE, **overrides, "batch_size": args.batch_size}
+        summary = train_run(args, recipe, run)
         policy = str(run)
         if args.dagger_rounds:
-            extra = dagger_run(args, {**overrides, "batch_size": args.batch_size}, run)
+            extra = dagger_run(args, recipe, run)
             policy = extra.pop("policy")
             summary = {
                 **summary,

@@ -74,3 +74,20 @@ def test_weights_from_copies_the_final_weights_with_only_acting_overrides(tmp_pa
     for name, tensor in original.model.state_dict().items():
         assert tensor.equal(copied.model.state_dict()[name]), name
     assert json.loads((run / "train_summary.json").read_text())["step"] == 10
+
+
+def test_bisect_runs_train_the_base_recipe_under_their_levers(tmp_path, monkeypatch):
+    """A lever run without --set random_shift_px trains without the shift the cpu preset added."""
+    bisect = load_script("benchmarks/smolvla_bisect.py")
+    seen = {}
+
+    def fake_train(args, recipe, run):
+        seen.update(recipe)
+        raise KeyError("stop after the recipe is known")
+
+    monkeypatch.setattr(bisect, "train_run", fake_train)
+    argv = ["--name", "x", "--data", "d", "--task", "PressButton", "--out", str(tmp_path)]
+    bisect.main(argv + ["--set", "vision_stem=conv"])
+    assert seen["random_shift_px"] == 0 and seen["vision_stem"] == "conv"
+    bisect.main(argv + ["--set", "random_shift_px=4"])
+    assert seen["random_shift_px"] == 4
