@@ -204,11 +204,12 @@ def test_the_benchmark_collects_its_demos_with_the_presets_dart_noise(tmp_path, 
     from fdvla_gym.benchmark import jobs, protocol
     from fdvla_gym.data.reader import read_info
 
-    noisy = dataclasses.replace(PRESETS["smoke"], demo_noise=0.2)
+    noisy = dataclasses.replace(PRESETS["smoke"], demo_noise=0.2, demo_teacher="exact")
     monkeypatch.setitem(protocol.PRESETS, "smoke", noisy)
     ctx = {"preset": "smoke", "out": str(tmp_path), "workers": 1, "progress": False}
     assert jobs.run_job({"kind": "collect", "task": "PressButton"}, ctx)["collected"]
-    assert read_info(tmp_path / "data" / "PressButton")["fdvla_gym"]["dart_noise"] == 0.2
+    recorded = read_info(tmp_path / "data" / "PressButton")["fdvla_gym"]
+    assert recorded["dart_noise"] == 0.2 and recorded["teacher"] == "exact"
 
 
 def test_expected_training_minutes_follow_the_presets_steps():
@@ -244,4 +245,17 @@ def test_a_reference_cell_outlives_a_new_training_recipe_and_a_trained_one_does_
     trained = {"agent": "smolvla", "trained": True, "benchmark_protocol": earlier}
     (cells / "eval__smolvla.json").write_text(json.dumps(trained))
     with pytest.raises(BenchmarkError, match="demos=10"):
+        load_cells(cells, protocol_of("cpu"))
+
+
+def test_a_cell_written_before_demo_teacher_counts_as_the_vision_teacher(tmp_path):
+    from fdvla_gym.benchmark import BenchmarkError
+    from fdvla_gym.benchmark.protocol import load_cells, protocol_of
+
+    assert protocol_of("cpu")["demo_teacher"] == "exact"
+    legacy = {k: v for k, v in protocol_of("cpu").items() if k != "demo_teacher"}
+    cells = tmp_path / "cells"
+    cells.mkdir()
+    (cells / "eval__x.json").write_text(json.dumps({"benchmark_protocol": legacy}))
+    with pytest.raises(BenchmarkError, match=r"demo_teacher='vision' \(now 'exact'\)"):
         load_cells(cells, protocol_of("cpu"))

@@ -134,7 +134,7 @@ def _collect(task: str, ctx: dict[str, Any]) -> bool:
     cfg = PRESETS[ctx["preset"]]
     report = collect(task, cfg.demos, Path(ctx["out"]) / "data" / task, seed_start=0,
                      image_size=cfg.image_size, obs_mode="pointcloud", noise=cfg.demo_noise,
-                     progress=ctx["progress"])  # fmt: skip
+                     teacher=cfg.demo_teacher, progress=ctx["progress"])  # fmt: skip
     return bool(report["episodes_saved"])
 
 

@@ -82,6 +82,9 @@ class BenchmarkPreset:
     train_steps: int | None = None  # None: the training preset's
     # DART (the data engine, fdvla_gym.data.engine): the demos' approach noise scale, 0: clean
     demo_noise: float = 0.0
+    # who labels the demos (fdvla_gym.spec.TEACHERS): "vision" the reference force expert,
+    # "exact" the same expert knowing the part's true pose (only InsertPlug's labels differ)
+    demo_teacher: str = "vision"
     train_seeds: tuple[int, ...] = (0,)
     family_seeds: tuple[tuple[str, tuple[int, ...]], ...] = ()
     headline_episodes: int | None = None  # None: all ``episodes``
@@ -104,11 +107,13 @@ PRESETS: dict[str, BenchmarkPreset] = {
                              generalisation_agents=("fdvla",), max_episode_steps=40),
     # sized for a 2-core machine (hours; resumable, --jobs 2): 100 episodes, 2 seeds; one for
     # DP3, too slow for two (44-52 min per 6000 steps in the last run; the 7x larger pi0 ~20).
-    # The data engine's DART demos (approach noise 0.2) and the training preset's 12000 steps,
+    # The data engine's DART demos (approach noise 0.2) labelled by the exact teacher (InsertPlug
+    # 1 -> 16 % at the same recipe, docs/results/levers) and the training preset's 12000 steps,
     # named here so that cells of the earlier recipe (clean demos, 6000 steps) are refused
     "cpu": BenchmarkPreset("cpu", demos=50, episodes=100, image_size=64, workers=2,
                            generalisation_agents=("fdvla", "smolvla"), train_seeds=(0, 1),
-                           family_seeds=(("dp3", (0,)),), train_steps=12000, demo_noise=0.2),
+                           family_seeds=(("dp3", (0,)),), train_steps=12000, demo_noise=0.2,
+                           demo_teacher="exact"),
     # the paper's protocol (50 demos, 30 episodes) at paper scale (GPU), 3 seeds, + 100 episodes
     "paper": BenchmarkPreset("paper", demos=50, episodes=100, image_size=128, workers=8,
                              generalisation_agents=("fdvla", "smolvla", "pi0"),
@@ -119,12 +124,12 @@ PRESETS: dict[str, BenchmarkPreset] = {
 # size and the seed lists do not change a cell: the seeds say which cells a run plans and
 # reports, a cell of training seed s is the same whatever the others are)
 PROTOCOL_KEYS = ("train_preset", "demos", "episodes", "image_size", "max_episode_steps",
-                 "train_steps", "eval_seed_start", "demo_noise")  # fmt: skip
+                 "train_steps", "eval_seed_start", "demo_noise", "demo_teacher")  # fmt: skip
 # keys added after cells were first written: a cell that lacks one was made with this value
-PROTOCOL_DEFAULTS: dict[str, Any] = {"demo_noise": 0.0}
+PROTOCOL_DEFAULTS: dict[str, Any] = {"demo_noise": 0.0, "demo_teacher": "vision"}
 # what only a trained agent's cells depend on: a reference row's cell (``"trained": false``, a
 # scripted strategy or random) is the same whatever the demos and the training are
-TRAINING_KEYS = frozenset({"train_preset", "demos", "train_steps", "demo_noise"})
+TRAINING_KEYS = frozenset({"train_preset", "demos", "train_steps", "demo_noise", "demo_teacher"})
 
 
 def protocol_of(preset: str) -> dict[str, Any]:
