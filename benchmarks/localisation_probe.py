@@ -72,7 +72,7 @@ def load_frames(root: str, image_size: int) -> dict[str, Any]:
     """Every frame of the dataset at ``root`` re-rendered at ``image_size``: "images" (N, 2,
     H, W, 3) uint8, "offsets" (N, 2) mm, "episode" (N,), "task"."""
     from fdvla_gym.agent_env import make_env
-    from fdvla_gym.data.reader import LeRobotV3Dataset, read_episode_rows
+    from fdvla_gym.data.reader import LeRobotV3Dataset
 
     ds = LeRobotV3Dataset(root)
     meta = ds.info["fdvla_gym"]
@@ -83,8 +83,7 @@ def load_frames(root: str, image_size: int) -> dict[str, Any]:
                    force_sensor=meta["force_sensor"], joint_torque=meta["joint_torque"])  # fmt: skip
     key = "complementary_info.executed_action"
     actions = ds.column(key if key in ds.info["features"] else "action")
-    rows, _, _ = read_episode_rows(root, ds.features, ds.total_episodes)
-    states, seeds = ds.column("observation.state"), [int(r["seed"]) for r in rows]
+    states, seeds = ds.column("observation.state"), [int(s) for s in ds.episodes["seed"]]
     images, offsets, episode = [], [], []
     try:
         for ep, seed in enumerate(seeds):

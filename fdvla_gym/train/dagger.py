@@ -65,15 +65,15 @@ def dagger(
     out = Path(out)
     if not (out / DATA_DIR).exists():
         _check_engine_dataset(Path(data))
-    build_agent(agent)  # an unknown learner is refused before the demos are copied
+    first = build_agent(agent)  # an unknown learner is refused before the demos are copied
     aggregate = _aggregate(Path(data), out / DATA_DIR)
     state = _load_state(out)
     learner = agent
     for k in range(1, rounds + 1):
         beta_k = beta * beta_decay ** (k - 1)
         record = state["rounds"].setdefault(str(k), {"beta": beta_k})
-        record["collect"] = _collect_round(learner, task, aggregate, k, episodes, beta_k,
-                                           progress)  # fmt: skip
+        record["collect"] = _collect_round(first if k == 1 else learner, task, aggregate, k,
+                                           episodes, beta_k, progress)  # fmt: skip
         _save_state(out, state)
         record["train"] = _train_round(learner, aggregate, round_dir(out, k), preset, steps,
                                        seed, dict(overrides or {}))  # fmt: skip
@@ -108,9 +108,10 @@ def _aggregate(data: Path, target: Path) -> Path:
 
 
 def _collect_round(
-    learner: str, task: str, aggregate: Path, k: int, episodes: int, beta: float, progress: bool
+    learner: Any, task: str, aggregate: Path, k: int, episodes: int, beta: float, progress: bool
 ) -> dict[str, Any]:
-    """Record the round's missing episodes into ``aggregate``; the collection report."""
+    """Record the round's missing episodes into ``aggregate``; the collection report.
+    ``learner``: a run directory or name, or the agent already built from one."""
     from fdvla_gym.agent_env import build_agent
     from fdvla_gym.data.collect import collect
     from fdvla_gym.data.reader import LeRobotV3Dataset
@@ -122,7 +123,7 @@ def _collect_round(
     if done >= episodes:
         return {"episodes": done, "complete": True}
     stored = dict(meta.info.get("fdvla_gym") or {})
-    policy_agent = build_agent(learner)
+    policy_agent = build_agent(learner) if isinstance(learner, str) else learner
 
     exact = stored.get("teacher", "vision") == "exact"  # the demos' labeller labels every round
 
