@@ -146,6 +146,9 @@ def train_probe(
     torch.manual_seed(args.seed)
     model, cfg = build_probe(args.agent, args.image_size, overrides)
     n_ep = int(frames["episode"].max()) + 1
+    if not 1 <= args.test_episodes < n_ep:
+        raise ValueError(f"--test-episodes must be 1..{n_ep - 1} for a dataset of {n_ep} "
+                         f"episodes, got {args.test_episodes}")  # fmt: skip
     test = frames["episode"] >= n_ep - args.test_episodes
     x_tr, y_tr = frames["images"][~test], frames["offsets"][~test]
     mean, std = y_tr.mean(0), y_tr.std(0) + 1e-6

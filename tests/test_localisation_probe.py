@@ -76,3 +76,11 @@ def test_probe_trains_and_reports_held_out_errors(demos, tmp_path):
         )
     )
     assert "| r | InsertPlug | 32 | – | 3 |" in lp.table(tmp_path)
+
+
+def test_more_held_out_episodes_than_the_dataset_has_is_a_clear_error(demos):
+    frames = lp.load_frames(str(demos), 32)
+    args = argparse.Namespace(seed=0, agent="smolvla", image_size=32, test_episodes=2, steps=1,
+                              batch_size=2, lr=1e-3)  # fmt: skip
+    with pytest.raises(ValueError, match="--test-episodes must be 1..1 for a dataset of 2"):
+        lp.train_probe(frames, args, {})
