@@ -46,6 +46,34 @@ def test_random_shift_moves_each_image_by_at_most_pad_pixels():
     torch.testing.assert_close(random_shift(images, pad=0), images)
 
 
+def test_random_shift_moves_only_the_named_cameras():
+    torch.manual_seed(0)
+    images = torch.rand(5, 2, 3, 16, 16)
+    out = random_shift(images, pad=3, cameras=[0])
+    torch.testing.assert_close(out[:, 1], images[:, 1])  # the wrist camera is left as it is
+    assert not torch.equal(out[:, 0], images[:, 0])
+    torch.manual_seed(1)
+    every = random_shift(images, pad=3, cameras=[0, 1])
+    torch.manual_seed(1)
+    torch.testing.assert_close(every, random_shift(images, pad=3))  # all named: the same draws
+    torch.testing.assert_close(random_shift(images, pad=3, cameras=[]), images)
+
+
+def test_shift_cameras_setting_reaches_training_and_round_trips(tmp_path):
+    torch.manual_seed(0)
+    agent = agents.make("smolvla", preset="tiny", stats=STATS, chunk_size=8, image_size=32,
+                        random_shift_px=4, random_shift_cameras=["main"])  # fmt: skip
+    batch = _batch()
+    acting = agent.prepare_batch(batch, training=False)["images"]
+    training = agent.prepare_batch(batch, training=True)["images"]
+    torch.testing.assert_close(training[:, 1], acting[:, 1])
+    assert not torch.equal(training[:, 0], acting[:, 0])
+    agent.save(tmp_path / "ckpt")
+    assert agents.load(tmp_path / "ckpt").config.random_shift_cameras == ("main",)
+    with pytest.raises(ValueError, match="random_shift_cameras names \\['top'\\]"):
+        VLAConfig(agent="smolvla", random_shift_cameras=("top",))
+
+
 def test_random_shift_pads_by_replicating_the_border():
     torch.manual_seed(3)
     images = torch.arange(16.0).reshape(1, 1, 1, 4, 4).expand(1, 1, 3, 4, 4).contiguous()

@@ -285,6 +285,9 @@ class VLAConfig:
     # and cropped back at a random offset (DrQ's random shift; Diffusion Policy / robomimic use
     # ~90 % random crops). 0: off
     random_shift_px: int = 0
+    # the cameras the shift applies to (None: every camera). A shift of the wrist camera moves
+    # the part against the gripper, which stays put in that view: label noise for a millimetre fit
+    random_shift_cameras: tuple[str, ...] | None = None
     image_size: int | None = None
     scale_factor: int | None = None
     expert_width: int | None = None
@@ -350,6 +353,8 @@ class VLAConfig:
     def __post_init__(self) -> None:
         self.state_names = tuple(self.state_names)
         self.cameras = tuple(self.cameras)
+        if self.random_shift_cameras is not None:
+            self.random_shift_cameras = tuple(self.random_shift_cameras)
         self._check_choices()
         if self.freeze_vlm is None:
             self.freeze_vlm = bool(self.pretrained_path) or self.preset == "paper"
@@ -393,6 +398,11 @@ class VLAConfig:
         if not isinstance(self.random_shift_px, int) or self.random_shift_px < 0:
             raise ValueError(
                 f"random_shift_px must be an integer >= 0, got {self.random_shift_px!r}"
+            )
+        unknown = sorted(set(self.random_shift_cameras or ()) - set(self.cameras))
+        if unknown:
+            raise ValueError(
+                f"random_shift_cameras names {unknown}, not among the cameras {list(self.cameras)}"
             )
 
     def _resolve_pretrained_arch(self) -> None:
@@ -538,6 +548,8 @@ class VLAConfig:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["cameras"] = list(self.cameras)
+        if self.random_shift_cameras is not None:
+            d["random_shift_cameras"] = list(self.random_shift_cameras)
         d["betas"] = list(self.betas)
         return d
 

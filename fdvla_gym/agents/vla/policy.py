@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -409,6 +409,11 @@ class VLAAgent(ImitationAgent):
     def parameter_counts(self) -> dict[str, int]:
         return self.model.parameter_counts()
 
+    def _shifted_cameras(self) -> list[int] | None:
+        """Indices into ``config.cameras`` of the cameras the random shift moves (None: all)."""
+        names = self.config.random_shift_cameras
+        return None if names is None else [self.config.cameras.index(c) for c in names]
+
     def _images(self, per_cam: list[torch.Tensor]) -> torch.Tensor:
         """per camera (B, 3, H, W) in [0, 1] -> (B, N_cam, 3, S, S) in [-1, 1]."""
         size = self.config.image_size
@@ -436,7 +441,7 @@ class VLAAgent(ImitationAgent):
         ids, mask = self.instructions(tasks)
         images = self._images(cams)
         if training and cfg.random_shift_px:
-            images = random_shift(images, cfg.random_shift_px)
+            images = random_shift(images, cfg.random_shift_px, self._shifted_cameras())
         out = {
             "images": images,
             "lang_ids": ids.to(dev),
@@ -582,11 +587,19 @@ def per_sample_noise(
     return torch.stack(noise).to(device), torch.cat(time).to(device)
 
 
-def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:
-    """DrQ's random shift: images (B, N_cam, 3, H, W) -> the same shape, each image replicate-
-    padded by ``pad`` pixels and cropped back at its own offset in [0, 2 * pad] (torch's global
-    generator, so a seeded training repeats it)."""
+def random_shift(
+    images: torch.Tensor, pad: int, cameras: Sequence[int] | None = None
+) -> torch.Tensor:
+    """DrQ's random shift: images (B, N_cam, 3, H, W) -> the same shape, each image of the camera
+    indices ``cameras`` (None: all) replicate-padded by ``pad`` pixels and cropped back at its own
+    offset in [0, 2 * pad], the other cameras' images unchanged (torch's global generator, so a
+    seeded training repeats it)."""
     b, n, c, h, w = images.shape
+    if cameras is not None and sorted(cameras) != list(range(n)):
+        out = images.clone()
+        if cameras:
+            out[:, list(cameras)] = random_shift(images[:, list(cameras)], pad)
+        return out
     flat = F.pad(images.reshape(b * n, c, h, w), (pad, pad, pad, pad), mode="replicate")
     dy, dx = torch.randint(0, 2 * pad + 1, (2, b * n, 1), device=images.device)
     # one slice per image: a gather over (BN, C, H, W) indices cost ~10x more on cpu
