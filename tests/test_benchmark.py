@@ -97,6 +97,7 @@ def test_unknown_preset_and_agents():
 
 def test_cells_record_their_preset_and_protocol(smoke_benchmark):
     from fdvla_gym.benchmark import protocol_of
+    from fdvla_gym.benchmark.protocol import recipe_of
 
     out, _ = smoke_benchmark
     protocol = protocol_of("smoke")
@@ -104,6 +105,8 @@ def test_cells_record_their_preset_and_protocol(smoke_benchmark):
     for path in (out / "cells").glob("*.json"):
         cell = json.loads(path.read_text())
         assert cell["preset"] == "smoke" and cell["benchmark_protocol"] == protocol, path.name
+        if cell.get("trained", True):  # the train cells and the trained agents' eval cells
+            assert cell["train_recipe"] == recipe_of(cell["agent"], "smoke"), path.name
     for path in (out / "cells").glob("eval__*.json"):
         assert json.loads(path.read_text())["protocol"]["episodes"] == protocol["episodes"]
     assert json.loads((out / "benchmark.json").read_text())["protocol"] == protocol
@@ -259,3 +262,30 @@ def test_a_cell_written_before_demo_teacher_counts_as_the_vision_teacher(tmp_pat
     (cells / "eval__x.json").write_text(json.dumps({"benchmark_protocol": legacy}))
     with pytest.raises(BenchmarkError, match=r"demo_teacher='vision' \(now 'exact'\)"):
         load_cells(cells, protocol_of("cpu"))
+
+
+def test_a_trained_cell_of_another_training_recipe_is_refused(tmp_path, monkeypatch):
+    from fdvla_gym.agents.vla import config as vla_config
+    from fdvla_gym.benchmark import BenchmarkError
+    from fdvla_gym.benchmark.protocol import load_cells, protocol_of, recipe_of
+
+    recipe = recipe_of("smolvla", "smoke")
+    assert recipe["agent"]["preset"] == "smoke" and recipe["trainer"]["batch_size"] == 4
+    cells = tmp_path / "cells"
+    cells.mkdir()
+    cell = {"agent": "smolvla", "trained": True, "benchmark_protocol": protocol_of("smoke"),
+            "train_recipe": recipe}  # fmt: skip
+    (cells / "eval__smolvla.json").write_text(json.dumps(cell))
+    reference = {"agent": "random", "trained": False, "benchmark_protocol": protocol_of("smoke"),
+                 "train_recipe": {"agent": {"anything": 1}}}  # fmt: skip
+    (cells / "eval__random.json").write_text(json.dumps(reference))
+    assert len(load_cells(cells, protocol_of("smoke"))) == 2
+    shifted = {**vla_config._TRAIN_PRESET_OVERRIDES["smoke"], "random_shift_px": 2}
+    monkeypatch.setitem(vla_config._TRAIN_PRESET_OVERRIDES, "smoke", shifted)
+    with pytest.raises(
+        BenchmarkError, match=r"smolvla recipe: agent.random_shift_px=None \(now 2\)"
+    ):
+        load_cells(cells, protocol_of("smoke"))
+    (cells / "eval__smolvla.json").write_text(json.dumps({**cell, "agent": "gone"}))
+    with pytest.raises(BenchmarkError, match="agent 'gone', which this fdvla-gym does not train"):
+        load_cells(cells, protocol_of("smoke"))

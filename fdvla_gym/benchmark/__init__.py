@@ -17,8 +17,9 @@ and skipped on re-run, so a long preset can be completed over several runs::
     <out>/cells/eval__<agent>__<task>__<mode>__s<S>.json   finished evaluation cell
     <out>/failures/<job>.json                       a job that failed (removed once it succeeds)
 
-Every cell records the preset and the protocol (:data:`PROTOCOL_KEYS`) that produced it. A run
-or a ``--report-only`` refuses an output directory holding cells of another preset or protocol
+Every cell records the preset and the protocol (:data:`PROTOCOL_KEYS`) that produced it, and
+a trained agent's cells its training recipe (:func:`recipe_of`). A run or a ``--report-only``
+refuses an output directory holding cells of another preset, protocol or recipe
 (:class:`BenchmarkError`), and ``--report-only`` on a directory without finished cells is an
 error, not an empty report. A force-token tracking result computed by other tracking code is
 marked stale in the tables and recomputed by the next run; a reference cell computed by other
@@ -43,6 +44,7 @@ from fdvla_gym.benchmark.protocol import (
     distilling_agents,
     load_cells,
     protocol_of,
+    recipe_of,
     sensor_free_agents,
 )
 from fdvla_gym.benchmark.render import plot_results, render_markdown
@@ -59,7 +61,7 @@ __all__ = [
     "ABLATION", "AGENT_GROUPS", "DEFAULT_AGENTS", "DEFAULT_PRESET", "DISTILLING_AGENTS",
     "GENERALISATION_MODES", "MAIN_AGENTS", "PRESETS", "PROTOCOL_KEYS", "REFERENCE_AGENTS",
     "SENSOR_FREE_AGENTS", "BenchmarkError", "BenchmarkPreset", "banner", "expected_minutes",
-    "distilling_agents", "load_cells", "plot_results", "protocol_of", "render_markdown",
+    "distilling_agents", "load_cells", "plot_results", "protocol_of", "recipe_of", "render_markdown",
     "run_benchmark", "sensor_free_agents",
 ]  # fmt: skip
 

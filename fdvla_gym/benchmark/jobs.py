@@ -24,6 +24,7 @@ from fdvla_gym.benchmark.protocol import (
     PRESETS,
     protocol_of,
     read_json,
+    recipe_of,
     write_json,
 )
 
@@ -161,7 +162,8 @@ def _train(job: dict[str, Any], ctx: dict[str, Any], activity: dict) -> dict[str
     trained = {"agent": agent, "task": task, "seed": seed, "checkpoint": str(result["checkpoint"]),
                "train_wall_time_s": wall_s, "parameters": _parameters(result["checkpoint"]),
                "summary": {k: v for k, v in result.items() if k != "agent"},
-               "preset": ctx["preset"], "benchmark_protocol": protocol_of(ctx["preset"])}  # fmt: skip
+               "preset": ctx["preset"], "benchmark_protocol": protocol_of(ctx["preset"]),
+               "train_recipe": recipe_of(agent, ctx["preset"])}  # fmt: skip
     write_json(path, trained)
     activity["trained"].append(f"{agent}/{task}/s{seed}")
     return trained
@@ -213,6 +215,8 @@ def _evaluate(
         result["force_tracking"]["code_version"] = tracking_code_version()
     if job["kind"] == "reference":
         result["reference_code_version"] = reference_code_version(task)
+    elif train.get("train_recipe") is not None:
+        result["train_recipe"] = train["train_recipe"]
     result.update(agent=agent, mode=mode, seed=seed, trained=job["kind"] == "agent",
                   train_wall_time_s=train["train_wall_time_s"], parameters=train.get("parameters"),
                   preset=ctx["preset"], benchmark_protocol=protocol_of(ctx["preset"]))  # fmt: skip

@@ -139,6 +139,35 @@ def protocol_of(preset: str) -> dict[str, Any]:
     return json.loads(json.dumps({"preset": preset, **{k: cfg[k] for k in PROTOCOL_KEYS}}))
 
 
+def recipe_of(agent: str, preset: str) -> dict[str, Any]:
+    """How the benchmark preset ``preset`` trains ``agent`` today (the trainer's preset and the
+    agent's config overrides, :func:`fdvla_gym.train.presets.train_recipe`)."""
+    from fdvla_gym.train.presets import train_recipe
+
+    return train_recipe(agent, PRESETS[preset].train_preset)
+
+
+def _recipe_mismatch(cell: dict, preset: str) -> str | None:
+    """Why a trained cell's recorded recipe is not today's (None: the same, or none recorded:
+    a cell written before recipes were recorded counts as made with today's)."""
+    recorded = cell.get("train_recipe")
+    if recorded is None or not cell.get("trained", True) or "agent" not in cell:
+        return None
+    try:
+        now = recipe_of(cell["agent"], preset)
+    except (KeyError, ValueError):
+        return f"is of agent {cell['agent']!r}, which this fdvla-gym does not train"
+    if not isinstance(recorded, dict) or not all(isinstance(v, dict) for v in recorded.values()):
+        return "records a malformed train_recipe"
+    diff = [
+        f"{part}.{k}={recorded.get(part, {}).get(k)!r} (now {now[part].get(k)!r})"
+        for part in now
+        for k in sorted(set(now[part]) | set(recorded.get(part, {})))
+        if recorded.get(part, {}).get(k) != now[part].get(k)
+    ]
+    return f"was trained with another {cell['agent']} recipe: {', '.join(diff)}" if diff else None
+
+
 def _mismatch(cell: dict, protocol: dict[str, Any]) -> str | None:
     recorded = cell.get("benchmark_protocol")
     if not isinstance(recorded, dict):
@@ -152,11 +181,9 @@ def _mismatch(cell: dict, protocol: dict[str, Any]) -> str | None:
         for k in keys
         if recorded.get(k) != protocol[k]
     ]
-    return (
-        f"was made with preset {protocol['preset']!r} as it was then: {', '.join(diff)}"
-        if diff
-        else None
-    )
+    if diff:
+        return f"was made with preset {protocol['preset']!r} as it was then: {', '.join(diff)}"
+    return _recipe_mismatch(cell, protocol["preset"])
 
 
 def load_cells(cells_dir: Path, protocol: dict[str, Any], kind: str = "eval") -> list[dict]:

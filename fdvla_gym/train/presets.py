@@ -7,6 +7,8 @@ config resolves its own size and family settings for the preset's name (the regi
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from collections.abc import Mapping
 from typing import Any
 
@@ -47,3 +49,12 @@ def agent_kwargs(
     if "agent_preset" in extra:
         kw["preset"] = extra.pop("agent_preset")
     return {**kw, **extra}
+
+
+def train_recipe(agent_name: str, preset_name: str) -> dict[str, Any]:
+    """What training ``agent_name`` at the preset ``preset_name`` means today, as JSON types:
+    {"trainer": the TrainPreset's fields, "agent": :func:`agent_kwargs`} (the benchmark records
+    it in every trained cell, so a cell of an earlier recipe is not passed off as this one's)."""
+    preset = train_preset(preset_name)
+    recipe = {"trainer": dataclasses.asdict(preset), "agent": agent_kwargs(agent_name, preset)}
+    return json.loads(json.dumps(recipe))
