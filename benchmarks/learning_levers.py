@@ -26,7 +26,8 @@ ACT's temporal ensemble (``--weights-from``), ``nz0`` sampling from the flow's c
 ``exactA20`` the ``ip64_exactA20`` demos (``--noise 0.2 --teacher exact``), ``img96`` 96-px images. For each task and agent the table gives
 every lever's successes per training seed, the paired difference to ``base`` on the training
 seeds both have (percentage points, a bootstrap over seeds and evaluation episodes, 95 %;
-``*``: the interval excludes 0), protective stops, and the training and evaluation minutes of
+``*``: the interval excludes 0), for a ``--weights-from`` lever the same against the lever whose
+weights it evaluates (only the acting rule differs), protective stops, and the training and evaluation minutes of
 one run (one core). Writes ``levers.json`` and ``levers.md`` to ``--out``, and a copy of each
 run's ``bisect.json`` under ``--out/runs/<name>/`` (a few KB each, the per-seed outcomes later
 runs pair with: ``--runs docs/results/levers/runs`` reads them back).
@@ -69,8 +70,37 @@ def outcomes(runs: dict[int, dict[str, Any]], seeds: list[int]) -> np.ndarray:
     )
 
 
-def row(key: tuple[str, str, str], runs: dict[int, dict[str, Any]], base: dict | None) -> dict:
-    """One lever's facts and its paired difference to ``base`` (same task and agent)."""
+def weights_source(runs: dict[int, dict[str, Any]]) -> str | None:
+    """The lever whose weights a ``--weights-from`` lever evaluates (None: it trained its own,
+    or its seeds name different levers)."""
+    agent = next(iter(runs.values()))["agent"]
+    levers = set()
+    for r in runs.values():
+        m = NAME.match(Path(str(r.get("weights_from") or "")).name)
+        if m is None or not m["rest"].startswith(agent + "_"):
+            return None
+        levers.add(m["rest"][len(agent) + 1 :])
+    return levers.pop() if len(levers) == 1 else None
+
+
+def _paired(runs: dict, other: dict | None, seeds: list[int]) -> dict[str, Any] | None:
+    shared = [s for s in seeds if other and s in other]
+    if not shared:
+        return None
+    a, b = outcomes(runs, shared), outcomes(other, shared)
+    low, high = interval(paired_replicates(a, b, np.random.default_rng(0)))
+    return {"seeds": shared, "diff_pp": 100 * float(a.mean() - b.mean()),
+            "low_pp": 100 * low, "high_pp": 100 * high}  # fmt: skip
+
+
+def row(
+    key: tuple[str, str, str],
+    runs: dict[int, dict[str, Any]],
+    base: dict | None,
+    weights: dict | None = None,
+) -> dict:
+    """One lever's facts, its paired difference to ``base`` (same task and agent) and, for a
+    ``--weights-from`` lever, to the lever whose weights it evaluates (``weights``)."""
     seeds = sorted(runs)
     out = {
         "task": key[0], "agent": key[1], "lever": key[2], "seeds": seeds,
@@ -82,13 +112,23 @@ def row(key: tuple[str, str, str], runs: dict[int, dict[str, Any]], base: dict |
         "eval_min": _mean_or_none([runs[s].get("eval_s") for s in seeds], 60),
         "samples_per_s": float(np.mean([runs[s]["samples_per_s"] for s in seeds])),
     }  # fmt: skip
-    shared = [s for s in seeds if base and s in base]
-    if base and shared and key[2] != "base":
-        a, b = outcomes(runs, shared), outcomes(base, shared)
-        low, high = interval(paired_replicates(a, b, np.random.default_rng(0)))
-        out["paired"] = {"seeds": shared, "diff_pp": 100 * float(a.mean() - b.mean()),
-                         "low_pp": 100 * low, "high_pp": 100 * high}  # fmt: skip
+    paired = _paired(runs, base, seeds) if key[2] != "base" else None
+    if paired:
+        out["paired"] = paired
+    source = weights_source(runs)
+    if source is not None:
+        out["weights_of"] = source
+        vs_weights = _paired(runs, weights, seeds)
+        if vs_weights:
+            out["paired_weights"] = vs_weights
     return out
+
+
+def _diff(p: dict[str, Any] | None) -> str:
+    if not p:
+        return "–"
+    star = " *" if excludes_zero(p["low_pp"] / 100, p["high_pp"] / 100) else ""
+    return f"{p['diff_pp']:+.1f} ({p['low_pp']:+.1f}, {p['high_pp']:+.1f}){star}"
 
 
 def _mean_or_none(values: list[Any], scale: float) -> float | None:
@@ -97,19 +137,19 @@ def _mean_or_none(values: list[Any], scale: float) -> float | None:
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| task | agent | lever | success per seed | vs base (pp, 95 %) | protective stops "
-             "| train min | eval min |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = ["| task | agent | lever | success per seed | vs base (pp, 95 %) "
+             "| vs the same weights (pp, 95 %) | protective stops | train min | eval min |",
+             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         per_seed = ", ".join(f"{s}/{r['episodes']}" for s in r["successes"])
-        p = r.get("paired")
-        diff = "–"
-        if p:
-            star = " *" if excludes_zero(p["low_pp"] / 100, p["high_pp"] / 100) else ""
-            diff = f"{p['diff_pp']:+.1f} ({p['low_pp']:+.1f}, {p['high_pp']:+.1f}){star}"
+        diff = _diff(r.get("paired"))
+        same = (
+            f"{_diff(r.get('paired_weights'))} vs {r['weights_of']}" if "weights_of" in r else "–"
+        )
         stops = ", ".join("–" if s is None else str(s) for s in r["protective_stops"])
         ev = "–" if r["eval_min"] is None else f"{r['eval_min']:.1f}"
         lines.append(f"| {r['task']} | {r['agent']} | {r['lever']} | {per_seed} | {diff} | "
-                     f"{stops} | {r['train_min']:.1f} | {ev} |")  # fmt: skip
+                     f"{same} | {stops} | {r['train_min']:.1f} | {ev} |")  # fmt: skip
     return "\n".join(lines)
 
 
@@ -124,7 +164,15 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)  # fmt: skip
         return 2
     order = sorted(cells, key=lambda k: (k[0], k[1], k[2] != "base", k[2]))
-    rows = [row(k, cells[k], cells.get((k[0], k[1], "base"))) for k in order]
+    rows = [
+        row(
+            k,
+            cells[k],
+            cells.get((k[0], k[1], "base")),
+            cells.get((k[0], k[1], weights_source(cells[k]) or "")),
+        )  # fmt: skip
+        for k in order
+    ]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "levers.json").write_text(json.dumps(rows, indent=2))

@@ -91,3 +91,20 @@ def test_bisect_runs_train_the_base_recipe_under_their_levers(tmp_path, monkeypa
     assert seen["random_shift_px"] == 0 and seen["vision_stem"] == "conv"
     bisect.main(argv + ["--set", "random_shift_px=4"])
     assert seen["random_shift_px"] == 4
+
+
+def test_a_weights_from_lever_is_also_paired_with_the_run_whose_weights_it_evaluates(tmp_path):
+    _run(tmp_path, "pb_smolvla_base_s0", "smolvla", 2)
+    _run(tmp_path, "pb_smolvla_dart_s0", "smolvla", 4)
+    _run(tmp_path, "pb_smolvla_dartnas1_s0", "smolvla", 9)
+    path = tmp_path / "pb_smolvla_dartnas1_s0" / "bisect.json"
+    run = json.loads(path.read_text())
+    path.write_text(json.dumps({**run, "weights_from": str(tmp_path / "pb_smolvla_dart_s0")}))
+    out = tmp_path / "out"
+    assert levers.main(["--runs", str(tmp_path), "--out", str(out)]) == 0
+    rows = {r["lever"]: r for r in json.loads((out / "levers.json").read_text())}
+    assert rows["dartnas1"]["weights_of"] == "dart"
+    assert rows["dartnas1"]["paired_weights"]["diff_pp"] == 50.0  # (9 - 4) / 10
+    assert rows["dartnas1"]["paired"]["diff_pp"] == 70.0  # against base
+    assert "weights_of" not in rows["dart"]
+    assert "+50.0 (" in (out / "levers.md").read_text()
