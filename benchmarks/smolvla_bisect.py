@@ -62,6 +62,7 @@ ACTING_KEYS = (
     "n_action_steps",
     "temporal_ensemble_coeff",
     "sample_noise_scale",
+    "num_steps",
 )  # what --weights-from may change
 
 
