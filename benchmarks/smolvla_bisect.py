@@ -57,12 +57,18 @@ def train_run(args: argparse.Namespace, overrides: dict[str, Any], run: Path) ->
 
 
 # what the cpu preset changed since the lever table's base recipe, undone for every run
-BASE_RECIPE: dict[str, Any] = {"random_shift_px": 0}
+BASE_RECIPE: dict[str, Any] = {
+    "random_shift_px": 0,
+    "random_shift_cameras": None,
+    "n_action_steps": 5,
+    "num_steps": 10,
+}
 ACTING_KEYS = (
     "n_action_steps",
     "temporal_ensemble_coeff",
     "sample_noise_scale",
     "num_steps",
+    "sample_noise",
 )  # what --weights-from may change
 
 

@@ -89,6 +89,7 @@ def test_bisect_runs_train_the_base_recipe_under_their_levers(tmp_path, monkeypa
     argv = ["--name", "x", "--data", "d", "--task", "PressButton", "--out", str(tmp_path)]
     bisect.main(argv + ["--set", "vision_stem=conv"])
     assert seen["random_shift_px"] == 0 and seen["vision_stem"] == "conv"
+    assert seen["n_action_steps"] == 5 and seen["random_shift_cameras"] is None
     bisect.main(argv + ["--set", "random_shift_px=4"])
     assert seen["random_shift_px"] == 4
 

@@ -210,21 +210,40 @@ def test_old_checkpoint_without_the_new_fields_loads_as_before(tmp_path):
     assert calls == [0, loaded.config.chunk_size]
 
 
-@pytest.mark.parametrize("preset", ["cpu", "paper"])
-def test_training_presets_record_replanning(preset):
+@pytest.mark.parametrize("preset, every", [("cpu", 1), ("paper", 5)])
+def test_training_presets_record_replanning(preset, every):
     for name in AGENT_VARIANTS:
         kw = agent_kwargs(name, PRESETS[preset])
-        assert kw["n_action_steps"] == 5, name  # 0.25 s at 20 Hz
+        assert kw["n_action_steps"] == every, name  # paper: 0.25 s at 20 Hz
     assert "n_action_steps" not in agent_kwargs("dp3", PRESETS[preset])
 
 
-def test_cpu_preset_agent_replans_every_5_and_dp3_keeps_8():
+def test_cpu_preset_agent_replans_every_step_and_dp3_keeps_8():
     kw = agent_kwargs("fdvla", PRESETS["cpu"])
     agent = agents.make("fdvla", **kw)
-    assert agent.config.n_action_steps == 5 and agent.config.chunk_size == 16
+    assert agent.config.n_action_steps == 1 and agent.config.chunk_size == 16
     calls = count_model_calls(agent)
     agent.reset(seed=0)
     run(agent, 11)
-    assert calls == [0, 5, 10]
+    assert calls == list(range(11))
     dp3 = agents.make("dp3", **agent_kwargs("dp3", PRESETS["cpu"]))
     assert dp3.config.n_action_steps == 8
+
+
+def test_episode_noise_keeps_one_latent_per_episode():
+    obs = make_obs(3)
+    fresh = agents.make("smolvla", preset="tiny", chunk_size=8, image_size=32)
+    fresh.reset(seed=1)
+    assert not np.array_equal(fresh.predict_chunk(obs), fresh.predict_chunk(obs))
+    agent = agents.make("smolvla", preset="tiny", chunk_size=8, image_size=32,
+                        sample_noise="episode")  # fmt: skip
+    agent.reset(seed=1)
+    first = agent.predict_chunk(obs)
+    np.testing.assert_array_equal(first, agent.predict_chunk(obs))  # the same latent
+    assert not np.array_equal(first, agent.predict_chunk(make_obs(4)))  # still reads the obs
+    agent.reset(seed=2)
+    assert not np.array_equal(first, agent.predict_chunk(obs))  # a new episode, a new latent
+    agent.reset(seed=1)
+    np.testing.assert_array_equal(first, agent.predict_chunk(obs))  # same seed, same result
+    with pytest.raises(ValueError, match="sample_noise must be one of"):
+        make_config("smolvla", preset="tiny", sample_noise="shared")

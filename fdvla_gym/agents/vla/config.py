@@ -188,13 +188,25 @@ _OPTIM: dict[str, dict[str, Any]] = {
 # What a training preset sets besides the size, chunk and image size (those come from the
 # TrainPreset). cpu: measured on PressButton, 50 demos (fdvla, 30 eval episodes): frozen random
 # VLM, lr 1e-4, 3000 steps 3.3%; trained VLM 23.3%; + lr 3e-4, 6000 steps 36.7%; + 64 image
-# tokens per camera (scale_factor 1) 63.3%. Replanning: execute 5 actions (0.25 s at 20 Hz) of
-# each chunk, then query again (the lever table: every 1 or 2 steps and ACT's temporal ensemble
-# did worse). random_shift_px 4: DrQ's shift, which with the data engine's DART demos and longer
-# training lifted smolvla on PressButton from 27 / 20 % to 55 / 63 % (docs/results/levers).
+# tokens per camera (scale_factor 1) 63.3%. The lever table (docs/results/levers, 100 eval
+# episodes): random_shift_px 4, DrQ's shift, with the data engine's DART demos and longer
+# training lifted smolvla on PressButton from 27 / 20 % to 55 / 63 %, but on every camera it
+# took InsertPlug's gain from the exact teacher away (16 -> 4 %); on the main camera only
+# (random_shift_cameras) it keeps it (19 %). Replanning every step (n_action_steps 1): InsertPlug
+# 16 / 27 -> 57 / 66 % on the same weights (every 2 steps 42 / 55), PressButton 55 -> 52 %; with
+# 5 Euler steps of the flow instead of 10 (num_steps, acting only, ~30 % less evaluation time)
+# InsertPlug 71 % and PressButton 47 % on those weights.
+SAMPLE_NOISE = ("fresh", "episode")
+
 _TRAIN_PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
     "smoke": {},
-    "cpu": {"scale_factor": 1, "n_action_steps": 5, "lr": 3e-4, "random_shift_px": 4},
+    "cpu": {
+        "scale_factor": 1,
+        "n_action_steps": 1,
+        "lr": 3e-4,
+        "random_shift_px": 4,
+        "random_shift_cameras": ("main",),
+    },
     "paper": {"n_action_steps": 5},
 }
 
@@ -318,6 +330,10 @@ class VLAConfig:
     # chunk for the same observation (a lower-variance action; every step of an action is a
     # delta of the arm's target, so sampling noise in contact adds up as a random walk)
     sample_noise_scale: float = 1.0
+    # acting only: "fresh" draws the flow's initial noise for every chunk; "episode" draws it
+    # once after reset and reuses it, so replanning keeps one latent (one mode of the action
+    # distribution) instead of re-choosing it at every query
+    sample_noise: str = "fresh"
     # flow loss over the chunk's padded steps (past the episode end, where the dataset repeats
     # the episode's last action): True trains on them, as LeRobot's SmolVLA (it reads
     # "actions_id_pad", a key no dataset has) and diffusion_policy do, so a demo's last action
@@ -476,6 +492,10 @@ class VLAConfig:
             or not 0 <= scale < math.inf
         ):
             raise ValueError(f"sample_noise_scale must be a finite number >= 0, got {scale!r}")
+        if self.sample_noise not in SAMPLE_NOISE:
+            raise ValueError(
+                f"sample_noise must be one of {SAMPLE_NOISE}, got {self.sample_noise!r}"
+            )
 
     # --------------------------------------------------------------- training contract
     def optimizer_preset(self) -> OptimizerPreset:

@@ -368,6 +368,7 @@ class VLAAgent(ImitationAgent):
         if config.temporal_ensemble_coeff is not None:
             self._ensembler = TemporalEnsembler(config.temporal_ensemble_coeff, config.chunk_size)
         self._generator = torch.Generator(device=self.device)
+        self._episode_noise: torch.Tensor | None = None
         self._generator.manual_seed(0)
 
     # ------------------------------------------------------------------ plumbing
@@ -491,6 +492,7 @@ class VLAAgent(ImitationAgent):
         """Clear the action queue and the temporal ensemble; reseed the sampling noise when
         ``seed`` is given."""
         self._queue.clear()
+        self._episode_noise = None
         if self._ensembler is not None:
             self._ensembler.reset()
         if seed is not None:
@@ -500,6 +502,19 @@ class VLAAgent(ImitationAgent):
         """Model inputs (batch of one) for an env observation, through :meth:`prepare_batch`."""
         return self.prepare_batch(obs_to_batch(obs, self.config.cameras), training=False)
 
+    def _episode_latent(self) -> torch.Tensor | None:
+        """``sample_noise="episode"``: the flow's initial noise (1, T, A) drawn at the first
+        query after reset and reused; None ("fresh"): the model draws it per chunk."""
+        cfg = self.config
+        if cfg.sample_noise != "episode":
+            return None
+        if self._episode_noise is None:
+            shape = (1, cfg.chunk_size, cfg.action_dim)
+            noise = torch.randn(shape, generator=self._generator, device=self.device)
+            dtype = next(self.core.parameters()).dtype
+            self._episode_noise = (noise * cfg.sample_noise_scale).to(dtype)
+        return self._episode_noise
+
     @torch.no_grad()
     def predict_chunk(self, obs: Mapping[str, Any]) -> np.ndarray:
         """Action chunk (T, 7) in raw (un-normalised, unclipped) units for one observation."""
@@ -507,7 +522,8 @@ class VLAAgent(ImitationAgent):
         was_training = self.core.training
         self.core.eval()
         try:
-            chunk = self.core.sample_actions(**self.obs_inputs(obs), generator=self._generator)
+            chunk = self.core.sample_actions(**self.obs_inputs(obs), noise=self._episode_latent(),
+                                             generator=self._generator)  # fmt: skip
         finally:
             self.core.train(was_training)
         return self.normalizer.unnormalize(ACTION_FEATURE, chunk)[0].float().cpu().numpy()
