@@ -23,7 +23,11 @@ its parts: ``shift4`` ``--set random_shift_px=4``, ``dartA20`` the ``pb64_dartA2
 ``st18k`` ``--steps 18000``, ``n200`` 200 demos, ``nas2`` / ``ens`` replanning every 2 steps /
 ACT's temporal ensemble (``--weights-from``), ``nz0`` sampling from the flow's centre
 (``--weights-from RUN --set sample_noise_scale=0``), ``conv`` ``--set vision_stem=conv``,
-``exactA20`` the ``ip64_exactA20`` demos (``--noise 0.2 --teacher exact``), ``img96`` 96-px images. For each task and agent the table gives
+``exactA20`` the ``ip64_exactA20`` demos (``--noise 0.2 --teacher exact``), ``img96`` 96-px images,
+``shift4main`` the shift on the main camera only (``--set random_shift_cameras='["main"]'``),
+``nas1`` / ``nas2`` ``--set n_action_steps=1`` / ``2``, ``ns5`` ``--set num_steps=5`` (5 Euler
+steps of the flow when acting), ``ep`` ``--set sample_noise=episode`` (one flow latent per
+episode), ``dagger`` ``--dagger-rounds``. For each task and agent the table gives
 every lever's successes per training seed, the paired difference to ``base`` on the training
 seeds both have (percentage points, a bootstrap over seeds and evaluation episodes, 95 %;
 ``*``: the interval excludes 0), for a ``--weights-from`` lever the same against the lever whose

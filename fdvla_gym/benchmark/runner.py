@@ -37,15 +37,18 @@ AGENT_GROUPS["all"] = (*AGENT_GROUPS["reference"], *AGENT_GROUPS["learned"])
 # the other core running a job too; medians of the trainings run without a third process):
 # minutes per training, seconds per evaluation episode. Training: smolvla / smolvla_force
 # 7.4-7.6 min, fdvla 9.8-12.0, fdvla_force_token 8.0-12.8, pi0 (1.2 M parameters) 19.2-20.0,
-# pi0_force 20.2-25.9, DP3 44.5-52.2. An episode with replanning every 5 actions: 0.7-3.5 s
-# for a VLA (median ~1.5), 2.6-8.2 s for DP3, the experts and random 0.03-0.4 s; each
-# evaluation cell also starts its worker processes and envs (~10 s).
+# pi0_force 20.2-25.9, DP3 44.5-52.2. A VLA episode replanning every step with 5 flow steps
+# (the lever runs, docs/results/levers: 100 episodes on one core, the other busy): InsertPlug
+# 2.3 s, PressButton 2.1 s, CleanWhiteboard 6.1 s (its 300-step episodes are mostly simulation),
+# mean 3.5 s (replanning every 5 steps: 0.7-3.5 s in the earlier benchmark's cells, median ~1.5);
+# 2.6-8.2 s for DP3, the experts and random 0.03-0.4 s; each evaluation cell also starts its
+# worker processes and envs (~10 s).
 CPU_COST = {"train_min": {"dp3": 48.0, "pi0": 20.0, "pi0_force": 22.0, "smolvla": 8.0,
                           "smolvla_force": 8.0, "fdvla": 11.0, "fdvla_force_token": 10.0},
             "train_min_vla": 10.0,
             "episode_s": {"dp3": 4.7, "scripted": 0.15, "scripted_proprioceptive": 0.2,
                           "scripted_blind": 0.2, "random": 0.2},
-            "episode_s_vla": 1.5, "cell_s": 10.0, "collect_min": 2.0,
+            "episode_s_vla": 3.5, "cell_s": 10.0, "collect_min": 2.0,
             "measured_at_steps": 6000}  # fmt: skip
 
 
