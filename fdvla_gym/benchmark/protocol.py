@@ -108,8 +108,8 @@ PRESETS: dict[str, BenchmarkPreset] = {
     # sized for a 2-core machine (hours; resumable, --jobs 2): 100 episodes, 2 seeds; one for
     # DP3, too slow for two (44-52 min per 6000 steps in the last run; the 7x larger pi0 ~20).
     # The data engine's DART demos (approach noise 0.2) labelled by the exact teacher (InsertPlug
-    # at 12000 steps without the shift 1 -> 16 / 27 %, with the VLA's 4-px shift 4 %;
-    # docs/results/levers) and the training preset's 12000 steps,
+    # at 12000 steps 1 -> 16 / 27 %, and 57 / 66 % replanning every step as the VLA's cpu preset
+    # now does; docs/results/levers) and the training preset's 12000 steps,
     # named here so that cells of the earlier recipe (clean demos, 6000 steps) are refused
     "cpu": BenchmarkPreset("cpu", demos=50, episodes=100, image_size=64, workers=2,
                            generalisation_agents=("fdvla", "smolvla"), train_seeds=(0, 1),

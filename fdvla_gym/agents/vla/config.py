@@ -185,28 +185,23 @@ _OPTIM: dict[str, dict[str, Any]] = {
     ),
 }  # fmt: skip
 
+SAMPLE_NOISE = ("fresh", "episode")
+
 # What a training preset sets besides the size, chunk and image size (those come from the
 # TrainPreset). cpu: measured on PressButton, 50 demos (fdvla, 30 eval episodes): frozen random
 # VLM, lr 1e-4, 3000 steps 3.3%; trained VLM 23.3%; + lr 3e-4, 6000 steps 36.7%; + 64 image
 # tokens per camera (scale_factor 1) 63.3%. The lever table (docs/results/levers, 100 eval
-# episodes): random_shift_px 4, DrQ's shift, with the data engine's DART demos and longer
-# training lifted smolvla on PressButton from 27 / 20 % to 55 / 63 %, but on every camera it
-# took InsertPlug's gain from the exact teacher away (16 -> 4 %); on the main camera only
-# (random_shift_cameras) it keeps it (19 %). Replanning every step (n_action_steps 1): InsertPlug
-# 16 / 27 -> 57 / 66 % on the same weights (every 2 steps 42 / 55), PressButton 55 -> 52 %; with
-# 5 Euler steps of the flow instead of 10 (num_steps, acting only, ~30 % less evaluation time)
-# InsertPlug 71 % and PressButton 47 % on those weights.
-SAMPLE_NOISE = ("fresh", "episode")
+# episodes, smolvla unless named): replanning every step (n_action_steps 1) lifted InsertPlug,
+# with the exact teacher's DART demos at 12000 steps, from 16 / 27 % to 57 / 66 % on the same
+# weights, and 5 Euler steps of the flow (num_steps 5, acting only, ~30 % less evaluation time)
+# 71 %; on PressButton the same recipe is 31 %. DrQ's 4-px random shift, which lifted PressButton
+# to 51 % at 12000 steps (55 / 63 % at 18000), takes InsertPlug to 3-5 % on every camera; on
+# the main camera only it keeps InsertPlug at 46 % but PressButton falls to 13 % when replanning
+# every step: no shift setting serves both, and without it the mean over the tasks is highest.
 
 _TRAIN_PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
     "smoke": {},
-    "cpu": {
-        "scale_factor": 1,
-        "n_action_steps": 1,
-        "lr": 3e-4,
-        "random_shift_px": 4,
-        "random_shift_cameras": ("main",),
-    },
+    "cpu": {"scale_factor": 1, "n_action_steps": 1, "num_steps": 5, "lr": 3e-4},
     "paper": {"n_action_steps": 5},
 }
 
