@@ -196,8 +196,8 @@ SAMPLE_NOISE = ("fresh", "episode")
 # weights, and 5 Euler steps of the flow (num_steps 5, acting only, ~30 % less evaluation time)
 # 71 %; on PressButton the same recipe is 31 %. DrQ's 4-px random shift, which lifted PressButton
 # to 51 % at 12000 steps (55 / 63 % at 18000), takes InsertPlug to 3-5 % on every camera; on
-# the main camera only it keeps InsertPlug at 46 % but PressButton falls to 13 % when replanning
-# every step: no shift setting serves both, and without it the mean over the tasks is highest.
+# the main camera only it keeps InsertPlug at 46 % and PressButton is 8 / 56 % on two seeds when
+# replanning every step: no shift setting serves both better than none (31 %).
 
 _TRAIN_PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
     "smoke": {},
