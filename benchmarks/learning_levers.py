@@ -27,10 +27,12 @@ ACT's temporal ensemble (``--weights-from``), ``nz0`` sampling from the flow's c
 ``shift4main`` the shift on the main camera only (``--set random_shift_cameras='["main"]'``),
 ``nas1`` / ``nas2`` ``--set n_action_steps=1`` / ``2``, ``ns5`` ``--set num_steps=5`` (5 Euler
 steps of the flow when acting), ``ep`` ``--set sample_noise=episode`` (one flow latent per
-episode), ``dagger`` ``--dagger-rounds``. For each task and agent the table gives
+episode), ``dagger`` ``--dagger-rounds``, ``kf4`` ``--set keyframe_repeat=4`` (each keyframe
+read 4 times per epoch), ``fh64`` ``--set force_hidden=64`` (64-wide force MLPs). For each task and agent the table gives
 every lever's successes per training seed, the paired difference to ``base`` on the training
 seeds both have (percentage points, a bootstrap over seeds and evaluation episodes, 95 %;
-``*``: the interval excludes 0), for a ``--weights-from`` lever the same against the lever whose
+``*``: the interval excludes 0), the same against the current cpu preset's recipe
+(``--preset-lever``, default :data:`PRESET_LEVERS`), for a ``--weights-from`` lever the same against the lever whose
 weights it evaluates (only the acting rule differs), protective stops, and the training and evaluation minutes of
 one run (one core). Writes ``levers.json`` and ``levers.md`` to ``--out``, and a copy of each
 run's ``bisect.json`` under ``--out/runs/<name>/`` (a few KB each, the per-seed outcomes later
@@ -50,6 +52,10 @@ import numpy as np
 
 from fdvla_gym.benchmark.stats import excludes_zero, interval, paired_replicates
 
+# the current cpu preset's recipe (fdvla_gym/agents/vla/config.py, benchmark preset "cpu") as
+# lever names: the data engine's DART demos (InsertPlug: the exact teacher's), 12000 steps, no
+# shift, replanning every step with 5 flow steps
+PRESET_LEVERS = ("dartA20st12knas1ns5", "exactA20st12knas1ns5")
 NAME = re.compile(r"^(?P<tag>[a-z]+)_(?P<rest>.+)_s(?P<seed>\d+)$")
 
 
@@ -102,9 +108,11 @@ def row(
     runs: dict[int, dict[str, Any]],
     base: dict | None,
     weights: dict | None = None,
+    preset: dict | None = None,
 ) -> dict:
-    """One lever's facts, its paired difference to ``base`` (same task and agent) and, for a
-    ``--weights-from`` lever, to the lever whose weights it evaluates (``weights``)."""
+    """One lever's facts, its paired difference to ``base`` (same task and agent), to the
+    current cpu preset's recipe (``preset``) and, for a ``--weights-from`` lever, to the lever
+    whose weights it evaluates (``weights``)."""
     seeds = sorted(runs)
     out = {
         "task": key[0], "agent": key[1], "lever": key[2], "seeds": seeds,
@@ -119,6 +127,9 @@ def row(
     paired = _paired(runs, base, seeds) if key[2] != "base" else None
     if paired:
         out["paired"] = paired
+    vs_preset = _paired(runs, preset, seeds) if preset is not None and preset is not runs else None
+    if vs_preset:
+        out["paired_preset"] = vs_preset
     source = weights_source(runs)
     if source is not None:
         out["weights_of"] = source
@@ -126,6 +137,15 @@ def row(
         if vs_weights:
             out["paired_weights"] = vs_weights
     return out
+
+
+def preset_cell(cells: dict, key: tuple[str, str, str], levers: list[str]) -> dict | None:
+    """The runs of the cpu preset's recipe for ``key``'s task and agent (the first of
+    ``levers`` it has), None if none."""
+    for lever in levers:
+        if (key[0], key[1], lever) in cells:
+            return cells[(key[0], key[1], lever)]
+    return None
 
 
 def _diff(p: dict[str, Any] | None) -> str:
@@ -142,8 +162,9 @@ def _mean_or_none(values: list[Any], scale: float) -> float | None:
 
 def table(rows: list[dict[str, Any]]) -> str:
     lines = ["| task | agent | lever | success per seed | vs base (pp, 95 %) "
-             "| vs the same weights (pp, 95 %) | protective stops | train min | eval min |",
-             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "| vs the cpu preset (pp, 95 %) | vs the same weights (pp, 95 %) "
+             "| protective stops | train min | eval min |",
+             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         per_seed = ", ".join(f"{s}/{r['episodes']}" for s in r["successes"])
         diff = _diff(r.get("paired"))
@@ -152,8 +173,9 @@ def table(rows: list[dict[str, Any]]) -> str:
         )
         stops = ", ".join("–" if s is None else str(s) for s in r["protective_stops"])
         ev = "–" if r["eval_min"] is None else f"{r['eval_min']:.1f}"
+        preset = _diff(r.get("paired_preset"))
         lines.append(f"| {r['task']} | {r['agent']} | {r['lever']} | {per_seed} | {diff} | "
-                     f"{same} | {stops} | {r['train_min']:.1f} | {ev} |")  # fmt: skip
+                     f"{preset} | {same} | {stops} | {r['train_min']:.1f} | {ev} |")  # fmt: skip
     return "\n".join(lines)
 
 
@@ -161,6 +183,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", default="outputs/levers")
     ap.add_argument("--out", default="outputs/levers_table")
+    ap.add_argument("--preset-lever", nargs="+", default=list(PRESET_LEVERS), metavar="LEVER",
+                    help="the current cpu preset's recipe as lever names (the first a task and "
+                         "agent has is its row)")  # fmt: skip
     args = ap.parse_args(argv)
     cells = load_runs(Path(args.runs))
     if not cells:
@@ -174,6 +199,7 @@ def main(argv: list[str] | None = None) -> int:
             cells[k],
             cells.get((k[0], k[1], "base")),
             cells.get((k[0], k[1], weights_source(cells[k]) or "")),
+            preset_cell(cells, k, args.preset_lever),
         )  # fmt: skip
         for k in order
     ]

@@ -297,3 +297,62 @@ def test_an_agent_without_compile_support_is_refused_before_the_run_starts(tmp_p
     with pytest.raises(ValueError, match="DP3Agent does not support compile=True"):
         train(agent, SyntheticDemos(), steps=1, out_dir=tmp_path / "run", compile=True, **KW)
     assert not (tmp_path / "run").exists()
+
+
+def test_keyframes_are_the_frames_where_the_action_jumps_within_an_episode():
+    from fdvla_gym.train.data_order import keyframes, oversampled_indices
+
+    z = [-0.03, -0.03, -0.03, 0.67, 0.67, 0.67, -0.4, -0.4, -0.4]  # press, lift | next episode
+    actions = np.zeros((9, 7))
+    actions[:, 2] = z
+    episodes = np.array([0, 0, 0, 0, 0, 0, 1, 1, 1])
+    key = keyframes(actions, episodes, threshold=0.3, span=2)
+    # the lift and the frame after it; not the next episode's first frame (no frame before it)
+    np.testing.assert_array_equal(np.flatnonzero(key), [3, 4])
+    np.testing.assert_array_equal(np.flatnonzero(keyframes(actions, episodes, span=1)), [3])
+    one_episode = np.zeros(9, dtype=int)  # the same jump inside an episode is a keyframe
+    np.testing.assert_array_equal(np.flatnonzero(keyframes(actions, one_episode)), [3, 4, 6, 7])
+    epoch = oversampled_indices(key, 3)
+    assert np.bincount(epoch).tolist() == [1, 1, 1, 3, 3, 1, 1, 1, 1]
+    with pytest.raises(ValueError, match="keyframe_repeat must be an integer >= 1"):
+        oversampled_indices(key, 0)
+
+
+def test_an_oversampled_stream_reads_each_keyframe_repeat_times_per_epoch_and_resumes():
+    from itertools import islice
+
+    from fdvla_gym.train.data_order import StreamSampler, oversampled_indices
+
+    indices = oversampled_indices(np.array([False, True, False, False, True]), 4)  # 11 per epoch
+    stream = list(islice(iter(StreamSampler(5, 2, 0, 3, indices=indices)), 33))
+    for epoch in range(3):
+        assert np.bincount(stream[11 * epoch : 11 * (epoch + 1)]).tolist() == [1, 4, 1, 1, 4]
+    resumed = list(islice(iter(StreamSampler(5, 2, 9, 3, indices=indices)), 24))
+    assert resumed == stream[9:]
+
+
+def test_keyframe_repeat_reaches_the_trainers_sampler(monkeypatch, tmp_path):
+    import fdvla_gym.train.loop as loop
+
+    class EpisodeDemos(SyntheticDemos):
+        def frame_actions(self):
+            first = np.zeros((len(self), 7), dtype=np.float32)
+            first[5:, 2] = 0.7  # one jump (a lift): frames 5 and 6 are keyframes
+            return first, np.zeros(len(first), dtype=int)
+
+    seen = []
+    real = loop.StreamSampler
+    monkeypatch.setattr(
+        loop, "StreamSampler", lambda *a, **k: seen.append(k["indices"]) or real(*a, **k)
+    )
+    torch.manual_seed(0)
+    agent = agents.make("smolvla", preset="tiny", chunk_size=6, image_size=32, keyframe_repeat=3)
+    agent.set_stats(EpisodeDemos().stats)
+    train(agent, EpisodeDemos(), steps=1, batch_size=4, out_dir=tmp_path / "r", progress=False)
+    counts = np.bincount(seen[-1], minlength=12)
+    assert counts[5] == counts[6] == 3 and (np.delete(counts, [5, 6]) == 1).all()
+    plain = SyntheticDemos()  # a dataset without episodes cannot say which frames are keyframes
+    with pytest.raises(ValueError, match="keyframe_repeat=3 needs a dataset of demo episodes"):
+        train(agent, plain, steps=1, batch_size=4, out_dir=tmp_path / "p", progress=False)
+    with pytest.raises(ValueError, match="keyframe_repeat must be an integer >= 1"):
+        agents.make("smolvla", preset="tiny", keyframe_repeat=0)

@@ -561,6 +561,11 @@ class DemoDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self._global)
 
+    def frame_actions(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(actions (N, ACTION_DIM), episodes (N,))``: each sample's own action (the first of
+        its chunk) and its episode index, samples of one episode consecutive and in order."""
+        return self._actions, self._episode_index
+
     def fingerprint(self) -> dict[str, Any]:
         """What identifies this training data: root, episodes, frames and a digest of the
         features and the selected episodes' rows (lengths, seeds, per-episode stats)."""

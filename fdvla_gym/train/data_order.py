@@ -11,6 +11,42 @@ from torch.utils.data import Dataset, Sampler
 
 from fdvla_gym.spec import SAMPLE_SEED_KEY
 
+# keyframes (Wen et al. 2021, "Keyframe-focused visual imitation learning"): the frames where the
+# demo's action changes by more than this (max over the action's entries, action units: a
+# fraction of the largest step) from the frame before, and the next KEYFRAME_SPAN - 1 frames of
+# the same episode. PressButton's lift once the latch gives is 2 frames of ~75 per demo
+KEYFRAME_ACTION_CHANGE = 0.3
+KEYFRAME_SPAN = 2
+
+
+def keyframes(
+    actions: np.ndarray,
+    episodes: np.ndarray,
+    threshold: float = KEYFRAME_ACTION_CHANGE,
+    span: int = KEYFRAME_SPAN,
+) -> np.ndarray:
+    """(N,) bool: the keyframes among N frames. actions: (N, A) each frame's own action;
+    episodes: (N,) each frame's episode, frames of one episode consecutive and in order."""
+    actions, episodes = np.asarray(actions, dtype=np.float64), np.asarray(episodes)
+    key = np.zeros(len(actions), dtype=bool)
+    if len(actions) < 2:
+        return key
+    same = episodes[1:] == episodes[:-1]  # frame i + 1 follows frame i in its episode
+    key[1:] = same & (np.abs(np.diff(actions, axis=0)).max(axis=1) > threshold)
+    out = key.copy()
+    for lag in range(1, min(span, len(key))):  # the next frames of the same episode
+        out[lag:] |= key[:-lag] & (episodes[lag:] == episodes[:-lag])
+    return out
+
+
+def oversampled_indices(is_key: np.ndarray, repeat: int) -> np.ndarray:
+    """The dataset indices one epoch reads: every frame once, each keyframe ``repeat`` times."""
+    if not isinstance(repeat, int) or repeat < 1:
+        raise ValueError(f"keyframe_repeat must be an integer >= 1, got {repeat!r}")
+    is_key = np.asarray(is_key, dtype=bool)
+    counts = np.where(is_key, repeat, 1)
+    return np.repeat(np.arange(len(is_key), dtype=np.int64), counts)
+
 
 class StreamSampler(Sampler[int]):
     """Infinite, seeded index stream (a fresh permutation per epoch) starting at ``start``.
@@ -20,15 +56,19 @@ class StreamSampler(Sampler[int]):
     several processes, process ``rank`` takes its slice of every global batch (``batch_size`` is
     the per-process batch), so ``world`` processes of batch B read the same samples per step as
     one process of batch ``world * B``. ``positions``: yield ``(index, position)`` pairs (for
-    :class:`PositionedDataset`).
+    :class:`PositionedDataset`). ``indices``: an epoch reads these dataset indices (repeats
+    allowed, :func:`oversampled_indices`) instead of ``range(n)``.
     """
 
     def __init__(
         self, n: int, seed: int, start: int, batch_size: int, rank: int = 0, world: int = 1,
-        positions: bool = False,
+        positions: bool = False, indices: np.ndarray | None = None,
     ) -> None:  # fmt: skip
         if n <= 0:
             raise ValueError("the dataset is empty")
+        self.indices = None if indices is None else np.asarray(indices, dtype=np.int64)
+        if self.indices is not None:
+            n = len(self.indices)
         self.n, self.seed, self.start = n, seed, start
         self.batch_size, self.rank, self.world = batch_size, rank, world
         self.positions = positions
@@ -49,6 +89,8 @@ class StreamSampler(Sampler[int]):
                 if epoch != perm_epoch:
                     perm_epoch, perm = epoch, self._perm(epoch)
                 index = int(perm[pos % self.n])
+                if self.indices is not None:
+                    index = int(self.indices[index])
                 yield (index, pos) if self.positions else index
             k += gb
 

@@ -24,7 +24,13 @@ from torch.utils.data import DataLoader, Dataset
 
 from fdvla_gym._fs import atomic_write
 from fdvla_gym.agents.base import ImitationAgent
-from fdvla_gym.train.data_order import PositionedDataset, StreamSampler, collate
+from fdvla_gym.train.data_order import (
+    PositionedDataset,
+    StreamSampler,
+    collate,
+    keyframes,
+    oversampled_indices,
+)
 from fdvla_gym.train.layout import (
     AGENT_DIR,
     CHECKPOINTS_DIR,
@@ -231,12 +237,27 @@ def _loader(
 ) -> DataLoader:
     acc, bs = run.acc, run.batch_size
     sampler = StreamSampler(len(dataset), run.seed, start * bs * acc.num_processes, bs,
-                            acc.process_index, acc.num_processes, positions=positions)  # fmt: skip
+                            acc.process_index, acc.num_processes, positions=positions,
+                            indices=_epoch_indices(run.agent, dataset))  # fmt: skip
     data = PositionedDataset(dataset, run.seed) if positions else dataset
     return DataLoader(data, batch_size=bs, sampler=sampler,
                       num_workers=num_workers,
                       collate_fn=collate, persistent_workers=False,
                       generator=torch.Generator().manual_seed(run.seed))  # fmt: skip
+
+
+def _epoch_indices(agent: ImitationAgent, dataset: Dataset) -> np.ndarray | None:
+    """The dataset indices an epoch reads when the agent asks for its keyframes more often
+    (:attr:`DataRequest.keyframe_repeat`); None: every index once."""
+    repeat = agent.data_request().keyframe_repeat
+    if repeat == 1:
+        return None
+    if not hasattr(dataset, "frame_actions"):
+        raise ValueError(
+            f"keyframe_repeat={repeat} needs a dataset of demo episodes (DemoDataset), "
+            f"got {type(dataset).__name__}"
+        )
+    return oversampled_indices(keyframes(*dataset.frame_actions()), repeat)
 
 
 def _open_log(run: _Run, resume: bool, overwrite: bool, start: int) -> None:

@@ -247,3 +247,17 @@ def test_episode_noise_keeps_one_latent_per_episode():
     np.testing.assert_array_equal(first, agent.predict_chunk(obs))  # same seed, same result
     with pytest.raises(ValueError, match="sample_noise must be one of"):
         make_config("smolvla", preset="tiny", sample_noise="shared")
+
+
+def test_acting_does_not_switch_the_training_mode():
+    agent = agents.make("smolvla", preset="tiny", chunk_size=8, image_size=32)
+    assert not agent.core.training  # built for acting: an act toggles nothing
+    obs = make_obs(5)
+    agent.reset(seed=3)
+    acting = agent.predict_chunk(obs)
+    assert not agent.core.training
+    agent.module().train()  # an act in the middle of training (e.g. a callback) ...
+    agent.reset(seed=3)
+    np.testing.assert_array_equal(acting, agent.predict_chunk(obs))  # ... acts the same
+    assert agent.core.training  # ... and leaves training on
+    assert all(m.training for m in agent.core.modules())

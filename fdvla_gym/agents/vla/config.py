@@ -295,6 +295,10 @@ class VLAConfig:
     # the cameras the shift applies to (None: every camera). A shift of the wrist camera moves
     # the part against the gripper, which stays put in that view: label noise for a millimetre fit
     random_shift_cameras: tuple[str, ...] | None = None
+    # training only: an epoch reads each keyframe of the demos (the frames where the expert's
+    # action jumps, e.g. PressButton's lift once the latch gives: 2 of ~75 frames) this many
+    # times (fdvla_gym.train.data_order.keyframes; Wen et al. 2021). 1: every frame once
+    keyframe_repeat: int = 1
     image_size: int | None = None
     scale_factor: int | None = None
     expert_width: int | None = None
@@ -409,6 +413,10 @@ class VLAConfig:
         if not isinstance(self.random_shift_px, int) or self.random_shift_px < 0:
             raise ValueError(
                 f"random_shift_px must be an integer >= 0, got {self.random_shift_px!r}"
+            )
+        if not isinstance(self.keyframe_repeat, int) or self.keyframe_repeat < 1:
+            raise ValueError(
+                f"keyframe_repeat must be an integer >= 1, got {self.keyframe_repeat!r}"
             )
         unknown = sorted(set(self.random_shift_cameras or ()) - set(self.cameras))
         if unknown:

@@ -363,6 +363,9 @@ class VLAAgent(ImitationAgent):
         self.set_stats(stats)
         self.device = torch.device(device)
         self.model.to(self.device)
+        # built for acting: the trainer switches to training mode (and back) itself, so that
+        # an act need not toggle the mode of every submodule (~10 % of an act at the cpu size)
+        self.model.eval()
         self._queue: deque[np.ndarray] = deque()
         self._ensembler: TemporalEnsembler | None = None
         if config.temporal_ensemble_coeff is not None:
@@ -399,8 +402,10 @@ class VLAAgent(ImitationAgent):
         }
 
     def data_request(self) -> DataRequest:
-        """The config's chunk; the force window for every force mode (the FDM's target)."""
-        return DataRequest(int(self.config.chunk_size), force=self.config.has_force_token)
+        """The config's chunk; the force window for every force mode (the FDM's target); the
+        config's keyframe repeat."""
+        return DataRequest(int(self.config.chunk_size), force=self.config.has_force_token,
+                           keyframe_repeat=int(self.config.keyframe_repeat))  # fmt: skip
 
     def to(self, device: str | torch.device) -> VLAAgent:
         self.device = torch.device(device)
@@ -520,12 +525,14 @@ class VLAAgent(ImitationAgent):
         """Action chunk (T, 7) in raw (un-normalised, unclipped) units for one observation."""
         check_required_keys(self.name, self.requires, obs)
         was_training = self.core.training
-        self.core.eval()
+        if was_training:  # acting mid-training (e.g. an eval callback): back to training after
+            self.core.eval()
         try:
             chunk = self.core.sample_actions(**self.obs_inputs(obs), noise=self._episode_latent(),
                                              generator=self._generator)  # fmt: skip
         finally:
-            self.core.train(was_training)
+            if was_training:
+                self.core.train()
         return self.normalizer.unnormalize(ACTION_FEATURE, chunk)[0].float().cpu().numpy()
 
     def act(self, obs: Mapping[str, Any]) -> np.ndarray:
