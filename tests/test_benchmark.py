@@ -220,13 +220,56 @@ def test_expected_training_minutes_follow_the_presets_steps():
 
     from fdvla_gym.benchmark.runner import CPU_COST, expected_minutes
 
-    cpu = dataclasses.replace(PRESETS["cpu"], train_steps=6000)  # CPU_COST was measured at 6000
+    # CPU_COST was measured at 6000 steps, eager
+    cpu = dataclasses.replace(PRESETS["cpu"], train_steps=6000, compile_training=False)
     tasks = list(TASK_NAMES)
     once = expected_minutes(cpu, tasks, ["smolvla"], jobs=2)
     thrice = expected_minutes(dataclasses.replace(cpu, train_steps=18000), tasks, ["smolvla"], 2)
     trainings = len(tasks) * len(cpu.seeds_for("smolvla"))
     extra = 2 * CPU_COST["train_min"]["smolvla"] * trainings / 2  # two more runs' worth, 2 jobs
     assert thrice - once == pytest.approx(extra)
+
+
+def test_a_compiled_training_is_expected_faster_by_its_measured_speed_up_where_it_compiles():
+    import dataclasses
+
+    from fdvla_gym.benchmark.runner import CPU_COST, expected_minutes
+
+    assert PRESETS["cpu"].compile_training and not PRESETS["paper"].compile_training
+    eager = dataclasses.replace(PRESETS["cpu"], compile_training=False)
+    tasks = list(TASK_NAMES)
+    for agent in ("pi0", "dp3"):
+        saved = expected_minutes(eager, tasks, [agent], 2) - expected_minutes(
+            PRESETS["cpu"], tasks, [agent], 2
+        )
+        runs = len(tasks) * len(eager.seeds_for(agent))
+        eager_train = CPU_COST["train_min"][agent] * 2 * runs / 2  # 12000 steps, 2 jobs
+        speedup = CPU_COST["compile_speedup"].get(agent, 1.0) if agent != "dp3" else 1.0
+        assert saved == pytest.approx(eager_train * (1 - 1 / speedup))
+    assert CPU_COST["compile_speedup"]["pi0"] > 1.0  # measured, not assumed
+
+
+def test_the_benchmark_compiles_the_trainings_of_the_agents_that_support_it(tmp_path, monkeypatch):
+    import dataclasses
+
+    import fdvla_gym.train
+    from fdvla_gym.benchmark import jobs, protocol
+
+    asked = {}
+
+    def fake_train(agent, data, **kw):
+        asked[agent] = kw["compile"]
+        raise RuntimeError("stop here")  # only the call's arguments matter
+
+    monkeypatch.setattr(fdvla_gym.train, "train_agent", fake_train)
+    compiled = dataclasses.replace(PRESETS["smoke"], compile_training=True)
+    monkeypatch.setitem(protocol.PRESETS, "smoke", compiled)
+    ctx = {"preset": "smoke", "out": str(tmp_path), "workers": 1, "progress": False}
+    for agent in ("smolvla", "dp3"):
+        with pytest.raises(RuntimeError, match="stop here"):
+            jobs._train({"agent": agent, "task": "PressButton", "seed": 0}, ctx, {"skipped": []})
+    assert asked == {"smolvla": True, "dp3": False}
+    assert protocol.PROTOCOL_DEFAULTS["compile_training"] is False  # earlier cells: eager
 
 
 def test_a_reference_cell_outlives_a_new_training_recipe_and_a_trained_one_does_not(tmp_path):

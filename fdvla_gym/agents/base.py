@@ -271,6 +271,8 @@ class AgentInfo:
     acts in (``agents.make(name, env=env)``) and cannot be served to a robot.
     ``sensor_free``: acts without the F/T sensor (``"force"`` not in ``requires`` unless
     given). ``distills_force``: predicts a force token from vision and state (FD-VLA's FDM).
+    ``compiles``: its training can run through ``torch.compile``
+    (:meth:`ImitationAgent.compile_training`, the trainer's ``compile=True``).
     """
 
     name: str
@@ -285,6 +287,7 @@ class AgentInfo:
     train_preset: Callable[[TrainPreset], dict[str, Any]] | None = field(
         default=None, compare=False, repr=False
     )
+    compiles: bool = False
 
     def preset_kwargs(self, preset: TrainPreset) -> dict[str, Any]:
         """Config overrides that build this agent for training preset ``preset``."""
@@ -349,6 +352,7 @@ def register_agent(
     sensor_free: bool | None = None,
     distills_force: bool = False,
     train_preset: Callable[[TrainPreset], dict[str, Any]] | None = None,
+    compiles: bool = False,
 ) -> None:
     """Register ``factory(**overrides) -> Agent`` and ``loader(dir, config_json) -> Agent``
     with the agent's :class:`AgentInfo` (``kind`` etc.; see there). An ``"imitation"``
@@ -356,7 +360,7 @@ def register_agent(
     if name in _FACTORIES and _FACTORIES[name] is not factory:
         raise ValueError(f"agent name {name!r} is already registered")
     info = AgentInfo(name, kind, frozenset(requires), privileged, sensor_free, distills_force,
-                     description, train_preset)  # fmt: skip
+                     description, train_preset, compiles)  # fmt: skip
     _FACTORIES[name] = factory
     if loader is not None:
         _LOADERS[name] = loader

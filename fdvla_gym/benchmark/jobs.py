@@ -141,6 +141,7 @@ def _collect(task: str, ctx: dict[str, Any]) -> bool:
 
 def _train(job: dict[str, Any], ctx: dict[str, Any], activity: dict) -> dict[str, Any]:
     """The job's finished training cell, training first if there is none."""
+    from fdvla_gym import agents
     from fdvla_gym.train import latest_checkpoint, train_agent
 
     out, agent, task, seed = Path(ctx["out"]), job["agent"], job["task"], job["seed"]
@@ -156,7 +157,8 @@ def _train(job: dict[str, Any], ctx: dict[str, Any], activity: dict) -> dict[str
     result = train_agent(agent, out / "data" / task, preset=cfg.train_preset,
                          steps=cfg.train_steps, out_dir=run_dir, resume=resume,
                          overwrite=not resume,  # a run stopped before its first checkpoint restarts
-                         seed=seed, progress=ctx["progress"])  # fmt: skip
+                         seed=seed, progress=ctx["progress"],
+                         compile=cfg.compile_training and agents.info(agent).compiles)  # fmt: skip
     # a resumed run counts the training time of the runs before it
     wall_s = time.perf_counter() - t0 + result.get("resumed_elapsed_s", 0.0)
     trained = {"agent": agent, "task": task, "seed": seed, "checkpoint": str(result["checkpoint"]),

@@ -85,6 +85,9 @@ class BenchmarkPreset:
     # who labels the demos (fdvla_gym.spec.TEACHERS): "vision" the reference force expert,
     # "exact" the same expert knowing the part's true pose (only InsertPlug's labels differ)
     demo_teacher: str = "vision"
+    # trainings of agents that support it run through torch.compile (AgentInfo.compiles): the
+    # same training up to float rounding, not bitwise; 1.2-1.3x the samples/s at the cpu size
+    compile_training: bool = False
     train_seeds: tuple[int, ...] = (0,)
     family_seeds: tuple[tuple[str, tuple[int, ...]], ...] = ()
     headline_episodes: int | None = None  # None: all ``episodes``
@@ -114,7 +117,7 @@ PRESETS: dict[str, BenchmarkPreset] = {
     "cpu": BenchmarkPreset("cpu", demos=50, episodes=100, image_size=64, workers=2,
                            generalisation_agents=("fdvla", "smolvla"), train_seeds=(0, 1),
                            family_seeds=(("dp3", (0,)),), train_steps=12000, demo_noise=0.2,
-                           demo_teacher="exact"),
+                           demo_teacher="exact", compile_training=True),
     # the paper's protocol (50 demos, 30 episodes) at paper scale (GPU), 3 seeds, + 100 episodes
     "paper": BenchmarkPreset("paper", demos=50, episodes=100, image_size=128, workers=8,
                              generalisation_agents=("fdvla", "smolvla", "pi0"),
@@ -125,12 +128,15 @@ PRESETS: dict[str, BenchmarkPreset] = {
 # size and the seed lists do not change a cell: the seeds say which cells a run plans and
 # reports, a cell of training seed s is the same whatever the others are)
 PROTOCOL_KEYS = ("train_preset", "demos", "episodes", "image_size", "max_episode_steps",
-                 "train_steps", "eval_seed_start", "demo_noise", "demo_teacher")  # fmt: skip
+                 "train_steps", "eval_seed_start", "demo_noise", "demo_teacher",
+                 "compile_training")  # fmt: skip
 # keys added after cells were first written: a cell that lacks one was made with this value
-PROTOCOL_DEFAULTS: dict[str, Any] = {"demo_noise": 0.0, "demo_teacher": "vision"}
+PROTOCOL_DEFAULTS: dict[str, Any] = {"demo_noise": 0.0, "demo_teacher": "vision",
+                                     "compile_training": False}  # fmt: skip
 # what only a trained agent's cells depend on: a reference row's cell (``"trained": false``, a
 # scripted strategy or random) is the same whatever the demos and the training are
-TRAINING_KEYS = frozenset({"train_preset", "demos", "train_steps", "demo_noise", "demo_teacher"})
+TRAINING_KEYS = frozenset({"train_preset", "demos", "train_steps", "demo_noise", "demo_teacher",
+                           "compile_training"})  # fmt: skip
 
 
 def protocol_of(preset: str) -> dict[str, Any]:

@@ -43,22 +43,35 @@ AGENT_GROUPS["all"] = (*AGENT_GROUPS["reference"], *AGENT_GROUPS["learned"])
 # mean 3.5 s (replanning every 5 steps: 0.7-3.5 s in the earlier benchmark's cells, median ~1.5);
 # 2.6-8.2 s for DP3, the experts and random 0.03-0.4 s; each evaluation cell also starts its
 # worker processes and envs (~10 s).
+# compiled / eager training samples/s per core at the cpu preset (benchmarks/train_compile.py,
+# docs/results/throughput/train_compile_agents.json: medians of 2 rounds of 200 steps, the
+# machine busy with two other trainings); DP3's compiled step was slower (0.92x), so it stays eager
+COMPILE_SPEEDUP = {"smolvla": 1.42, "smolvla_force": 1.12, "fdvla": 1.23,
+                   "fdvla_force_token": 1.13, "pi0": 1.09, "pi0_force": 1.09}  # fmt: skip
 CPU_COST = {"train_min": {"dp3": 48.0, "pi0": 20.0, "pi0_force": 22.0, "smolvla": 8.0,
                           "smolvla_force": 8.0, "fdvla": 11.0, "fdvla_force_token": 10.0},
             "train_min_vla": 10.0,
             "episode_s": {"dp3": 4.7, "scripted": 0.15, "scripted_proprioceptive": 0.2,
                           "scripted_blind": 0.2, "random": 0.2},
             "episode_s_vla": 3.5, "cell_s": 10.0, "collect_min": 2.0,
-            "measured_at_steps": 6000}  # fmt: skip
+            "measured_at_steps": 6000,
+            # compiled / eager training samples/s per core (benchmarks/train_compile.py,
+            # docs/results/throughput/train_compile_agents.json; the trainings above were eager)
+            "compile_speedup": COMPILE_SPEEDUP}  # fmt: skip
 
 
 def _train_minutes(agent: str, cfg: BenchmarkPreset) -> float:
-    """A training's expected minutes: the measured cost, in proportion to the preset's steps."""
+    """A training's expected minutes: the measured cost, in proportion to the preset's steps,
+    over the measured speed-up of a compiled training where the preset compiles."""
+    from fdvla_gym import agents
     from fdvla_gym.train.presets import train_preset
 
     steps = cfg.train_steps or train_preset(cfg.train_preset).steps
     per_run = CPU_COST["train_min"].get(agent, CPU_COST["train_min_vla"])
-    return per_run * steps / CPU_COST["measured_at_steps"]
+    minutes = per_run * steps / CPU_COST["measured_at_steps"]
+    if cfg.compile_training and agents.info(agent).compiles:
+        minutes /= CPU_COST["compile_speedup"].get(agent, 1.0)
+    return minutes
 
 
 def resolve_agents(agents: list[str] | None) -> list[str]:

@@ -59,6 +59,7 @@ for _name, (_family, _force_mode) in AGENT_VARIANTS.items():
         requires=vla_requires(_force_mode),
         distills_force=_force_mode in DISTILLING_FORCE_MODES,
         train_preset=VLAConfig.for_train_preset,
+        compiles=True,
     )
 
 __all__ = ["AGENT_VARIANTS", "VLAAgent", "VLAConfig", "VLAModel", "make_config", "make_vla_agent"]

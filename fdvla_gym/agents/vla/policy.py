@@ -364,7 +364,8 @@ class VLAAgent(ImitationAgent):
         self.device = torch.device(device)
         self.model.to(self.device)
         # built for acting: the trainer switches to training mode (and back) itself, so that
-        # an act need not toggle the mode of every submodule (~10 % of an act at the cpu size)
+        # an act need not toggle the mode of every submodule (no measurable change of an act's
+        # CPU time at the cpu size: 14-19 ms either way, a busy machine)
         self.model.eval()
         self._queue: deque[np.ndarray] = deque()
         self._ensembler: TemporalEnsembler | None = None
