@@ -332,3 +332,17 @@ def test_a_trained_cell_of_another_training_recipe_is_refused(tmp_path, monkeypa
     (cells / "eval__smolvla.json").write_text(json.dumps({**cell, "agent": "gone"}))
     with pytest.raises(BenchmarkError, match="agent 'gone', which this fdvla-gym does not train"):
         load_cells(cells, protocol_of("smoke"))
+
+
+def test_a_compiling_preset_without_a_cpp_compiler_is_refused_in_one_line(tmp_path, monkeypatch):
+    import shutil
+
+    from fdvla_gym.benchmark import AGENT_GROUPS, BenchmarkError, runner
+
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    with pytest.raises(BenchmarkError, match="needs a C\\+\\+ compiler"):
+        run_benchmark("cpu", tmp_path / "r", tasks=["PressButton"], agents=["smolvla"],
+                      progress=False)  # fmt: skip
+    assert not (tmp_path / "r" / "cells").exists()  # refused before any work
+    runner._check_compiler("cpu", list(AGENT_GROUPS["reference"]))  # nothing compiles
+    runner._check_compiler("smoke", ["smolvla"])  # the smoke preset trains eager

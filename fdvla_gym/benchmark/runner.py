@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -203,6 +205,8 @@ def run_benchmark(
     for root in {out, storage}:  # refuse foreign cells before any work
         load_cells(root / "cells", protocol, "train")
     finished = load_cells(out / "cells", protocol, "eval")
+    if not report_only:
+        _check_compiler(preset, agent_names)
     if not finished and report_only:
         raise BenchmarkError(
             f"{out / 'cells'} holds no finished evaluation cells, nothing to report; run "
@@ -221,6 +225,23 @@ def run_benchmark(
     summary["wall_time_s"] = time.perf_counter() - started
     _write_outputs(out, summary, progress)
     return summary
+
+
+def _check_compiler(preset: str, agent_names: list[str]) -> None:
+    """A preset that compiles its trainings needs the C++ compiler torch.compile's CPU backend
+    builds with: refuse before any work, in one line, rather than fail every training cell."""
+    from fdvla_gym import agents
+
+    if not PRESETS[preset].compile_training or not any(
+        agents.info(a).compiles for a in agent_names
+    ):
+        return
+    names = [os.environ.get("CXX") or "g++", "c++", "clang++"]
+    if not any(shutil.which(n) for n in names):
+        raise BenchmarkError(
+            f"preset {preset!r} trains the VLA agents through torch.compile, which needs a C++ "
+            f"compiler (none of {names} found): install one (e.g. 'apt install g++'), or set CXX"
+        )
 
 
 def _check_backend(backend: str, jobs: int, ray: RayOptions | None) -> None:
