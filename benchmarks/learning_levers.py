@@ -28,7 +28,8 @@ ACT's temporal ensemble (``--weights-from``), ``nz0`` sampling from the flow's c
 ``nas1`` / ``nas2`` ``--set n_action_steps=1`` / ``2``, ``ns5`` ``--set num_steps=5`` (5 Euler
 steps of the flow when acting), ``ep`` ``--set sample_noise=episode`` (one flow latent per
 episode), ``dagger`` ``--dagger-rounds``, ``kf4`` ``--set keyframe_repeat=4`` (each keyframe
-read 4 times per epoch), ``fh64`` ``--set force_hidden=64`` (64-wide force MLPs). For each task and agent the table gives
+read 4 times per epoch), ``fh64`` ``--set force_hidden=64`` (64-wide force MLPs), ``ch2``
+``--set chunk_size=2``. For each task and agent the table gives
 every lever's successes per training seed, the paired difference to ``base`` on the training
 seeds both have (percentage points, a bootstrap over seeds and evaluation episodes, 95 %;
 ``*``: the interval excludes 0), the same against the current cpu preset's recipe
@@ -148,11 +149,15 @@ def preset_cell(cells: dict, key: tuple[str, str, str], levers: list[str]) -> di
     return None
 
 
-def _diff(p: dict[str, Any] | None) -> str:
+def _diff(p: dict[str, Any] | None, seeds: list[int] | None = None) -> str:
+    """A paired difference; names its training seeds when the row has others too."""
     if not p:
         return "–"
     star = " *" if excludes_zero(p["low_pp"] / 100, p["high_pp"] / 100) else ""
-    return f"{p['diff_pp']:+.1f} ({p['low_pp']:+.1f}, {p['high_pp']:+.1f}){star}"
+    only = ""
+    if seeds is not None and len(p["seeds"]) < len(seeds):
+        only = f" (seed {', '.join(str(s) for s in p['seeds'])} only)"
+    return f"{p['diff_pp']:+.1f} ({p['low_pp']:+.1f}, {p['high_pp']:+.1f}){star}{only}"
 
 
 def _mean_or_none(values: list[Any], scale: float) -> float | None:
@@ -167,13 +172,15 @@ def table(rows: list[dict[str, Any]]) -> str:
              "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         per_seed = ", ".join(f"{s}/{r['episodes']}" for s in r["successes"])
-        diff = _diff(r.get("paired"))
+        diff = _diff(r.get("paired"), r["seeds"])
         same = (
-            f"{_diff(r.get('paired_weights'))} vs {r['weights_of']}" if "weights_of" in r else "–"
+            f"{_diff(r.get('paired_weights'), r['seeds'])} vs {r['weights_of']}"
+            if "weights_of" in r
+            else "–"
         )
         stops = ", ".join("–" if s is None else str(s) for s in r["protective_stops"])
         ev = "–" if r["eval_min"] is None else f"{r['eval_min']:.1f}"
-        preset = _diff(r.get("paired_preset"))
+        preset = _diff(r.get("paired_preset"), r["seeds"])
         lines.append(f"| {r['task']} | {r['agent']} | {r['lever']} | {per_seed} | {diff} | "
                      f"{preset} | {same} | {stops} | {r['train_min']:.1f} | {ev} |")  # fmt: skip
     return "\n".join(lines)

@@ -125,3 +125,13 @@ def test_every_lever_is_also_paired_with_the_current_cpu_presets_recipe(tmp_path
     assert "paired_preset" not in rows["dartA20st12knas1ns5"]  # the preset row itself
     assert "| kf4dartA20st12knas1ns5 | 8/10 | +60.0" in (out / "levers.md").read_text()
     assert "| +30.0 (" in (out / "levers.md").read_text()
+
+
+def test_a_difference_on_fewer_seeds_than_the_row_has_names_its_seeds(tmp_path):
+    _run(tmp_path, "pb_smolvla_base_s0", "smolvla", 2)
+    _run(tmp_path, "pb_smolvla_dart_s0", "smolvla", 9)
+    _run(tmp_path, "pb_smolvla_dart_s1", "smolvla", 1)
+    out = tmp_path / "out"
+    assert levers.main(["--runs", str(tmp_path), "--out", str(out)]) == 0
+    assert "| dart | 9/10, 1/10 | +70.0 (" in (out / "levers.md").read_text()
+    assert "(seed 0 only)" in (out / "levers.md").read_text()
