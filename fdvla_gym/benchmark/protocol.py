@@ -86,7 +86,8 @@ class BenchmarkPreset:
     # "exact" the same expert knowing the part's true pose (only InsertPlug's labels differ)
     demo_teacher: str = "vision"
     # trainings of agents that support it run through torch.compile (AgentInfo.compiles): the
-    # same training up to float rounding, not bitwise; 1.2-1.3x the samples/s at the cpu size
+    # same training up to float rounding, not bitwise; 1.09-1.42x the samples/s at the cpu size
+    # (fdvla_gym.benchmark.runner.COMPILE_SPEEDUP)
     compile_training: bool = False
     train_seeds: tuple[int, ...] = (0,)
     family_seeds: tuple[tuple[str, tuple[int, ...]], ...] = ()

@@ -57,9 +57,7 @@ CPU_COST = {"train_min": {"dp3": 48.0, "pi0": 20.0, "pi0_force": 22.0, "smolvla"
                           "scripted_blind": 0.2, "random": 0.2},
             "episode_s_vla": 3.5, "cell_s": 10.0, "collect_min": 2.0,
             "measured_at_steps": 6000,
-            # compiled / eager training samples/s per core (benchmarks/train_compile.py,
-            # docs/results/throughput/train_compile_agents.json; the trainings above were eager)
-            "compile_speedup": COMPILE_SPEEDUP}  # fmt: skip
+            "compile_speedup": COMPILE_SPEEDUP}  # the trainings above were eager  # fmt: skip
 
 
 def _train_minutes(agent: str, cfg: BenchmarkPreset) -> float:
