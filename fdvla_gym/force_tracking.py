@@ -94,6 +94,9 @@ class ForceTokenTracker(Subscriber):
             np.linalg.norm(predicted, axis=1) * np.linalg.norm(actual, axis=1) + 1e-12
         )
         r2, readout = _ridge_r2(predicted, wrench)
+        r2_actual, _ = _ridge_r2(actual, wrench)  # what the distillation target itself carries
+        force_mean = {k: float(np.nanmean(v[:3])) if np.isfinite(v[:3]).any() else None
+                      for k, v in (("predicted", r2), ("actual", r2_actual))}  # fmt: skip
         return {
             "steps": len(predicted),
             "cosine_mean": float(cosine.mean()),
@@ -102,9 +105,14 @@ class ForceTokenTracker(Subscriber):
                 name: (None if np.isnan(v) else float(v)) for name, v in zip(WRENCH_NAMES, r2)
             },
             # mean over the force axes that vary on these rollouts (>= 0.5 N spread)
-            "readout_r2_force_mean": (
-                float(np.nanmean(r2[:3])) if np.isfinite(r2[:3]).any() else None
-            ),
+            "readout_r2_force_mean": force_mean["predicted"],
+            # the same read-out from the actual-force token f_aF (the distillation target): a
+            # target that carries little of the force caps what f_pF can
+            "readout_r2_actual": {
+                name: (None if np.isnan(v) else float(v))
+                for name, v in zip(WRENCH_NAMES, r2_actual)
+            },
+            "readout_r2_actual_force_mean": force_mean["actual"],
             "trace": {
                 "cosine": cosine.tolist(),
                 "measured_fz": list(self.measured_fz),

@@ -85,6 +85,23 @@ def test_ridge_readout_r2():
     assert pred.shape == y.shape
 
 
+def test_tracker_reads_the_force_out_of_each_token_separately():
+    from fdvla_gym.force_tracking import ForceTokenTracker
+
+    rng = np.random.default_rng(1)
+    tracker = ForceTokenTracker(agent=None)
+    for _ in range(200):
+        wrench = np.array([rng.normal() * 2.0, rng.normal() * 2.0, rng.normal() * 10.0, 0, 0, 0])
+        tracker.wrench.append(wrench)
+        tracker.actual.append(np.concatenate([wrench[:3] * 0.1, rng.normal(size=5)]))
+        tracker.predicted.append(rng.normal(size=8))  # carries none of it
+        tracker.measured_fz.append(float(wrench[2]))
+    report = tracker.summary()
+    assert report["readout_r2_actual_force_mean"] > 0.95
+    assert report["readout_r2_force_mean"] < 0.1
+    assert report["readout_r2_actual"]["tx"] is None  # no torque to explain
+
+
 def test_image_size_is_checked_and_recorded(tmp_path):
     with pytest.raises(ValueError, match="image_size must be >= 1"):
         evaluate("random", "PressButton", episodes=1, image_size=0)
