@@ -330,14 +330,15 @@ class ContactRichEnv(gym.Env):
         of ``strategy="blind"``. ``shadow``: the expert labels states something else brought
         the arm to (:meth:`Expert.sync` before every action; the data engine's labeller).
         ``exact``: the expert knows the part's true pose instead of its camera-grade estimate
-        (:attr:`Expert.exact_estimate`; the data engine's exact teacher).
+        (:attr:`Expert.exact_estimate`) and makes its plan choices from the observation
+        (:attr:`Expert.canonical_plan`): the data engine's exact teacher.
         """
         if use_force is not None:
             strategy = "force" if use_force else "blind"
         rng = np.random.default_rng(seed)
         expert = self.task.make_expert(rng, strategy=strategy)
         expert.shadow = bool(shadow)
-        expert.exact_estimate = bool(exact)
+        expert.exact_estimate = expert.canonical_plan = bool(exact)
         expert.reset()
         return expert
 

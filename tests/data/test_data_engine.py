@@ -155,6 +155,39 @@ def test_the_exact_teacher_knows_the_socket_and_labels_like_it():
         env.close()
 
 
+def test_the_exact_teacher_wipes_from_the_lane_nearest_the_tcp():
+    """CleanWhiteboard's expert sweeps its lanes from a random outer lane and a random end; the
+    exact teacher from the outer lane and the end nearest the TCP, whatever its own seed (a
+    label that is a function of the observation)."""
+    env = make_env("fdvla_gym/CleanWhiteboard-v1", obs_mode="state")
+    try:
+        first_lane_is_nearest = {"vision": [], "exact": []}
+        for seed in range(12):
+            env.reset(seed=seed)
+            tcp = env.unwrapped.task.robot.tcp_pose()[0][:2]
+            for teacher in first_lane_is_nearest:
+                plans = [env.unwrapped.make_expert(seed=s, exact=teacher == "exact").waypoints
+                         for s in (seed, seed + 100)]  # fmt: skip
+                for wps in plans:
+                    lanes = sorted({round(float(w[1]), 3) for w in wps})
+                    near = min((lanes[0], lanes[-1]), key=lambda y: abs(y - tcp[1]))
+                    first_lane_is_nearest[teacher].append(abs(wps[0][1] - near) < 0.009)
+                if teacher == "exact":
+                    assert len({round(float(w[1]), 2) for w in plans[0]}) == len(
+                        {round(float(w[1]), 2) for w in plans[1]}
+                    )
+                    first, second = (np.array(wps[:2]) for wps in plans)
+                    assert abs(first[0, 1] - second[0, 1]) < 0.009  # the same lane first
+                    assert np.sign(first[1, 0] - first[0, 0]) == np.sign(
+                        second[1, 0] - second[0, 0]
+                    )
+                    assert abs(first[0, 0] - tcp[0]) <= abs(first[1, 0] - tcp[0])
+        assert all(first_lane_is_nearest["exact"])
+        assert not all(first_lane_is_nearest["vision"])  # the reference expert's random order
+    finally:
+        env.close()
+
+
 def test_collect_records_the_teacher_and_refuses_to_mix_teachers(tmp_path):
     out = tmp_path / "exact"
     collect("InsertPlug", 1, out, image_size=32, progress=False, teacher="exact")

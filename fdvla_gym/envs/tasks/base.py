@@ -111,6 +111,13 @@ class Expert(ABC):
         # otherwise read a camera-grade estimate (InsertPlug's socket); the experts that read
         # no estimate ignore it. The ladder's reference rows never set it
         self.exact_estimate = False
+        # the exact teacher also makes its discrete plan choices from what the cameras and the
+        # encoders show instead of at random (CleanWhiteboard's lane order and stroke direction:
+        # from the outer lane and the end nearest the TCP), so that its label is a function of the
+        # observation: demos that take either of two routes at random teach a learner their
+        # average. The random draws are made all the same (the episode's other draws keep
+        # their values); the experts without such choices ignore it
+        self.canonical_plan = False
 
     def reset(self) -> None:
         """Restart the script (the env must have been reset)."""

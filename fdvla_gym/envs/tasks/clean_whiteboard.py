@@ -489,7 +489,19 @@ class CleanWhiteboardExpert(Expert):
             ends = (x0, x1) if forward else (x1, x0)
             waypoints += [np.array([ends[0], lane]), np.array([ends[1], lane])]
             forward = not forward
-        return waypoints
+        return self._canonical(waypoints) if self.canonical_plan and waypoints else waypoints
+
+    def _canonical(self, waypoints: list[np.ndarray]) -> list[np.ndarray]:
+        """The same strokes (boustrophedon waypoint pairs) in the order that starts at the outer lane
+        and the end nearest the TCP (:attr:`Expert.canonical_plan`): a function of what the
+        cameras (the marks) and the encoders (the TCP) show."""
+        tcp = self.task.robot.tcp_pose()[0][:2]
+        strokes = [waypoints[i : i + 2] for i in range(0, len(waypoints), 2)]
+        if abs(strokes[-1][0][1] - tcp[1]) < abs(strokes[0][0][1] - tcp[1]):
+            strokes = strokes[::-1]  # the nearest lane first
+        if abs(strokes[0][1][0] - tcp[0]) < abs(strokes[0][0][0] - tcp[0]):
+            strokes = [s[::-1] for s in strokes]  # the first stroke from its nearer end
+        return [w for s in strokes for w in s]
 
     # ------------------------------------------------------------------ control
 
