@@ -55,9 +55,11 @@ import numpy as np
 from fdvla_gym.benchmark.stats import excludes_zero, interval, paired_replicates
 
 # the current cpu preset's recipe (fdvla_gym/agents/vla/config.py, benchmark preset "cpu") as
-# lever names: the data engine's DART demos (InsertPlug: the exact teacher's), 12000 steps, no
-# shift, replanning every step with 5 flow steps
-PRESET_LEVERS = ("dartA20st12knas1ns5", "exactA20st12knas1ns5")
+# lever names: the data engine's DART demos labelled by the exact teacher, 12000 steps, no
+# shift, replanning every step with 5 flow steps. The exact teacher's labels differ from the
+# reference expert's on InsertPlug (the true socket) and CleanWhiteboard (the canonical lane
+# plan), so PressButton's runs on the reference expert's demos (dartA20) are the same recipe
+PRESET_LEVERS = ("exactA20st12knas1ns5", "dartA20st12knas1ns5")
 NAME = re.compile(r"^(?P<tag>[a-z]+)_(?P<rest>.+)_s(?P<seed>\d+)$")
 
 
