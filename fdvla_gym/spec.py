@@ -88,9 +88,11 @@ DEFAULT_POINT_CLOUD_SIZE: int = 1024
 OBS_MODES: tuple[str, ...] = ("state", "rgb", "rgbd", "pointcloud")
 FORCE_SENSOR_PROFILES: tuple[str, ...] = ("ur5e", "ideal", "none")
 # who labels: "vision" the force expert as the ladder runs it (its camera-grade estimate of the
-# part, InsertPlug's socket off by 0.5-5 mm, found by touch); "exact" the same expert knowing the
-# part's true pose, so that a label is a function of what the cameras show (a teacher with
-# privileged state, as in Chen et al. 2019, "Learning by Cheating"; the learner never reads it)
+# part, InsertPlug's socket off by 0.5-5 mm, found by touch; CleanWhiteboard's lanes in a random
+# order); "exact" the same expert knowing the part's true pose and planning from the observation
+# (the lanes from the outer one nearest the TCP), so that a label is a function of what the
+# cameras and the encoders show (a teacher with privileged state, as in Chen et al. 2019,
+# "Learning by Cheating"; the learner never reads it)
 TEACHERS: tuple[str, ...] = ("vision", "exact")
 APPEARANCE_MODES: tuple[str, ...] = ("default", "novel_background", "visual_perturbation")
 
