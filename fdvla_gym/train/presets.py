@@ -22,7 +22,8 @@ PRESETS: dict[str, TrainPreset] = {
     # parameters (paper: 8.0x), 1.23 M vs 0.18 M. 12000 steps (was 6000): the lever table
     # (docs/results/levers, smolvla on PressButton with random shift and DART demos, training
     # seed 0) measured 38 / 51 / 55 % at 6000 / 12000 / 18000 steps; 18000 would put the full
-    # cpu benchmark at ~17 h on this machine, 12000 at ~12 h
+    # cpu benchmark at ~17 h on this machine, 12000 at ~12 h. The VLA family overrides the chunk
+    # (2 actions, VLAConfig's cpu overrides); DP3 keeps its own horizon of 16
     "cpu": TrainPreset("cpu", steps=12000, batch_size=16, image_size=64, chunk_size=16,
                        save_every=1000, log_every=10, keep_last=2, keep_every=2000),
     "paper": TrainPreset("paper", steps=30000, batch_size=64, image_size=None, chunk_size=50,

@@ -221,7 +221,8 @@ def test_training_presets_record_replanning(preset, every):
 def test_cpu_preset_agent_replans_every_step_and_dp3_keeps_8():
     kw = agent_kwargs("fdvla", PRESETS["cpu"])
     agent = agents.make("fdvla", **kw)
-    assert agent.config.n_action_steps == 1 and agent.config.chunk_size == 16
+    # chunks of 2, not the TrainPreset's 16 (the lever table's best mean over the cells)
+    assert agent.config.n_action_steps == 1 and agent.config.chunk_size == 2
     calls = count_model_calls(agent)
     agent.reset(seed=0)
     run(agent, 11)

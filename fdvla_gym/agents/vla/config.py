@@ -197,11 +197,17 @@ SAMPLE_NOISE = ("fresh", "episode")
 # 71 %; on PressButton the same recipe is 31 %. DrQ's 4-px random shift, which lifted PressButton
 # to 51 % at 12000 steps (55 / 63 % at 18000), takes InsertPlug to 3-5 % on every camera; on
 # the main camera only it keeps InsertPlug at 46 % and PressButton is 8 / 56 % on two seeds when
-# replanning every step: no shift setting serves both better than none (31 %).
+# replanning every step: no shift setting serves both better than none (31 %). Chunks of 2
+# actions (chunk_size 2, instead of the TrainPreset's 16) with that recipe: smolvla_force
+# PressButton 14 -> 38 / 41 % (two seeds), InsertPlug 98 %, CleanWhiteboard 6 -> 14 %; fdvla
+# PressButton 3 -> 21 %; smolvla (sensor-free, no force) loses: PressButton 31 / 43 -> 6 %,
+# InsertPlug 71 -> 59 %; chunks of 8 are no middle way (smolvla 22 %, smolvla_force 17 % on
+# PressButton). The preset takes the chunk with the best mean over the cells measured (2); DP3
+# keeps its own horizon of 16.
 
 _TRAIN_PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
     "smoke": {},
-    "cpu": {"scale_factor": 1, "n_action_steps": 1, "num_steps": 5, "lr": 3e-4},
+    "cpu": {"scale_factor": 1, "n_action_steps": 1, "num_steps": 5, "lr": 3e-4, "chunk_size": 2},
     "paper": {"n_action_steps": 5},
 }
 
