@@ -56,10 +56,11 @@ from fdvla_gym.benchmark.stats import excludes_zero, interval, paired_replicates
 
 # the current cpu preset's recipe (fdvla_gym/agents/vla/config.py, benchmark preset "cpu") as
 # lever names: the data engine's DART demos labelled by the exact teacher, 12000 steps, no
-# shift, replanning every step with 5 flow steps. The exact teacher's labels differ from the
-# reference expert's on InsertPlug (the true socket) and CleanWhiteboard (the canonical lane
-# plan), so PressButton's runs on the reference expert's demos (dartA20) are the same recipe
-PRESET_LEVERS = ("exactA20st12knas1ns5", "dartA20st12knas1ns5")
+# shift, replanning every step with 5 flow steps, chunks of 2. The exact teacher's labels differ
+# from the reference expert's on InsertPlug (the true socket) and CleanWhiteboard (the canonical
+# lane plan), so PressButton's runs on the reference expert's demos (dartA20) are the same
+# recipe. A lever name without ``ch`` trained on chunks of 16 (the preset's chunk until then)
+PRESET_LEVERS = ("ch2exactA20st12knas1ns5", "ch2dartA20st12knas1ns5")
 NAME = re.compile(r"^(?P<tag>[a-z]+)_(?P<rest>.+)_s(?P<seed>\d+)$")
 
 

@@ -115,15 +115,15 @@ def test_a_weights_from_lever_is_also_paired_with_the_run_whose_weights_it_evalu
 
 def test_every_lever_is_also_paired_with_the_current_cpu_presets_recipe(tmp_path):
     _run(tmp_path, "pb_smolvla_base_s0", "smolvla", 2)
-    _run(tmp_path, "pb_smolvla_dartA20st12knas1ns5_s0", "smolvla", 5)
-    _run(tmp_path, "pb_smolvla_kf4dartA20st12knas1ns5_s0", "smolvla", 8)
+    _run(tmp_path, "pb_smolvla_ch2dartA20st12knas1ns5_s0", "smolvla", 5)
+    _run(tmp_path, "pb_smolvla_kf4ch2dartA20st12knas1ns5_s0", "smolvla", 8)
     out = tmp_path / "out"
     assert levers.main(["--runs", str(tmp_path), "--out", str(out)]) == 0
     rows = {r["lever"]: r for r in json.loads((out / "levers.json").read_text())}
-    assert rows["kf4dartA20st12knas1ns5"]["paired_preset"]["diff_pp"] == pytest.approx(30.0)
+    assert rows["kf4ch2dartA20st12knas1ns5"]["paired_preset"]["diff_pp"] == pytest.approx(30.0)
     assert rows["base"]["paired_preset"]["diff_pp"] == pytest.approx(-30.0)
-    assert "paired_preset" not in rows["dartA20st12knas1ns5"]  # the preset row itself
-    assert "| kf4dartA20st12knas1ns5 | 8/10 | +60.0" in (out / "levers.md").read_text()
+    assert "paired_preset" not in rows["ch2dartA20st12knas1ns5"]  # the preset row itself
+    assert "| kf4ch2dartA20st12knas1ns5 | 8/10 | +60.0" in (out / "levers.md").read_text()
     assert "| +30.0 (" in (out / "levers.md").read_text()
 
 
