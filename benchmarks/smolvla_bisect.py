@@ -17,7 +17,8 @@ sampling: ``--set sample_noise_scale=0``).
 
 The lever table's ``base`` is the earlier cpu recipe, so a run trains with :data:`BASE_RECIPE`
 under its ``--set`` overrides: the settings the cpu preset has gained since (the 4-px random
-shift) are off unless a lever sets them (``--set random_shift_px=4`` is ``shift4``).
+shift, replanning every step, 5 flow steps, chunks of 2) are off unless a lever sets them
+(``--set random_shift_px=4`` is ``shift4``, ``--set chunk_size=2`` ``ch2``).
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ BASE_RECIPE: dict[str, Any] = {
     "random_shift_cameras": None,
     "n_action_steps": 5,
     "num_steps": 10,
+    "chunk_size": 16,  # the preset's chunk of 2 is the lever ch2
 }
 ACTING_KEYS = (
     "n_action_steps",
