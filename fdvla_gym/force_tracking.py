@@ -95,24 +95,17 @@ class ForceTokenTracker(Subscriber):
         )
         r2, readout = _ridge_r2(predicted, wrench)
         r2_actual, _ = _ridge_r2(actual, wrench)  # what the distillation target itself carries
-        force_mean = {k: float(np.nanmean(v[:3])) if np.isfinite(v[:3]).any() else None
-                      for k, v in (("predicted", r2), ("actual", r2_actual))}  # fmt: skip
         return {
             "steps": len(predicted),
             "cosine_mean": float(cosine.mean()),
             "cosine_median": float(np.median(cosine)),
-            "readout_r2": {
-                name: (None if np.isnan(v) else float(v)) for name, v in zip(WRENCH_NAMES, r2)
-            },
+            "readout_r2": _per_axis(r2),
             # mean over the force axes that vary on these rollouts (>= 0.5 N spread)
-            "readout_r2_force_mean": force_mean["predicted"],
+            "readout_r2_force_mean": _force_mean(r2),
             # the same read-out from the actual-force token f_aF (the distillation target): a
             # target that carries little of the force caps what f_pF can
-            "readout_r2_actual": {
-                name: (None if np.isnan(v) else float(v))
-                for name, v in zip(WRENCH_NAMES, r2_actual)
-            },
-            "readout_r2_actual_force_mean": force_mean["actual"],
+            "readout_r2_actual": _per_axis(r2_actual),
+            "readout_r2_actual_force_mean": _force_mean(r2_actual),
             "trace": {
                 "cosine": cosine.tolist(),
                 "measured_fz": list(self.measured_fz),
@@ -120,6 +113,16 @@ class ForceTokenTracker(Subscriber):
                 "readout_fz": readout[:, 2].tolist(),
             },
         }
+
+
+def _per_axis(r2: np.ndarray) -> dict[str, float | None]:
+    """R^2 per wrench axis (None: the axis did not vary)."""
+    return {name: (None if np.isnan(v) else float(v)) for name, v in zip(WRENCH_NAMES, r2)}
+
+
+def _force_mean(r2: np.ndarray) -> float | None:
+    """Mean R^2 over the force axes that varied (None: none did)."""
+    return float(np.nanmean(r2[:3])) if np.isfinite(r2[:3]).any() else None
 
 
 def _ridge_r2(

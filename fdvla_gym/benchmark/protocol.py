@@ -83,7 +83,8 @@ class BenchmarkPreset:
     # DART (the data engine, fdvla_gym.data.engine): the demos' approach noise scale, 0: clean
     demo_noise: float = 0.0
     # who labels the demos (fdvla_gym.spec.TEACHERS): "vision" the reference force expert,
-    # "exact" the same expert knowing the part's true pose (only InsertPlug's labels differ)
+    # "exact" the same expert knowing the part's true pose and planning from the observation
+    # (InsertPlug's and CleanWhiteboard's labels differ)
     demo_teacher: str = "vision"
     # trainings of agents that support it run through torch.compile (AgentInfo.compiles): the
     # same training up to float rounding, not bitwise; 1.09-1.42x the samples/s at the cpu size
