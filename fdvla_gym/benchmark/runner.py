@@ -38,7 +38,9 @@ AGENT_GROUPS["all"] = (*AGENT_GROUPS["reference"], *AGENT_GROUPS["learned"])
 # measured on this 2-core machine in the benchmark's own cells (cpu preset, one core per job,
 # the other core running a job too; medians of the trainings run without a third process):
 # minutes per training, seconds per evaluation episode. Training: smolvla / smolvla_force
-# 7.4-7.6 min, fdvla 9.8-12.0, fdvla_force_token 8.0-12.8, pi0 (1.2 M parameters) 19.2-20.0,
+# 7.4-7.6 min, fdvla 9.8-12.0, fdvla_force_token 8.0-12.8 with a 6-wide FDM (the cpu preset's
+# FDM is now 64 wide: 1.57x the 6-wide one's minutes in the lever runs, 25.2 vs 16.1 min for
+# 12000 eager steps on PressButton, so fdvla 17, fdvla_force_token 16), pi0 (1.2 M parameters) 19.2-20.0,
 # pi0_force 20.2-25.9, DP3 44.5-52.2. A VLA episode replanning every step with 5 flow steps
 # (the lever runs, docs/results/levers: 100 episodes on one core, the other busy): InsertPlug
 # 2.3 s, PressButton 2.1 s, CleanWhiteboard 6.1 s (its 300-step episodes are mostly simulation),
@@ -51,7 +53,7 @@ AGENT_GROUPS["all"] = (*AGENT_GROUPS["reference"], *AGENT_GROUPS["learned"])
 COMPILE_SPEEDUP = {"smolvla": 1.42, "smolvla_force": 1.12, "fdvla": 1.23,
                    "fdvla_force_token": 1.13, "pi0": 1.09, "pi0_force": 1.09}  # fmt: skip
 CPU_COST = {"train_min": {"dp3": 48.0, "pi0": 20.0, "pi0_force": 22.0, "smolvla": 8.0,
-                          "smolvla_force": 8.0, "fdvla": 11.0, "fdvla_force_token": 10.0},
+                          "smolvla_force": 8.0, "fdvla": 17.0, "fdvla_force_token": 16.0},
             "train_min_vla": 10.0,
             "episode_s": {"dp3": 4.7, "scripted": 0.15, "scripted_proprioceptive": 0.2,
                           "scripted_blind": 0.2, "random": 0.2},

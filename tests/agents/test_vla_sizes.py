@@ -30,11 +30,7 @@ def test_cpu_pi0_to_smolvla_ratio_is_the_papers():
     assert total("smolvla", preset="cpu") == total("smolvla", preset="smoke")
 
 
-@pytest.mark.parametrize(
-    "kw",
-    [{"preset": "tiny"}, cpu_kwargs("fdvla"), {"preset": "paper"}],
-    ids=["tiny", "cpu", "paper"],
-)
+@pytest.mark.parametrize("kw", [{"preset": "tiny"}, {"preset": "paper"}], ids=["tiny", "paper"])
 def test_fdm_share_near_the_papers(kw):
     base = total("smolvla", **kw)["total"]
     for name in ("fdvla", "fdvla_force_token"):
@@ -43,6 +39,18 @@ def test_fdm_share_near_the_papers(kw):
         assert 0.015 < counts["fdm"] / base < 0.04, (name, counts["fdm"] / base)  # was 0.76 tiny
     acting = total("fdvla", **kw)["fdm_inference"] / base  # without the training-only parts
     assert 0.015 < acting < 0.025, acting
+
+
+def test_cpu_fdm_is_as_wide_as_the_vlm_and_only_the_fdm_agents_change():
+    for name in ("fdvla", "fdvla_force_token"):
+        kw = cpu_kwargs(name)
+        cfg = make_config(name, **kw)
+        assert cfg.fdm_dim == cfg.vlm_hidden == 64, name  # the paper's D-wide FDM
+        counts = total(name, **kw)
+        base = total("smolvla", **cpu_kwargs("smolvla"))["total"]
+        assert counts["total"] - base == counts["fdm"]  # nothing else grows
+    for name in ("smolvla", "smolvla_force", "pi0", "pi0_force"):
+        assert "fdm_dim" not in cpu_kwargs(name), name  # their recipes (and cells) stay
 
 
 def test_paper_fdm_keeps_the_papers_width():

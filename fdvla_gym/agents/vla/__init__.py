@@ -58,7 +58,9 @@ for _name, (_family, _force_mode) in AGENT_VARIANTS.items():
         kind="imitation",
         requires=vla_requires(_force_mode),
         distills_force=_force_mode in DISTILLING_FORCE_MODES,
-        train_preset=VLAConfig.for_train_preset,
+        train_preset=partial(
+            VLAConfig.for_train_preset, distills_force=_force_mode in DISTILLING_FORCE_MODES
+        ),
         compiles=True,
     )
 

@@ -10,7 +10,8 @@ the architecture fields that are left ``None``:
             axis), so that fdvla adds 3.5 % to SmolVLA's parameters, 2.0 % of them used when
             acting (paper scale: 1.97 % / 1.83 %), not 76 %.
 ``"cpu"``   the sizes of the training preset "cpu": SmolVLA family = smoke; pi0 family 6.8x
-            SmolVLA's parameters (paper: 8.0x) with a VLM 192 wide, trainable on one core.
+            SmolVLA's parameters (paper: 8.0x) with a VLM 192 wide, trainable on one core. The
+            training preset "cpu" widens the FDM to the VLM's width (``_DISTILLING_OVERRIDES``).
 ``"paper"`` paper scale. SmolVLA family: SmolVLM2-500M (text hidden 960, first 16 of 32 layers
             kept, SigLIP at 512x512, 64 tokens per image after the connector's pixel shuffle by 4),
             expert width 0.75 x 960 = 720, 16 layers. pi0 family: PaliGemma-3B (Gemma-2B, 18
@@ -209,6 +210,16 @@ _TRAIN_PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
     "smoke": {},
     "cpu": {"scale_factor": 1, "n_action_steps": 1, "num_steps": 5, "lr": 3e-4, "chunk_size": 2},
     "paper": {"n_action_steps": 5},
+}
+# The force-distilling agents (fdvla, fdvla_force_token) at the cpu preset: an FDM as wide as
+# the VLM (the paper's architecture: attention and FFN D wide) instead of the smoke size's 6.
+# Measured on PressButton (chunks of 2, training seed 0, 100 evaluation seeds): the 6-wide FDM's
+# predicted token reads fz with a held-out R^2 of 0.68, the 64-wide one 0.94, level with what
+# the state with ur5e torques carries (0.937, benchmarks/force_information.py); success 21 vs
+# 17 %. At this tiny VLM a D-wide FDM is 20 % of SmolVLA's parameters (paper scale: 2 %), the
+# share that a width rule costs when the VLM is 64 wide: 16 wide would already be 6 %.
+_DISTILLING_OVERRIDES: dict[str, dict[str, Any]] = {
+    "cpu": {"fdm_dim": _ARCH[("smolvla", "cpu")]["vlm_hidden"]},
 }
 
 _POSITIVE_FIELDS = (
@@ -515,13 +526,17 @@ class VLAConfig:
         return SchedulerPreset(self.warmup_steps, self.decay_steps, self.decay_lr)
 
     @staticmethod
-    def for_train_preset(preset: TrainPreset) -> dict[str, Any]:
+    def for_train_preset(preset: TrainPreset, distills_force: bool = False) -> dict[str, Any]:
         """Config overrides of a VLA agent trained at ``preset``: its size (the same name),
-        the preset's chunk and image size, and the family's settings of that preset."""
+        the preset's chunk and image size, and the family's settings of that preset
+        (``distills_force``: an agent with an FDM, which gets its FDM width at that preset)."""
         kw: dict[str, Any] = {"preset": preset.name, "chunk_size": preset.chunk_size}
         if preset.image_size is not None:
             kw["image_size"] = preset.image_size
-        return {**kw, **_TRAIN_PRESET_OVERRIDES[preset.name]}
+        kw.update(_TRAIN_PRESET_OVERRIDES[preset.name])
+        if distills_force:
+            kw.update(_DISTILLING_OVERRIDES.get(preset.name, {}))
+        return kw
 
     def _resolve_replanning(self) -> None:
         """Fill ``n_action_steps`` (whole chunk, or 1 when ensembling) and check the pair."""
