@@ -31,6 +31,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from fdvla_gym.agents.vla.config import ACTING_FIELDS
 from fdvla_gym.cli import parse_overrides
 
 
@@ -65,13 +66,7 @@ BASE_RECIPE: dict[str, Any] = {
     "num_steps": 10,
     "chunk_size": 16,  # the preset's chunk of 2 is the lever ch2
 }
-ACTING_KEYS = (
-    "n_action_steps",
-    "temporal_ensemble_coeff",
-    "sample_noise_scale",
-    "num_steps",
-    "sample_noise",
-)  # what --weights-from may change
+ACTING_KEYS = ACTING_FIELDS  # what --weights-from may change
 
 
 def copy_weights(src: Path, run: Path, overrides: dict[str, Any]) -> None:

@@ -47,13 +47,14 @@ def build_agent(agent_spec: str, env: Any = None, **overrides: Any) -> Any:
     registered name.
 
     Privileged agents (``agents.info(name).privileged``, the scripted experts) get ``env``;
-    ``overrides`` go to a registered agent's config. ``ValueError`` for an unknown name.
+    ``overrides`` go to a registered agent's config, or over a checkpoint's acting settings
+    (:func:`fdvla_gym.agents.load`'s ``acting``). ``ValueError`` for an unknown name.
     """
     from fdvla_gym import agents
 
     path = Path(agent_spec)
     if path.exists():
-        return agents.load(checkpoint_dir(path))
+        return agents.load(checkpoint_dir(path), acting=overrides or None)
     if agent_spec not in agents.available():
         raise ValueError(
             f"--agent {agent_spec!r} is neither a checkpoint directory nor a registered agent; "

@@ -172,6 +172,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         force_tracking_episodes=args.force_tracking,
         backend=args.backend,
         ray=_ray_options(args),
+        agent_overrides=parse_overrides(args.set) or None,
     )
     low, high = report["wilson_95"]
     print(
@@ -498,6 +499,10 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="directory for eval.json (and videos/)")
     p.add_argument("--force-tracking", type=NON_NEGATIVE, default=0, metavar="N",
                    help="force-distilling agents: N extra rollouts comparing predicted and real force tokens")  # fmt: skip
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="acting settings over a checkpoint's (JSON values; VLA agents: "
+                   "n_action_steps, num_steps, sample_noise_scale, sample_noise, "
+                   "temporal_ensemble_coeff), or config overrides of an agent name")  # fmt: skip
     _add_backend(p, "episodes (--workers shards)")
     p.set_defaults(func=_cmd_eval)
 

@@ -321,6 +321,7 @@ def evaluate(
                 "force_sensor": force_sensor, "image_size": records[0]["image_size"],
                 "max_episode_steps": max_episode_steps}  # fmt: skip
     report = _report(str(agent), task, records, protocol, workers)
+    report["agent_overrides"] = dict(agent_overrides or {})  # e.g. acting settings
     report["wall_time_s"] = time.perf_counter() - started
     report["per_episode"] = records
     if force_tracking_episodes > 0:

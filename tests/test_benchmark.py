@@ -334,6 +334,55 @@ def test_a_trained_cell_of_another_training_recipe_is_refused(tmp_path, monkeypa
         load_cells(cells, protocol_of("smoke"))
 
 
+def test_other_acting_settings_evaluate_the_same_checkpoint_again(tmp_path, monkeypatch):
+    import fdvla_gym.evaluate
+    from fdvla_gym.agents.vla import config as vla_config
+    from fdvla_gym.benchmark import jobs
+    from fdvla_gym.benchmark.jobs import eval_cell_path
+    from fdvla_gym.benchmark.protocol import acting_is_stale, load_cells, protocol_of, recipe_of
+
+    recipe = recipe_of("smolvla", "cpu")
+    assert recipe["acting"] == {"n_action_steps": 1, "num_steps": 5}
+    assert "n_action_steps" not in recipe["agent"]  # the training's part
+    # a cell written before the split: its acting settings sat in the recipe's agent part
+    legacy = {**recipe, "agent": {**recipe["agent"], **recipe["acting"]}}
+    legacy.pop("acting")
+    train = {"agent": "smolvla", "task": "PressButton", "seed": 0, "checkpoint": "ckpt",
+             "train_wall_time_s": 1.0, "train_recipe": legacy, "trained": True,
+             "benchmark_protocol": protocol_of("cpu")}  # fmt: skip
+    cell = {**train, "mode": "default", "successes": 3}
+    path = eval_cell_path(tmp_path, "smolvla", "PressButton", "default", 0)
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps(cell))
+    (path.parent / "train__smolvla__PressButton__s0.json").write_text(json.dumps(train))
+    assert (
+        not acting_is_stale(cell, "cpu") and len(load_cells(path.parent, protocol_of("cpu"))) == 1
+    )
+    acting = {**vla_config._TRAIN_PRESET_OVERRIDES["cpu"], "sample_noise_scale": 0.0}
+    monkeypatch.setitem(vla_config._TRAIN_PRESET_OVERRIDES, "cpu", acting)
+    assert acting_is_stale(cell, "cpu")
+    assert load_cells(path.parent, protocol_of("cpu")) == []  # not finished: evaluated again
+    assert len(load_cells(path.parent, protocol_of("cpu"), "train")) == 1  # the training stands
+    asked = {}
+
+    def fake_evaluate(checkpoint, task, **kw):
+        asked.update(checkpoint=checkpoint, acting=kw["agent_overrides"])
+        return {"successes": 5}
+
+    monkeypatch.setattr(fdvla_gym.evaluate, "evaluate", fake_evaluate)
+    ctx = {"preset": "cpu", "out": str(tmp_path), "workers": 1, "progress": False}
+    activity = {"evaluated_again": [], "evaluated": [], "skipped": []}
+    job = {"kind": "agent", "agent": "smolvla", "task": "PressButton"}
+    jobs._evaluate(job, "default", train, ctx, activity)
+    want = {"n_action_steps": 1, "num_steps": 5, "sample_noise_scale": 0.0}
+    assert asked == {"checkpoint": "ckpt", "acting": want}
+    assert activity["evaluated_again"] == ["smolvla/PressButton/default/s0"]
+    again = json.loads(path.read_text())
+    assert again["acting"] == want and again["successes"] == 5 and not acting_is_stale(again, "cpu")
+    jobs._evaluate(job, "default", train, ctx, activity)  # now current: kept
+    assert activity["skipped"] == ["eval smolvla/PressButton/default/s0"]
+
+
 def test_a_compiling_preset_without_a_cpp_compiler_is_refused_in_one_line(tmp_path, monkeypatch):
     import shutil
 

@@ -71,10 +71,12 @@ def test_collect_train_eval_round_trip(dataset, tmp_path):
     # --save-every applies to imitation agents too (the smoke preset's own is every 5 steps)
     assert [p.parent.name for p in checkpoints] == ["000001", "000002"]
     proc = run_cli("eval", "--agent", checkpoints[-1], "--task", "PressButton", "--episodes", 1,
-                   "--image-size", 32, "--force-sensor", "none", "--out", tmp_path / "eval")  # fmt: skip
+                   "--image-size", 32, "--force-sensor", "none", "--out", tmp_path / "eval",
+                   "--set", "n_action_steps=1", "--set", "sample_noise_scale=0")  # fmt: skip
     assert "95% CI" in proc.stdout
     report = json.loads((tmp_path / "eval" / "eval.json").read_text())
     assert report["episodes"] == 1 and report["force_sensor"] == "none"
+    assert report["agent_overrides"] == {"n_action_steps": 1, "sample_noise_scale": 0}
 
 
 def test_bad_input_gives_clear_errors(tmp_path):

@@ -106,6 +106,9 @@ def test_eval_refusals(work, tmp_path):
                    "requires observation key(s) ['force']")  # fmt: skip
     assert_refused(["eval", "--agent", "random", "--task", "PressButton", "--image-size", 0],
                    "--image-size: must be >= 1")  # fmt: skip
+    # a checkpoint takes acting settings only: its architecture is in its weights
+    assert_refused(["eval", "--agent", run, "--task", "PressButton", "--episodes", 1,
+                    "--set", "chunk_size=2"], "only acting settings", run)  # fmt: skip
 
 
 def _fake_cell(preset: str) -> dict:

@@ -273,6 +273,8 @@ class AgentInfo:
     given). ``distills_force``: predicts a force token from vision and state (FD-VLA's FDM).
     ``compiles``: its training can run through ``torch.compile``
     (:meth:`ImitationAgent.compile_training`, the trainer's ``compile=True``).
+    ``acting_keys``: config fields that change how a trained agent acts but not what it learns
+    (replanning, flow steps, sampling noise): :func:`load` takes them over a checkpoint's.
     """
 
     name: str
@@ -288,6 +290,7 @@ class AgentInfo:
         default=None, compare=False, repr=False
     )
     compiles: bool = False
+    acting_keys: frozenset[str] = frozenset()
 
     def preset_kwargs(self, preset: TrainPreset) -> dict[str, Any]:
         """Config overrides that build this agent for training preset ``preset``."""
@@ -353,6 +356,7 @@ def register_agent(
     distills_force: bool = False,
     train_preset: Callable[[TrainPreset], dict[str, Any]] | None = None,
     compiles: bool = False,
+    acting_keys: frozenset[str] | set[str] = frozenset(),
 ) -> None:
     """Register ``factory(**overrides) -> Agent`` and ``loader(dir, config_json) -> Agent``
     with the agent's :class:`AgentInfo` (``kind`` etc.; see there). An ``"imitation"``
@@ -360,7 +364,7 @@ def register_agent(
     if name in _FACTORIES and _FACTORIES[name] is not factory:
         raise ValueError(f"agent name {name!r} is already registered")
     info = AgentInfo(name, kind, frozenset(requires), privileged, sensor_free, distills_force,
-                     description, train_preset, compiles)  # fmt: skip
+                     description, train_preset, compiles, frozenset(acting_keys))  # fmt: skip
     _FACTORIES[name] = factory
     if loader is not None:
         _LOADERS[name] = loader
@@ -572,8 +576,10 @@ def load_safetensors_checked(path: str | Path) -> dict[str, Any]:
         ) from err
 
 
-def load(directory: str | Path) -> Any:
-    """Restore an agent saved with ``agent.save(directory)``."""
+def load(directory: str | Path, acting: Mapping[str, Any] | None = None) -> Any:
+    """Restore an agent saved with ``agent.save(directory)``; ``acting``: settings of how it
+    acts (its :attr:`AgentInfo.acting_keys`, e.g. ``{"n_action_steps": 2}``) over the saved
+    config, the weights unchanged. ``ValueError`` naming any other key."""
     _ensure_builtin_agents()
     payload = read_checkpoint_config(directory)
     name = payload["agent"]
@@ -582,4 +588,13 @@ def load(directory: str | Path) -> Any:
             f"checkpoint {str(directory)!r} is for agent {name!r}, which has no loader; "
             f"loadable agents: {sorted(_LOADERS)}"
         )
+    if acting:
+        allowed = _INFOS[name].acting_keys
+        other = sorted(set(acting) - allowed)
+        if other:
+            raise ValueError(
+                f"{name} takes only acting settings over a checkpoint "
+                f"({', '.join(sorted(allowed)) or 'none'}), not {other}"
+            )
+        payload = {**payload, "config": {**payload["config"], **acting}}
     return _LOADERS[name](Path(directory), payload)

@@ -22,6 +22,7 @@ from typing import Any
 from fdvla_gym.benchmark.protocol import (
     GENERALISATION_MODES,
     PRESETS,
+    acting_is_stale,
     protocol_of,
     read_json,
     recipe_of,
@@ -195,8 +196,8 @@ def _evaluate(
     path = eval_cell_path(out, agent, task, mode, seed)
     name = f"{agent}/{task}/{mode}/s{seed}"
     cell = read_json(path)
-    if cell is not None and reference_is_stale(cell):
-        cell = None  # the experts or the task changed since: evaluate it again
+    if cell is not None and (reference_is_stale(cell) or acting_is_stale(cell, ctx["preset"])):
+        cell = None  # the experts, the task or the acting settings changed: evaluate it again
         activity["evaluated_again"].append(name)
     if cell is not None:
         if tracking_is_stale(cell):
@@ -208,7 +209,8 @@ def _evaluate(
         return
     info = agents.info(agent)
     tracked = mode == "default" and info.distills_force
-    result = evaluate(train["checkpoint"], task, episodes=cfg.episodes,
+    acting = recipe_of(agent, ctx["preset"]).get("acting", {}) if job["kind"] == "agent" else {}
+    result = evaluate(train["checkpoint"], task, episodes=cfg.episodes, agent_overrides=acting,
                       seed_start=cfg.eval_seed_start, workers=ctx["workers"], appearance=mode,
                       force_sensor="none" if info.sensor_free else "ur5e",
                       image_size=cfg.image_size, max_episode_steps=cfg.max_episode_steps,
@@ -218,7 +220,7 @@ def _evaluate(
     if job["kind"] == "reference":
         result["reference_code_version"] = reference_code_version(task)
     elif train.get("train_recipe") is not None:
-        result["train_recipe"] = train["train_recipe"]
+        result["train_recipe"], result["acting"] = train["train_recipe"], acting
     result.update(agent=agent, mode=mode, seed=seed, trained=job["kind"] == "agent",
                   train_wall_time_s=train["train_wall_time_s"], parameters=train.get("parameters"),
                   preset=ctx["preset"], benchmark_protocol=protocol_of(ctx["preset"]))  # fmt: skip

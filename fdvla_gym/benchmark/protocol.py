@@ -155,9 +155,43 @@ def recipe_of(agent: str, preset: str) -> dict[str, Any]:
     return train_recipe(agent, PRESETS[preset].train_preset)
 
 
+TRAINED_PARTS = ("trainer", "agent")  # the recipe's parts that decide the weights
+
+
+def _trained_part(recipe: dict, part: str, acting_keys: frozenset[str]) -> dict:
+    """A recorded recipe's ``part`` without acting settings (cells written before the recipe
+    had an ``acting`` part kept them under ``agent``)."""
+    return {k: v for k, v in recipe.get(part, {}).items() if k not in acting_keys}
+
+
+def recorded_acting(cell: dict) -> dict[str, Any]:
+    """The acting settings a trained agent's cell was evaluated with: its ``acting``, or for a
+    cell written before that was recorded, the acting keys of its recipe's ``agent`` part."""
+    if "acting" in cell:
+        return dict(cell["acting"])
+    from fdvla_gym import agents
+
+    keys = agents.info(cell["agent"]).acting_keys
+    agent_part = (cell.get("train_recipe") or {}).get("agent", {})
+    return {k: v for k, v in agent_part.items() if k in keys}
+
+
+def acting_is_stale(cell: dict, preset: str) -> bool:
+    """A trained agent's evaluation cell made with other acting settings than the preset's
+    recipe has today (the checkpoint is evaluated again; its training stands)."""
+    if not cell.get("trained", False) or "agent" not in cell or "train_recipe" not in cell:
+        return False
+    try:
+        now = recipe_of(cell["agent"], preset).get("acting", {})
+    except (KeyError, ValueError):
+        return False  # an agent this fdvla-gym does not train: _recipe_mismatch names it
+    return recorded_acting(cell) != now
+
+
 def _recipe_mismatch(cell: dict, preset: str) -> str | None:
     """Why a trained cell's recorded recipe is not today's (None: the same, or none recorded:
-    a cell written before recipes were recorded counts as made with today's)."""
+    a cell written before recipes were recorded counts as made with today's). Only the parts
+    that decide the weights count (:data:`TRAINED_PARTS`); see :func:`acting_is_stale`."""
     recorded = cell.get("train_recipe")
     if recorded is None or not cell.get("trained", True) or "agent" not in cell:
         return None
@@ -167,12 +201,14 @@ def _recipe_mismatch(cell: dict, preset: str) -> str | None:
         return f"is of agent {cell['agent']!r}, which this fdvla-gym does not train"
     if not isinstance(recorded, dict) or not all(isinstance(v, dict) for v in recorded.values()):
         return "records a malformed train_recipe"
-    diff = [
-        f"{part}.{k}={recorded.get(part, {}).get(k)!r} (now {now[part].get(k)!r})"
-        for part in now
-        for k in sorted(set(now[part]) | set(recorded.get(part, {})))
-        if recorded.get(part, {}).get(k) != now[part].get(k)
-    ]
+    from fdvla_gym import agents
+
+    keys = agents.info(cell["agent"]).acting_keys
+    diff = []
+    for part in TRAINED_PARTS:
+        old, new = _trained_part(recorded, part, keys), _trained_part(now, part, keys)
+        diff += [f"{part}.{k}={old.get(k)!r} (now {new.get(k)!r})"
+                 for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]  # fmt: skip
     return f"was trained with another {cell['agent']} recipe: {', '.join(diff)}" if diff else None
 
 
@@ -196,11 +232,12 @@ def _mismatch(cell: dict, protocol: dict[str, Any]) -> str | None:
 
 def load_cells(cells_dir: Path, protocol: dict[str, Any], kind: str = "eval") -> list[dict]:
     """The finished ``kind`` cells in ``cells_dir``; :class:`BenchmarkError` if any was made with
-    another preset or protocol (they are never reported as this preset's)."""
+    another preset or protocol (they are never reported as this preset's). An evaluation cell
+    of other acting settings (:func:`acting_is_stale`) is not finished: a run evaluates it again."""
     cells, foreign = [], []
     for path in sorted(Path(cells_dir).glob(f"{kind}__*.json")):
         cell = read_json(path)
-        if cell is None:
+        if cell is None or (kind == "eval" and acting_is_stale(cell, protocol["preset"])):
             continue
         why = _mismatch(cell, protocol)
         (foreign.append(f"{path.name} {why}") if why else cells.append(cell))

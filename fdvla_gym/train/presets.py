@@ -54,8 +54,17 @@ def agent_kwargs(
 
 def train_recipe(agent_name: str, preset_name: str) -> dict[str, Any]:
     """What training ``agent_name`` at the preset ``preset_name`` means today, as JSON types:
-    {"trainer": the TrainPreset's fields, "agent": :func:`agent_kwargs`} (the benchmark records
-    it in every trained cell, so a cell of an earlier recipe is not passed off as this one's)."""
+    {"trainer": the TrainPreset's fields, "agent": :func:`agent_kwargs` but the acting settings,
+    "acting": those (the agent's ``acting_keys``: how the trained agent acts, not what it learns)}.
+    The benchmark records it in every trained cell, so a cell of an earlier recipe is not passed
+    off as this one's, and evaluates a checkpoint again when only the acting settings changed."""
+    from fdvla_gym import agents
+
     preset = train_preset(preset_name)
-    recipe = {"trainer": dataclasses.asdict(preset), "agent": agent_kwargs(agent_name, preset)}
+    kwargs, acting_keys = agent_kwargs(agent_name, preset), agents.info(agent_name).acting_keys
+    recipe = {
+        "trainer": dataclasses.asdict(preset),
+        "agent": {k: v for k, v in kwargs.items() if k not in acting_keys},
+        "acting": {k: v for k, v in kwargs.items() if k in acting_keys},
+    }
     return json.loads(json.dumps(recipe))

@@ -158,3 +158,25 @@ def test_pretrained_path_roundtrip(tmp_path, family):
     assert len(src) > len(mine) or c.vlm_layers == c.vlm_total_layers
     a = agent.act({**make_obs(), "images": {k: v for k, v in make_obs()["images"].items()}})
     assert a.shape == (7,)
+
+
+def test_load_takes_acting_settings_over_the_checkpoint_and_refuses_others(tmp_path):
+    from fdvla_gym.agent_env import build_agent
+
+    torch.manual_seed(2)
+    agent = agents.make("smolvla", preset="tiny", stats=STATS, chunk_size=8, n_action_steps=4)
+    agent.save(tmp_path / "ckpt")
+    loaded = agents.load(tmp_path / "ckpt", acting={"n_action_steps": 1, "sample_noise_scale": 0})
+    assert loaded.config.n_action_steps == 1 and loaded.config.sample_noise_scale == 0
+    assert agents.load(tmp_path / "ckpt").config.n_action_steps == 4  # the file is unchanged
+    sd1, sd2 = agent.core.state_dict(), loaded.core.state_dict()
+    assert all(torch.equal(sd1[k], sd2[k]) for k in sd1)
+    # replanning every step queries the policy on every step: another action sequence
+    for a in (agent, loaded):
+        a.reset(seed=3)
+    seq1 = np.stack([agent.act(make_obs(i)) for i in range(6)])
+    seq2 = np.stack([loaded.act(make_obs(i)) for i in range(6)])
+    assert not np.array_equal(seq1, seq2)
+    assert build_agent(str(tmp_path / "ckpt"), None, num_steps=3).config.num_steps == 3
+    with pytest.raises(ValueError, match=r"only acting settings .* not \['chunk_size'\]"):
+        agents.load(tmp_path / "ckpt", acting={"chunk_size": 2})

@@ -22,6 +22,7 @@ from typing import Any
 
 from fdvla_gym.agents.base import register_agent
 from fdvla_gym.agents.vla.config import (
+    ACTING_FIELDS,
     AGENT_VARIANTS,
     DISTILLING_FORCE_MODES,
     VLAConfig,
@@ -62,6 +63,7 @@ for _name, (_family, _force_mode) in AGENT_VARIANTS.items():
             VLAConfig.for_train_preset, distills_force=_force_mode in DISTILLING_FORCE_MODES
         ),
         compiles=True,
+        acting_keys=frozenset(ACTING_FIELDS),
     )
 
 __all__ = ["AGENT_VARIANTS", "VLAAgent", "VLAConfig", "VLAModel", "make_config", "make_vla_agent"]

@@ -222,6 +222,16 @@ _DISTILLING_OVERRIDES: dict[str, dict[str, Any]] = {
     "cpu": {"fdm_dim": _ARCH[("smolvla", "cpu")]["vlm_hidden"]},
 }
 
+# fields that change how a trained agent acts, not what it learns (AgentInfo.acting_keys): a
+# checkpoint is evaluated with other values of them without training again
+ACTING_FIELDS = (
+    "n_action_steps",
+    "temporal_ensemble_coeff",
+    "sample_noise_scale",
+    "num_steps",
+    "sample_noise",
+)
+
 _POSITIVE_FIELDS = (
     "state_dim action_dim force_window force_dim vlm_hidden vlm_total_layers vlm_layers "
     "vlm_heads vlm_kv_heads vlm_head_dim vlm_intermediate vocab_size vision_hidden "
