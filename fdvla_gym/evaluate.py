@@ -326,7 +326,7 @@ def evaluate(
     report["per_episode"] = records
     if force_tracking_episodes > 0:
         tracking = _force_tracking(agent, task, force_tracking_episodes, seed_start, image_size,
-                                   max_episode_steps, out)  # fmt: skip
+                                   max_episode_steps, out, agent_overrides)  # fmt: skip
         if tracking is not None:
             report["force_tracking"] = tracking
     if out is not None:
@@ -366,7 +366,7 @@ def _report(
 
 def _force_tracking(
     agent: str, task: str, episodes: int, seed_start: int, image_size: int | None,
-    max_episode_steps: int | None, out: str | Path | None,
+    max_episode_steps: int | None, out: str | Path | None, agent_overrides: dict | None = None,
 ) -> dict[str, Any] | None:  # fmt: skip
     """The force-token tracking summary (its plot to ``out``); ``None`` for an agent that does
     not distil force."""
@@ -378,7 +378,7 @@ def _force_tracking(
 
     try:
         tracking = force_token_tracking(agent, task, episodes=episodes, seed_start=seed_start,
-                                        image_size=image_size,
+                                        image_size=image_size, agent_overrides=agent_overrides,
                                         max_episode_steps=max_episode_steps)  # fmt: skip
     except NotDistillingError:
         return None

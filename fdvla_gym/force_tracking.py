@@ -152,14 +152,17 @@ def force_token_tracking(
     seed_start: int | None = None,
     image_size: int | None = None,
     max_episode_steps: int | None = None,
+    agent_overrides: dict | None = None,
 ) -> dict[str, Any]:
     """Roll out a force-distilling agent and report token cosine similarity and read-out R^2.
+    ``agent_overrides``: as :func:`fdvla_gym.agent_env.build_agent`'s (a checkpoint's acting
+    settings), so that the rollouts act as the evaluation's do.
 
     The agent acts sensor-free; the env's simulated UR5e sensor still records (``f_aF`` is
     made from it). Episodes use seeds ``seed_start`` (default :data:`EVAL_SEED_START`) on,
     the global RNGs seeded per episode. :class:`NotDistillingError` for another agent.
     """
-    agent = build_agent(agent_spec, None)
+    agent = build_agent(agent_spec, None, **(agent_overrides or {}))
     check_distills_force(agent, agent_spec)
     size = image_size if image_size is not None else agent_image_size(agent)
     # the real force is read from the sensor; the state layout is the one the agent was trained on

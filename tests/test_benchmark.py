@@ -395,3 +395,22 @@ def test_a_compiling_preset_without_a_cpp_compiler_is_refused_in_one_line(tmp_pa
     assert not (tmp_path / "r" / "cells").exists()  # refused before any work
     runner._check_compiler("cpu", list(AGENT_GROUPS["reference"]))  # nothing compiles
     runner._check_compiler("smoke", ["smolvla"])  # the smoke preset trains eager
+
+
+def test_force_tracking_acts_with_the_recipes_acting_settings_over_enough_episodes(monkeypatch):
+    import fdvla_gym.force_tracking
+    from fdvla_gym.benchmark import jobs
+
+    asked = {}
+
+    def fake_tracking(checkpoint, task, **kw):
+        asked.update(kw)
+        return {"cosine_mean": 1.0, "trace": []}
+
+    monkeypatch.setattr(fdvla_gym.force_tracking, "force_token_tracking", fake_tracking)
+    acting = {"n_action_steps": 1, "num_steps": 5}
+    result = jobs._tracking("ckpt", "PressButton", PRESETS["cpu"], acting)
+    assert asked["agent_overrides"] == acting and "trace" not in result
+    assert asked["episodes"] == jobs.TRACKING_EPISODES == 10  # 1 gave no held-out R^2
+    jobs._tracking("ckpt", "PressButton", PRESETS["smoke"], acting)
+    assert asked["episodes"] == PRESETS["smoke"].episodes  # never more than the evaluation's

@@ -29,6 +29,10 @@ from fdvla_gym.benchmark.protocol import (
     write_json,
 )
 
+# force-token tracking rollouts per distilling cell: the held-out linear read-out needs several
+# episodes of contact (with 1, fdvla's InsertPlug cell's R^2 was None; 10 gave 0.82)
+TRACKING_EPISODES = 10
+
 
 def job_key(job: dict[str, Any]) -> str:
     """A job's name, unique within a run (also its failure file's name)."""
@@ -201,7 +205,8 @@ def _evaluate(
         activity["evaluated_again"].append(name)
     if cell is not None:
         if tracking_is_stale(cell):
-            cell["force_tracking"] = _tracking(train["checkpoint"], task, cfg)
+            acting = recipe_of(agent, ctx["preset"]).get("acting", {})
+            cell["force_tracking"] = _tracking(train["checkpoint"], task, cfg, acting)
             write_json(path, cell)
             activity["retracked"].append(name)
         else:
@@ -214,7 +219,7 @@ def _evaluate(
                       seed_start=cfg.eval_seed_start, workers=ctx["workers"], appearance=mode,
                       force_sensor="none" if info.sensor_free else "ur5e",
                       image_size=cfg.image_size, max_episode_steps=cfg.max_episode_steps,
-                      force_tracking_episodes=1 if tracked else 0)  # fmt: skip
+                      force_tracking_episodes=_tracking_episodes(cfg) if tracked else 0)  # fmt: skip
     if result.get("force_tracking"):
         result["force_tracking"]["code_version"] = tracking_code_version()
     if job["kind"] == "reference":
@@ -228,12 +233,18 @@ def _evaluate(
     activity["evaluated"].append(name)
 
 
-def _tracking(checkpoint: str, task: str, cfg: Any) -> dict[str, Any]:
+def _tracking_episodes(cfg: Any) -> int:
+    """The preset's tracking rollouts: :data:`TRACKING_EPISODES`, at most its evaluation's."""
+    return min(TRACKING_EPISODES, cfg.episodes)
+
+
+def _tracking(checkpoint: str, task: str, cfg: Any, acting: dict[str, Any]) -> dict[str, Any]:
     from fdvla_gym.force_tracking import force_token_tracking
 
-    tracking = force_token_tracking(checkpoint, task, episodes=1, seed_start=cfg.eval_seed_start,
-                                    image_size=cfg.image_size,
-                                    max_episode_steps=cfg.max_episode_steps)  # fmt: skip
+    tracking = force_token_tracking(checkpoint, task, episodes=_tracking_episodes(cfg),
+                                    seed_start=cfg.eval_seed_start, image_size=cfg.image_size,
+                                    max_episode_steps=cfg.max_episode_steps,
+                                    agent_overrides=acting)  # fmt: skip
     summary = {k: v for k, v in tracking.items() if k != "trace"}
     return {**summary, "code_version": tracking_code_version()}
 
