@@ -47,6 +47,11 @@ def test_smoke_benchmark_writes_all_tables_json_and_chart(smoke_benchmark):
     raw = next(c for c in data["cells"] if c["agent"] == "smolvla_force")
     assert fd["force_sensor"] == "none" and raw["force_sensor"] == "ur5e"
     assert "force_tracking" in fd and -1.0 <= fd["force_tracking"]["cosine_mean"] <= 1.0
+    # the raw-force reader's probe swaps the force window alone; benchmark.json drops its rows
+    probe = raw["force_sensitivity"]
+    assert probe["force_only_ratio"] >= 0 and "per_episode" not in probe
+    probed = {(r["agent"], r["task"]) for r in data["force_sensitivity"]}
+    assert ("smolvla_force", "PressButton") in probed and ("smolvla", "PressButton") not in probed
     image = Image.open(out / "benchmark.png")
     assert image.size[0] > 300 and image.size[1] > 200
     # train cells hold plain JSON (no object reprs) and the training time

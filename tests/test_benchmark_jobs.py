@@ -8,7 +8,7 @@ import shutil
 import pytest
 
 from fdvla_gym.benchmark import banner, run_benchmark
-from fdvla_gym.benchmark.jobs import run_jobs, tracking_code_version
+from fdvla_gym.benchmark.jobs import run_jobs, sensitivity_code_version, tracking_code_version
 
 SMALL = dict(tasks=["PressButton"], agents=["fdvla", "reference"], progress=False)
 
@@ -132,6 +132,42 @@ def test_stale_force_tracking_is_recomputed_by_the_next_run(small_run, tmp_path)
     assert again["activity"]["evaluated"] == [] and again["activity"]["trained"] == []
     assert json.loads(path.read_text())["force_tracking"] == current
     assert not again["force_tracking"][0]["stale"]
+
+
+def test_the_force_agents_default_cell_carries_its_force_sensitivity_probe(small_run):
+    out, summary = small_run
+    cells = {p.name: json.loads(p.read_text()) for p in (out / "cells").glob("eval__*.json")}
+    probe = cells["eval__fdvla__PressButton__default__s0.json"]["force_sensitivity"]
+    # the smoke preset's 2 demos; fdvla reads no sensor, so no force-only response
+    assert probe["episodes"] == 2 and probe["code_version"] == sensitivity_code_version()
+    assert probe["mean"]["expert"] > 0 and "force_only_ratio" not in probe
+    assert probe["full_ratio"] >= 0 and probe["token_ratio"] >= 0
+    others = [name for name, c in cells.items() if "force_sensitivity" in c]
+    assert others == [
+        "eval__fdvla__PressButton__default__s0.json"
+    ]  # not the experts' nor novel modes
+    [row] = summary["force_sensitivity"]
+    assert (row["agent"], row["task"], row["stale"]) == ("fdvla", "PressButton", False)
+    assert "| fdvla | PressButton | 0 | 2 |" in (out / "benchmark.md").read_text()
+
+
+@pytest.mark.parametrize("change", ["stale", "missing"])
+def test_a_stale_or_missing_probe_is_redone_without_evaluating_again(small_run, tmp_path, change):
+    copy, path = _copy_of_cell(small_run, tmp_path, "fdvla")
+    cell = json.loads(path.read_text())
+    current = cell["force_sensitivity"]
+    if change == "stale":
+        cell["force_sensitivity"] = {**current, "code_version": "0ld", "full_ratio": 9.0}
+    else:
+        del cell["force_sensitivity"]
+    path.write_text(json.dumps(cell))
+    before = run_benchmark("smoke", copy, report_only=True, **SMALL)["force_sensitivity"]
+    assert before[0]["stale"] if change == "stale" else before == []
+    again = run_benchmark("smoke", copy, jobs=1, **SMALL)
+    assert again["activity"]["probed"] == ["fdvla/PressButton/default/s0"]
+    assert again["activity"]["evaluated"] == [] and again["activity"]["retracked"] == []
+    assert json.loads(path.read_text())["force_sensitivity"] == current  # same seed, same probe
+    assert not again["force_sensitivity"][0]["stale"]
 
 
 def test_a_reference_cell_of_other_expert_code_is_evaluated_again(small_run, tmp_path):

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
+from fdvla_gym import force_sensitivity as fs
 from tests._scripts import load_script
 
-fs = load_script("benchmarks/force_sensitivity.py")
+script = load_script("benchmarks/force_sensitivity.py")
 T, W = 12, 6
 
 
@@ -64,4 +65,4 @@ def test_an_agent_ignoring_the_force_gets_ratio_zero():
     rows = [fs.probe_episode(_Agent(reads_force=False), ep, lag=1, seed=0)]
     summary = fs.summarise(rows)
     assert "force_only" not in rows[0] and summary["full_ratio"] == 0.0
-    assert "fake" in fs.table([{"run": "r", "agent": "fake", **summary}])
+    assert "fake" in script.table([{"run": "r", "agent": "fake", **summary}])

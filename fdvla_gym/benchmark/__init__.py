@@ -6,7 +6,8 @@ evaluation seeds (the same for every agent, so comparisons are paired), evaluate
 rows (the information ladder: scripted force, proprioceptive and vision-only experts, random) on
 the same seeds, and writes
 ``benchmark.md`` (reference, main, ablation and generalisation tables with seed-aggregated
-cells, 95% intervals, paired differences, parameter counts, force-token tracking),
+cells, 95% intervals, paired differences, parameter counts, force-token tracking, and the
+force-sensitivity probe of every agent that reads or distils the force, on the run's demos),
 ``benchmark.json`` and a grouped bar chart ``benchmark.png``. Finished steps are kept on disk
 and skipped on re-run, so a long preset can be completed over several runs::
 
@@ -22,7 +23,8 @@ a trained agent's cells its training recipe (:func:`recipe_of`). A run or a ``--
 refuses an output directory holding cells of another preset, protocol or recipe
 (:class:`BenchmarkError`), and ``--report-only`` on a directory without finished cells is an
 error, not an empty report. A force-token tracking result computed by other tracking code is
-marked stale in the tables and recomputed by the next run; a reference cell computed by other
+marked stale in the tables and recomputed by the next run (a force-sensitivity probe likewise,
+and a finished cell without one gets it); a reference cell computed by other
 task, env or expert code is left out of the tables, listed as stale, and evaluated again.
 
 FD-VLA is evaluated in the sensor-free profile (``force_sensor="none"``): that is its

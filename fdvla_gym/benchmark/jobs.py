@@ -60,6 +60,13 @@ def _source_version(*modules: Any) -> str:
     return digest.hexdigest()[:12]
 
 
+def sensitivity_code_version() -> str:
+    """A hash of the force-sensitivity probe's code: a probe of other code is stale."""
+    import fdvla_gym.force_sensitivity as fs
+
+    return _source_version(fs)
+
+
 def tracking_code_version() -> str:
     """A hash of the force-token tracking code: a tracking result of other code is stale."""
     import fdvla_gym.force_tracking as ft
@@ -98,9 +105,23 @@ def tracking_is_stale(cell: dict[str, Any]) -> bool:
     return bool(tracking) and tracking.get("code_version") != tracking_code_version()
 
 
-def _no_activity() -> dict[str, list[str]]:
+def sensitivity_is_due(cell: dict[str, Any]) -> bool:
+    """True for a default-mode cell of a trained agent that reads or distils the force (the
+    probe's agents) whose force-sensitivity probe is missing or of other probe code."""
+    from fdvla_gym.force_sensitivity import probed_agents
+
+    if not cell.get("trained") or cell.get("mode") != "default":
+        return False
+    if cell["agent"] not in probed_agents():
+        return False
+    probe = cell.get("force_sensitivity")
+    return not probe or probe.get("code_version") != sensitivity_code_version()
+
+
+def no_activity() -> dict[str, list[str]]:
+    """What a job did, by activity, before it did anything."""
     return {"collected": [], "trained": [], "evaluated": [], "evaluated_again": [],
-            "retracked": [], "skipped": []}  # fmt: skip
+            "retracked": [], "probed": [], "skipped": []}  # fmt: skip
 
 
 def run_job(job: dict[str, Any], ctx: dict[str, Any]) -> dict[str, list[str]]:
@@ -112,7 +133,7 @@ def run_job(job: dict[str, Any], ctx: dict[str, Any]) -> dict[str, list[str]]:
     split); without one it does both. Raises whatever the step raises; the cells finished before
     stay on disk.
     """
-    activity = _no_activity()
+    activity = no_activity()
     if job["kind"] == "collect":
         if _collect(job["task"], ctx):
             activity["collected"].append(job["task"])
@@ -123,7 +144,7 @@ def run_job(job: dict[str, Any], ctx: dict[str, Any]) -> dict[str, list[str]]:
         modes = ["default"]
     else:
         phase = job.get("phase", "all")
-        train = _train(job, ctx, activity if phase != "evaluate" else _no_activity())
+        train = _train(job, ctx, activity if phase != "evaluate" else no_activity())
         if phase == "train":
             return activity
         cfg = PRESETS[ctx["preset"]]
@@ -209,8 +230,9 @@ def _evaluate(
             cell["force_tracking"] = _tracking(train["checkpoint"], task, cfg, acting)
             write_json(path, cell)
             activity["retracked"].append(name)
-        else:
+        elif not sensitivity_is_due(cell):
             activity["skipped"].append(f"eval {name}")
+        _probe_if_due(path, cell, train["checkpoint"], ctx, activity)
         return
     info = agents.info(agent)
     tracked = mode == "default" and info.distills_force
@@ -231,6 +253,26 @@ def _evaluate(
                   preset=ctx["preset"], benchmark_protocol=protocol_of(ctx["preset"]))  # fmt: skip
     write_json(path, result)
     activity["evaluated"].append(name)
+    _probe_if_due(path, result, train["checkpoint"], ctx, activity)
+
+
+def _probe_if_due(
+    path: Path, cell: dict[str, Any], checkpoint: str, ctx: dict[str, Any], activity: dict
+) -> None:
+    """Add the force-sensitivity probe to a written cell that is due one
+    (:func:`sensitivity_is_due`), on the run's demos of the cell's task, the agent acting with
+    its recipe's acting settings. The evaluation is on disk first: a failing probe loses
+    nothing but itself."""
+    if not sensitivity_is_due(cell):
+        return
+    from fdvla_gym.force_sensitivity import demo_episodes, force_sensitivity
+
+    episodes = demo_episodes(Path(ctx["out"]) / "data" / cell["task"])
+    acting = recipe_of(cell["agent"], ctx["preset"]).get("acting", {})
+    probe = force_sensitivity(checkpoint, episodes, agent_overrides=acting)
+    cell["force_sensitivity"] = {**probe, "code_version": sensitivity_code_version()}
+    write_json(path, cell)
+    activity["probed"].append(f"{cell['agent']}/{cell['task']}/{cell['mode']}/s{cell['seed']}")
 
 
 def _tracking_episodes(cfg: Any) -> int:

@@ -174,7 +174,7 @@ def _stale_reference(summary: dict[str, Any]) -> list[str]:
 
 def _tracking(summary: dict[str, Any]) -> list[str]:
     rows = summary.get("force_tracking", [])
-    lines = ["## Force-token tracking (FDM agents, one rollout per task)", ""]
+    lines = ["## Force-token tracking (FDM agents, evaluation rollouts)", ""]
     if not rows:
         return lines + ["No FDM agent evaluated yet.", ""]
     lines += ["| agent | task | seed | cos(f_pF, f_aF) | linear read-out R^2 (fx, fy, fz mean) | status |",
@@ -192,6 +192,30 @@ def _tracking(summary: dict[str, Any]) -> list[str]:
     return lines + [""]
 
 
+def _ratio(x: float | None) -> str:
+    return "–" if x is None else f"{x:.2f}"
+
+
+def _sensitivity(summary: dict[str, Any]) -> list[str]:
+    rows = summary.get("force_sensitivity", [])
+    lines = ["## Force sensitivity (agents that read or distil the force, at the demos' contact "
+             "event)", ""]  # fmt: skip
+    if not rows:
+        return lines + ["No force-reading or force-distilling agent evaluated yet.", ""]
+    lines += ["Ratios of the policy's first-action change to the expert's label change "
+              "(`fdvla_gym.force_sensitivity`): *force-only* swaps in the force window from "
+              "after the event, *full* the whole observation, *token* the FDM's predicted "
+              "token change over the true one's.", "",
+              "| agent | task | seed | demos | expert Δ | force-only | full | token | status |",
+              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        status = "current" if not r["stale"] else "STALE: older probe code, redone on the next run"
+        lines.append(f"| {r['agent']} | {r['task']} | {r['seed']} | {r['episodes']} | "
+                     f"{r['expert']:.3f} | {_ratio(r['force_only_ratio'])} | "
+                     f"{_ratio(r['full_ratio'])} | {_ratio(r['token_ratio'])} | {status} |")  # fmt: skip
+    return lines + [""]
+
+
 def _wall_times(summary: dict[str, Any]) -> list[str]:
     lines = ["## Wall time per cell", "", "| agent | task | mode | seed | train s | eval s |",
              "|---|---|---|---|---|---|"]  # fmt: skip
@@ -203,7 +227,8 @@ def _wall_times(summary: dict[str, Any]) -> list[str]:
 
 def render_markdown(summary: dict[str, Any]) -> str:
     """``benchmark.md``: reference rows, main, ablation and generalisation tables with paired
-    differences, time to success, force-token tracking (stale results marked), wall time per cell."""
+    differences, time to success, force-token tracking and force sensitivity (stale results
+    marked), wall time per cell."""
     full = f"fdvla-gym benchmark --preset {summary['preset']} --jobs 2"
     lines = [
         *_header(summary),
@@ -216,6 +241,7 @@ def render_markdown(summary: dict[str, Any]) -> str:
         *_section("Generalisation", summary, "generalisation", full),
         *_time_to_success(summary),
         *_tracking(summary),
+        *_sensitivity(summary),
         *_wall_times(summary),
     ]  # fmt: skip
     return "\n".join(lines).rstrip() + "\n"

@@ -262,3 +262,22 @@ def tracking_rows(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
                      "cosine": ft["cosine_mean"], "r2": ft.get("readout_r2_force_mean"),
                      "stale": tracking_is_stale(c)})  # fmt: skip
     return sorted(rows, key=lambda r: (r["agent"], r["task"], r["seed"]))
+
+
+def sensitivity_rows(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One force-sensitivity row per probed cell (:mod:`fdvla_gym.force_sensitivity`): the
+    policy's responses to the contact event over the expert's, ``stale`` when the probe was
+    computed by other probe code (:func:`~fdvla_gym.benchmark.jobs.sensitivity_is_due`)."""
+    from fdvla_gym.benchmark.jobs import sensitivity_code_version
+
+    rows = []
+    for c in cells:
+        fs = c.get("force_sensitivity")
+        if not fs:
+            continue
+        rows.append({"agent": c["agent"], "task": c["task"], "seed": c.get("seed", 0),
+                     "episodes": fs["episodes"], "expert": fs["mean"]["expert"],
+                     "force_only_ratio": fs.get("force_only_ratio"),
+                     "full_ratio": fs.get("full_ratio"), "token_ratio": fs.get("token_ratio"),
+                     "stale": fs.get("code_version") != sensitivity_code_version()})  # fmt: skip
+    return sorted(rows, key=lambda r: (r["agent"], r["task"], r["seed"]))

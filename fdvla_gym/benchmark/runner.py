@@ -11,7 +11,7 @@ from typing import Any
 from fdvla_gym._fs import atomic_write_text
 from fdvla_gym._ray import BACKENDS, RayOptions
 from fdvla_gym.benchmark import render, report
-from fdvla_gym.benchmark.jobs import job_key, reference_is_stale, run_job, run_jobs
+from fdvla_gym.benchmark.jobs import job_key, no_activity, reference_is_stale, run_job, run_jobs
 from fdvla_gym.benchmark.protocol import (
     ABLATION,
     MAIN_AGENTS,
@@ -111,19 +111,25 @@ def plan_jobs(cfg: BenchmarkPreset, tasks: list[str], agents: list[str]) -> list
 
 
 def expected_minutes(
-    cfg: BenchmarkPreset, tasks: list[str], agents: list[str], jobs: int = 1
-) -> float:
+    cfg: BenchmarkPreset, tasks: list[str], agents: list[str], jobs: int = 1,
+    train_min: dict[str, float] | None = None, episode_s: dict[str, float] | None = None,
+) -> float:  # fmt: skip
     """Wall minutes a run of ``agents`` would take on this 2-core machine with ``jobs`` (cpu-preset
     costs, :data:`CPU_COST`): training and collection on one core per job; evaluation on one
-    core per job, or on the preset's ``workers`` processes when ``jobs`` is 1."""
+    core per job, or on the preset's ``workers`` processes when ``jobs`` is 1. ``train_min``
+    (minutes per training) and ``episode_s`` (core seconds per evaluation episode), per agent,
+    replace the cost model's where given (``benchmarks/benchmark_costs.py``: a run's own)."""
     train = evaluation = 0.0
+    train_min, episode_s = train_min or {}, episode_s or {}
     for job in plan_jobs(cfg, tasks, agents):
         agent = job["agent"]
-        episode_s = CPU_COST["episode_s"].get(agent, CPU_COST["episode_s_vla"])
+        per_episode = episode_s.get(
+            agent, CPU_COST["episode_s"].get(agent, CPU_COST["episode_s_vla"])
+        )
         modes = 1 + 2 * (agent in cfg.generalisation_agents and job["kind"] == "agent")
-        evaluation += modes * (cfg.episodes * episode_s + CPU_COST["cell_s"]) / 60
+        evaluation += modes * (cfg.episodes * per_episode + CPU_COST["cell_s"]) / 60
         if job["kind"] == "agent":
-            train += _train_minutes(agent, cfg)
+            train += train_min.get(agent, _train_minutes(agent, cfg))
     if any(a not in AGENT_GROUPS["reference"] for a in agents):
         train += len(tasks) * CPU_COST["collect_min"]
     return train / jobs + evaluation / (jobs if jobs > 1 else min(cfg.workers, 2))
@@ -264,7 +270,7 @@ def _write_outputs(out: Path, summary: dict[str, Any], progress: bool) -> None:
         print(markdown)
 
 
-ACTIVITIES = ("collected", "trained", "evaluated", "evaluated_again", "retracked", "skipped")
+ACTIVITIES = tuple(no_activity())  # what a run reports it did, by activity
 
 
 def _execute(
@@ -332,6 +338,17 @@ def _record_failure(out: Path, job: dict, error: str, trace: str | None = None) 
                {"job": job_key(job), **job, "error": error, "traceback": trace})  # fmt: skip
 
 
+def _without_episodes(cell: dict[str, Any]) -> dict[str, Any]:
+    """A cell for ``benchmark.json``: its per-episode records (evaluation and probe) left in
+    its own file."""
+    out = {k: v for k, v in cell.items() if k != "per_episode"}
+    if "force_sensitivity" in out:
+        out["force_sensitivity"] = {
+            k: v for k, v in out["force_sensitivity"].items() if k != "per_episode"
+        }
+    return out
+
+
 def _summarise(
     preset: str, out: Path, tasks: list[str], agents: list[str], activity: dict
 ) -> dict[str, Any]:
@@ -349,10 +366,11 @@ def _summarise(
             "workers": cfg.workers, "generalisation_agents": list(cfg.generalisation_agents),
             "headline_episodes": cfg.headline, "bootstrap": cfg.bootstrap},
         "tasks": tasks, "agents": agents,
-        "cells": [{k: v for k, v in c.items() if k != "per_episode"} for c in cells],
+        "cells": [_without_episodes(c) for c in cells],
         "tables": report.build_tables(outcomes, tasks, cfg),
         "comparisons": report.build_comparisons(outcomes, tasks, cfg),
         "force_tracking": report.tracking_rows(cells),
+        "force_sensitivity": report.sensitivity_rows(cells),
         "stale_reference": stale,
         "failures": [{k: f[k] for k in ("job", "error")} for f in failures if f],
         "activity": activity,
