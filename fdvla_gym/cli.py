@@ -184,7 +184,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         ft = report["force_tracking"]
         print(f"force token tracking: cos(f_pF, f_aF) mean {ft['cosine_mean']:.3f}, "
               f"linear read-out R^2 of the force {ft['readout_r2_force_mean']} (from f_aF "
-              f"{ft.get('readout_r2_actual_force_mean')})")  # fmt: skip
+              f"{ft.get('readout_r2_actual_force_mean')}, from the state "
+              f"{ft.get('readout_r2_state_force_mean')})")  # fmt: skip
     if args.out:
         print(f"wrote {args.out}/eval.json")
     return 0

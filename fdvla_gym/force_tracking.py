@@ -7,7 +7,9 @@ token the agent's force encoder makes from the measured wrench window:
 - cosine similarity of ``f_pF`` and ``f_aF`` per step;
 - R^2 of a linear (ridge) read-out of the noise-free wrench from ``f_pF``, fitted on half of
   the steps and scored on the other half: how much force information the token carries
-  (axes that barely vary on the rollouts get no R^2).
+  (axes that barely vary on the rollouts get no R^2); beside it the same read-out from the
+  agent's state vector on the same steps (with the profile's joint torques: what a linear
+  probe gets without vision or a learned module, the floor the token should beat).
 
 The rollouts run through :func:`fdvla_gym.rollout.run_episode`; :class:`ForceTokenTracker` is
 the subscriber that reads the tokens at every step. Which agents distil force is the registry's
@@ -76,6 +78,7 @@ class ForceTokenTracker(Subscriber):
         self.predicted: list[np.ndarray] = []
         self.actual: list[np.ndarray] = []
         self.wrench: list[np.ndarray] = []
+        self.state: list[np.ndarray] = []
         self.measured_fz: list[float] = []
 
     def on_step(self, transition: Transition) -> None:
@@ -84,6 +87,7 @@ class ForceTokenTracker(Subscriber):
         self.predicted.append(predicted)
         self.actual.append(actual)
         self.wrench.append(np.asarray(info["force_true"], dtype=float).mean(axis=0))
+        self.state.append(np.asarray(obs["state"], dtype=float))
         self.measured_fz.append(float(np.asarray(obs["force"])[:, 2].mean()))
 
     def summary(self) -> dict[str, Any]:
@@ -95,6 +99,7 @@ class ForceTokenTracker(Subscriber):
         )
         r2, readout = _ridge_r2(predicted, wrench)
         r2_actual, _ = _ridge_r2(actual, wrench)  # what the distillation target itself carries
+        r2_state, _ = _ridge_r2(np.array(self.state), wrench)  # the floor: the state alone
         return {
             "steps": len(predicted),
             "cosine_mean": float(cosine.mean()),
@@ -106,6 +111,9 @@ class ForceTokenTracker(Subscriber):
             # target that carries little of the force caps what f_pF can
             "readout_r2_actual": _per_axis(r2_actual),
             "readout_r2_actual_force_mean": _force_mean(r2_actual),
+            # the same read-out from the agent's state vector on the same steps
+            "readout_r2_state": _per_axis(r2_state),
+            "readout_r2_state_force_mean": _force_mean(r2_state),
             "trace": {
                 "cosine": cosine.tolist(),
                 "measured_fz": list(self.measured_fz),

@@ -95,11 +95,14 @@ def test_tracker_reads_the_force_out_of_each_token_separately():
         tracker.wrench.append(wrench)
         tracker.actual.append(np.concatenate([wrench[:3] * 0.1, rng.normal(size=5)]))
         tracker.predicted.append(rng.normal(size=8))  # carries none of it
+        tracker.state.append(np.array([wrench[2] * 0.5 + rng.normal(), rng.normal()]))  # some fz
         tracker.measured_fz.append(float(wrench[2]))
     report = tracker.summary()
     assert report["readout_r2_actual_force_mean"] > 0.95
     assert report["readout_r2_force_mean"] < 0.1
     assert report["readout_r2_actual"]["tx"] is None  # no torque to explain
+    # the state's fz read-out on the same steps: fz / 2 plus unit noise, R^2 ~ 25 / 26
+    assert 0.9 < report["readout_r2_state"]["fz"] < 0.99 and report["readout_r2_state"]["fx"] < 0.1
 
 
 def test_image_size_is_checked_and_recorded(tmp_path):

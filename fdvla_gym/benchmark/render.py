@@ -177,19 +177,29 @@ def _tracking(summary: dict[str, Any]) -> list[str]:
     lines = ["## Force-token tracking (FDM agents, evaluation rollouts)", ""]
     if not rows:
         return lines + ["No FDM agent evaluated yet.", ""]
-    lines += ["| agent | task | seed | cos(f_pF, f_aF) | linear read-out R^2 (fx, fy, fz mean) | status |",
-              "|---|---|---|---|---|---|"]  # fmt: skip
+    lines += ["Linear read-outs of the true wrench, fitted on half of the rollouts' steps and scored "
+              "on the other half: from the predicted token f_pF, and from the agent's state "
+              "vector on the same steps (the floor without vision or the FDM).", "",
+              "| agent | task | seed | cos(f_pF, f_aF) | R^2 from f_pF (fx, fy, fz mean) | "
+              "R^2 of fz from f_pF | R^2 of fz from the state | status |",
+              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         r2 = "–" if r["r2"] is None else f"{r['r2']:.3f}"
+        fz, state_fz = _r2(r.get("r2_fz")), _r2(r.get("r2_state_fz"))
         status = (
             "current"
             if not r["stale"]
             else "STALE: older tracking code, recomputed on the next run"
         )
         lines.append(
-            f"| {r['agent']} | {r['task']} | {r['seed']} | {r['cosine']:.3f} | {r2} | {status} |"
+            f"| {r['agent']} | {r['task']} | {r['seed']} | {r['cosine']:.3f} | {r2} | {fz} | "
+            f"{state_fz} | {status} |"
         )
     return lines + [""]
+
+
+def _r2(x: float | None) -> str:
+    return "–" if x is None else f"{x:.3f}"
 
 
 def _ratio(x: float | None) -> str:

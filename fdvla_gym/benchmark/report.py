@@ -260,6 +260,8 @@ def tracking_rows(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
             continue
         rows.append({"agent": c["agent"], "task": c["task"], "seed": c.get("seed", 0),
                      "cosine": ft["cosine_mean"], "r2": ft.get("readout_r2_force_mean"),
+                     "r2_fz": (ft.get("readout_r2") or {}).get("fz"),
+                     "r2_state_fz": (ft.get("readout_r2_state") or {}).get("fz"),
                      "stale": tracking_is_stale(c)})  # fmt: skip
     return sorted(rows, key=lambda r: (r["agent"], r["task"], r["seed"]))
 
