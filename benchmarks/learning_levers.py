@@ -22,7 +22,7 @@ approach-only engine; ``pb64_dartA20n200``: that with ``--episodes 200``.) A lev
 its parts: ``shift4`` ``--set random_shift_px=4``, ``dartA20`` the ``pb64_dartA20`` demos,
 ``st18k`` ``--steps 18000``, ``n200`` 200 demos, ``nas2`` / ``ens`` replanning every 2 steps /
 ACT's temporal ensemble (``--weights-from``), ``nz0`` sampling from the flow's centre
-(``--weights-from RUN --set sample_noise_scale=0``), ``conv`` ``--set vision_stem=conv``,
+(``--weights-from RUN --set sample_noise_scale=0``; ``nz05`` at half the noise, ``0.5``), ``conv`` ``--set vision_stem=conv``,
 ``exactA20`` the ``ip64_exactA20`` demos (``--noise 0.2 --teacher exact``), ``img96`` 96-px images,
 ``shift4main`` the shift on the main camera only (``--set random_shift_cameras='["main"]'``),
 ``nas1`` / ``nas2`` ``--set n_action_steps=1`` / ``2``, ``ns5`` ``--set num_steps=5`` (5 Euler

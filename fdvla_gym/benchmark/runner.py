@@ -59,19 +59,30 @@ CPU_COST = {"train_min": {"dp3": 48.0, "pi0": 20.0, "pi0_force": 22.0, "smolvla"
                           "scripted_blind": 0.2, "random": 0.2},
             "episode_s_vla": 3.5, "cell_s": 10.0, "collect_min": 2.0,
             "measured_at_steps": 6000,
-            "compile_speedup": COMPILE_SPEEDUP}  # the trainings above were eager  # fmt: skip
+            "compile_speedup": COMPILE_SPEEDUP,  # the trainings above were eager
+            # compiled trainings of the cpu preset's recipe measured in the current run's own
+            # cells (outputs/bench_cpu, 12000 steps, --jobs 2; benchmarks/benchmark_costs.py):
+            # smolvla_force PressButton 11.0 min with nothing else running, fdvla InsertPlug
+            # and CleanWhiteboard 13.3 min each (the model above: 14.3 and 27.6); the cells
+            # trained beside lever runs (3-5 processes on 2 cores) took up to 2.5x as long
+            "compiled_train_min": {"smolvla_force": 11.0, "fdvla": 13.3},
+            "compiled_at_steps": 12000}  # fmt: skip
 
 
 def _train_minutes(agent: str, cfg: BenchmarkPreset) -> float:
     """A training's expected minutes: the measured cost, in proportion to the preset's steps,
-    over the measured speed-up of a compiled training where the preset compiles."""
+    over the measured speed-up of a compiled training where the preset compiles; a compiled
+    training measured as such (``compiled_train_min``) is taken as it is."""
     from fdvla_gym import agents
     from fdvla_gym.train.presets import train_preset
 
     steps = cfg.train_steps or train_preset(cfg.train_preset).steps
+    compiled = cfg.compile_training and agents.info(agent).compiles
+    if compiled and agent in CPU_COST["compiled_train_min"]:
+        return CPU_COST["compiled_train_min"][agent] * steps / CPU_COST["compiled_at_steps"]
     per_run = CPU_COST["train_min"].get(agent, CPU_COST["train_min_vla"])
     minutes = per_run * steps / CPU_COST["measured_at_steps"]
-    if cfg.compile_training and agents.info(agent).compiles:
+    if compiled:
         minutes /= CPU_COST["compile_speedup"].get(agent, 1.0)
     return minutes
 
