@@ -184,8 +184,7 @@ def _tracking(summary: dict[str, Any]) -> list[str]:
               "R^2 of fz from f_pF | R^2 of fz from the state | status |",
               "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
-        r2 = "–" if r["r2"] is None else f"{r['r2']:.3f}"
-        fz, state_fz = _r2(r.get("r2_fz")), _r2(r.get("r2_state_fz"))
+        r2, fz, state_fz = _r2(r["r2"]), _r2(r.get("r2_fz")), _r2(r.get("r2_state_fz"))
         status = (
             "current"
             if not r["stale"]
