@@ -235,23 +235,26 @@ def test_expected_training_minutes_follow_the_presets_steps():
     assert thrice - once == pytest.approx(extra)
 
 
-def test_a_compiled_training_is_expected_faster_by_its_measured_speed_up_where_it_compiles():
+def test_a_compiled_training_is_expected_at_its_measured_preset_speed_where_it_compiles():
     import dataclasses
 
-    from fdvla_gym.benchmark.runner import CPU_COST, expected_minutes
+    from fdvla_gym.benchmark.runner import CPU_COST, _train_minutes
 
     assert PRESETS["cpu"].compile_training and not PRESETS["paper"].compile_training
-    eager = dataclasses.replace(PRESETS["cpu"], compile_training=False)
-    tasks = list(TASK_NAMES)
-    for agent in ("pi0", "dp3"):
-        saved = expected_minutes(eager, tasks, [agent], 2) - expected_minutes(
-            PRESETS["cpu"], tasks, [agent], 2
-        )
-        runs = len(tasks) * len(eager.seeds_for(agent))
-        eager_train = CPU_COST["train_min"][agent] * 2 * runs / 2  # 12000 steps, 2 jobs
-        speedup = CPU_COST["compile_speedup"].get(agent, 1.0) if agent != "dp3" else 1.0
-        assert saved == pytest.approx(eager_train * (1 - 1 / speedup))
-    assert CPU_COST["compile_speedup"]["pi0"] > 1.0  # measured, not assumed
+    cpu, eager = PRESETS["cpu"], dataclasses.replace(PRESETS["cpu"], compile_training=False)
+    rate, measured = CPU_COST["preset_samples_per_s"], CPU_COST["compiled_train_min"]
+    # a training measured in a run's cells is taken as it is
+    assert _train_minutes("smolvla_force", cpu) == pytest.approx(measured["smolvla_force"])
+    # the others in inverse proportion to their measured samples/s
+    ratio = _train_minutes("pi0", cpu) / _train_minutes("fdvla_force_token", cpu)
+    assert ratio == pytest.approx(rate["fdvla_force_token"] / rate["pi0"])
+    assert rate["pi0"] < rate["smolvla"]  # the 7x larger model is slower: measured, not assumed
+    # eager: the eager measurement at its steps; DP3 does not compile, so the same both ways
+    eager_pi0 = CPU_COST["train_min"]["pi0"] * 12000 / CPU_COST["measured_at_steps"]
+    assert _train_minutes("pi0", eager) == pytest.approx(eager_pi0)
+    assert _train_minutes("dp3", cpu) == _train_minutes("dp3", eager)
+    half = dataclasses.replace(cpu, train_steps=6000)
+    assert _train_minutes("pi0", half) == pytest.approx(_train_minutes("pi0", cpu) / 2)
 
 
 def test_the_benchmark_compiles_the_trainings_of_the_agents_that_support_it(tmp_path, monkeypatch):

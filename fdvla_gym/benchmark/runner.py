@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import statistics
 import time
 from pathlib import Path
 from typing import Any
@@ -60,26 +61,49 @@ CPU_COST = {"train_min": {"dp3": 48.0, "pi0": 20.0, "pi0_force": 22.0, "smolvla"
             "episode_s_vla": 3.5, "cell_s": 10.0, "collect_min": 2.0,
             "measured_at_steps": 6000,
             "compile_speedup": COMPILE_SPEEDUP,  # the trainings above were eager
-            # compiled trainings of the cpu preset's recipe measured in the current run's own
+            # compiled trainings of the cpu preset's recipe measured in a benchmark run's own
             # cells (outputs/bench_cpu, 12000 steps, --jobs 2; benchmarks/benchmark_costs.py):
             # smolvla_force PressButton 11.0 min with nothing else running, fdvla InsertPlug
-            # and CleanWhiteboard 13.3 min each (the model above: 14.3 and 27.6); the cells
-            # trained beside lever runs (3-5 processes on 2 cores) took up to 2.5x as long
+            # and CleanWhiteboard 13.3 min each; the cells trained beside lever runs (3-5
+            # processes on 2 cores) took up to 2.5x as long
             "compiled_train_min": {"smolvla_force": 11.0, "fdvla": 13.3},
-            "compiled_at_steps": 12000}  # fmt: skip
+            "compiled_at_steps": 12000,
+            # compiled samples/s per core of the cpu preset's recipe (its sizes, chunks of 2,
+            # fdvla's 64-wide FDM), every VLA agent in one run (benchmarks/train_compile.py
+            # --mode preset=compile=true, docs/results/throughput/train_preset_agents.json,
+            # medians of 2 rounds of 200 steps, the machine busy with 3 other processes);
+            # the agents without a measured training above are scaled from it by the two that
+            # have one (their minutes x samples/s agree within 2 %)
+            "preset_samples_per_s": {"smolvla": 208.9, "smolvla_force": 199.3, "fdvla": 161.2,
+                                     "fdvla_force_token": 245.2, "pi0": 83.6, "pi0_force": 71.6}}  # fmt: skip
+
+
+def _compiled_minutes(agent: str, steps: int) -> float | None:
+    """A compiled cpu-preset training's expected minutes for ``steps``: measured in a run's
+    cells where one was, else in proportion to its preset samples/s against those measured
+    trainings (the median of their minutes x samples/s); ``None`` for an agent measured in
+    neither way."""
+    measured, rate = CPU_COST["compiled_train_min"], CPU_COST["preset_samples_per_s"]
+    scale = steps / CPU_COST["compiled_at_steps"]
+    if agent in measured:
+        return measured[agent] * scale
+    if agent not in rate:
+        return None
+    anchors = [minutes * rate[a] for a, minutes in measured.items() if a in rate]
+    return statistics.median(anchors) / rate[agent] * scale
 
 
 def _train_minutes(agent: str, cfg: BenchmarkPreset) -> float:
-    """A training's expected minutes: the measured cost, in proportion to the preset's steps,
-    over the measured speed-up of a compiled training where the preset compiles; a compiled
-    training measured as such (``compiled_train_min``) is taken as it is."""
+    """A training's expected minutes: a compiled one as :func:`_compiled_minutes` has it; else
+    the measured eager cost in proportion to the preset's steps (over the measured speed-up
+    of a compiled training where the preset compiles an agent measured only eager)."""
     from fdvla_gym import agents
     from fdvla_gym.train.presets import train_preset
 
     steps = cfg.train_steps or train_preset(cfg.train_preset).steps
     compiled = cfg.compile_training and agents.info(agent).compiles
-    if compiled and agent in CPU_COST["compiled_train_min"]:
-        return CPU_COST["compiled_train_min"][agent] * steps / CPU_COST["compiled_at_steps"]
+    if compiled and (minutes := _compiled_minutes(agent, steps)) is not None:
+        return minutes
     per_run = CPU_COST["train_min"].get(agent, CPU_COST["train_min_vla"])
     minutes = per_run * steps / CPU_COST["measured_at_steps"]
     if compiled:
