@@ -178,9 +178,13 @@ def test_closed_loop_on_the_pybullet_ur5e_moves_the_simulated_tcp():
             robot.send_action(np.array([0, 0, 1.0, 0, 0, 0, 0]))  # up, away from the button
             time.sleep(PERIOD)
         assert _wait(lambda: fake.tcp_position()[2] > start[2] + 0.05)
+        # the arm may still be rising (the stream runs in its own thread, slower on a busy
+        # machine): the observed height lies between the sim's just before and just after
+        before = fake.tcp_position()[2]
         obs = robot.get_observation()
-        names = list(spec.STATE_NAMES)
-        assert obs["state"][names.index("tcp.z")] == pytest.approx(fake.tcp_position()[2], abs=2e-3)
+        after = fake.tcp_position()[2]
+        observed_z = obs["state"][list(spec.STATE_NAMES).index("tcp.z")]
+        assert before - 2e-3 <= observed_z <= after + 2e-3
         assert "images" not in obs and obs["force"].shape == (spec.DEFAULT_FORCE_WINDOW, 6)
         fake.inject("protective_stop")
         assert _wait(lambda: robot.status()["protective_stop"])
