@@ -60,6 +60,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         noise=args.noise,
         teacher=args.teacher,
+        contact_noise=args.contact_noise,
     )
     print(json.dumps(report, indent=2, default=str))
     return 0
@@ -401,6 +402,10 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
                    help="DART: while the expert approaches, execute its action plus N(0, s^2) on "
                         "dx, dy, dz with s ~ U(0, NOISE) per episode (action units, 1.0 = 15 mm "
                         "per step) and record the clean action (default 0: the expert alone)")  # fmt: skip
+    p.add_argument("--contact-noise", type=UNIT_FLOAT, default=0.0, metavar="S",
+                   help="contact DART: while the expert slides along the surface it presses "
+                        "(CleanWhiteboard's strokes), N(0, s^2) on dx, dy only, s ~ U(0, S) per "
+                        "episode (default 0: none)")  # fmt: skip
     p.add_argument("--teacher", default="vision", choices=TEACHERS,
                    help="who labels: vision (default) the force expert with its camera-grade "
                         "estimate of the part, as the benchmark's reference row; exact the same "

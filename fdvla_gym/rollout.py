@@ -178,3 +178,7 @@ class ExpertPolicy:
     def expert_phase(self) -> str | None:
         """The scripted expert's current phase (``"approach"``, ...), None before reset."""
         return getattr(self._expert, "phase", None)
+
+    def sliding_phases(self) -> tuple[str, ...]:
+        """The expert's phases that slide along a pressed surface (``Expert.SLIDING_PHASES``)."""
+        return tuple(getattr(self._expert, "SLIDING_PHASES", ()))

@@ -43,7 +43,7 @@ ROBOT_TYPE = "ur5e"
 # also stores DP3's point clouds)
 COLLECT_OBS_MODES: tuple[str, ...] = ("rgb", "pointcloud")
 # the value of a recording setting in a dataset written before the setting existed
-SETTING_DEFAULTS: dict[str, Any] = {"teacher": "vision"}
+SETTING_DEFAULTS: dict[str, Any] = {"teacher": "vision", "dart_contact_noise": 0.0}
 # Steps an episode may take when the env has no TimeLimit of its own.
 FALLBACK_MAX_STEPS = 2000
 
@@ -264,6 +264,7 @@ def collect(
     executor: Callable[[Any], ShadowedPolicy] | None = None,
     keep_failures: bool = False,
     teacher: str = "vision",
+    contact_noise: float = 0.0,
 ) -> dict[str, Any]:
     """Record ``episodes`` successful scripted-expert episodes of ``task`` into ``out``.
 
@@ -298,6 +299,10 @@ def collect(
             knowing the part's true pose (InsertPlug's socket; the other tasks' experts read no
             estimate, so their labels do not change). ``"exact"`` records through the engine
             (its per-frame features) even without ``noise``; stored in ``meta/info.json``.
+        contact_noise: contact DART (:class:`~fdvla_gym.data.engine.DARTPolicy`): ``> 0``
+            adds ``N(0, s_c^2)`` on ``dx, dy`` only, ``s_c ~ U(0, contact_noise)`` per episode,
+            while the expert slides along the surface it presses (CleanWhiteboard's strokes;
+            ``ValueError`` for a task without such a phase); stored in ``meta/info.json``.
         keep_failures: save failed episodes too (DAgger: the labels of a failed rollout teach
             the recovery); the episodes table's ``success`` column tells them apart.
 
@@ -315,8 +320,10 @@ def collect(
         raise ValueError(f"unknown teacher {teacher!r}; choose one of {list(spec.TEACHERS)}")
     _check_writable(out)
     _check_noise(noise)
+    _check_noise(contact_noise, "contact_noise")
     settings = {"env_id": env_id, "appearance": appearance, "force_sensor": force_sensor,
-                "joint_torque": joint_torque, "dart_noise": float(noise), "teacher": teacher}  # fmt: skip
+                "joint_torque": joint_torque, "dart_noise": float(noise), "teacher": teacher,
+                "dart_contact_noise": float(contact_noise)}  # fmt: skip
     existing_eps, next_seed = _resume_point(out, settings, int(seed_start))
     needed = max(0, episodes - existing_eps)
     report = _new_report(name, env_id, out, episodes, existing_eps)
@@ -329,22 +336,23 @@ def collect(
     extra_info = {"env_id": env_id, "task": name, "appearance": appearance, "obs_mode": obs_mode,
                   "force_sensor": force_sensor, "joint_torque": joint_torque,
                   "dart_noise": float(noise), "dart_phases": list(NOISY_PHASES),
-                  "teacher": teacher}  # fmt: skip
+                  "teacher": teacher, "dart_contact_noise": float(contact_noise)}  # fmt: skip
     attempts = max(10, 3 * needed) if max_attempts is None else max_attempts
     if next_seed + attempts > DEMO_SEED_LIMIT:  # demonstrations never use an evaluation seed
         attempts = DEMO_SEED_LIMIT - next_seed
     exact = teacher == "exact"
-    policy = (executor(env) if executor else DARTPolicy(env, noise, exact=exact)
-              if noise or exact else ExpertPolicy(env))  # fmt: skip
+    policy = (executor(env) if executor
+              else DARTPolicy(env, noise, exact=exact, contact_noise=contact_noise)
+              if noise or exact or contact_noise else ExpertPolicy(env))  # fmt: skip
     frames_stepped = _record(env, policy, out, report, needed, attempts, next_seed, extra_info,
                              record_depth=record_depth, progress=progress,
                              keep_failures=keep_failures)  # fmt: skip
     return _finish_report(report, episodes, frames_stepped, time.perf_counter() - t0)
 
 
-def _check_noise(noise: Any) -> None:
+def _check_noise(noise: Any, name: str = "noise") -> None:
     if not np.isfinite(noise) or noise < 0:
-        raise ValueError(f"noise must be a finite number >= 0, got {noise!r}")
+        raise ValueError(f"{name} must be a finite number >= 0, got {noise!r}")
 
 
 def _make_kwargs(

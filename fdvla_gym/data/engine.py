@@ -16,6 +16,10 @@ drives them like any agent):
   ``dx, dy, dz``, record the clean action. The noise is in action units (``1.0`` = the env's largest step, 15 mm); each episode
   draws its own scale uniformly from ``[0, noise]`` (the schedule), so a dataset holds clean and
   strongly perturbed episodes alike, and the noise stream is seeded by the episode's seed.
+  ``contact_noise`` (contact DART, off by default) adds ``N(0, s_c^2)`` on ``dx, dy`` only,
+  ``s_c ~ U(0, contact_noise)`` per episode from a stream of its own, while the expert slides
+  along a surface it presses (its ``SLIDING_PHASES``: CleanWhiteboard's strokes): the lane
+  drift a learner makes while wiping, and the expert's correction, without a blow on the press.
 - :class:`DAggerPolicy` (Ross et al. 2011): execute a trained learner, or with probability
   ``beta`` per step the expert, and record the shadow expert's action.
 
@@ -45,6 +49,8 @@ NOISE_DIMS = slice(0, 3)
 # arm's target is ~12 N) that trips the experts' contact logic (InsertPlug at noise 0.1 with
 # noise everywhere: 11/30 episodes succeed, 14 protective stops; PressButton 20/30)
 NOISY_PHASES: tuple[str, ...] = ("approach",)
+# contact DART perturbs the lateral target only (dx, dy): the press (dz) stays the expert's
+LATERAL_DIMS = slice(0, 2)
 _DART_STREAM = 0xDA27  # keeps the noise stream apart from every other use of the episode seed
 
 
@@ -93,32 +99,56 @@ class ShadowedPolicy:
 
 class DARTPolicy(ShadowedPolicy):
     """The expert's action plus ``N(0, s^2)`` on ``dx, dy, dz``, ``s ~ U(0, noise)`` per episode,
-    while the expert approaches the part (its phase in :data:`NOISY_PHASES`).
+    while the expert approaches the part (its phase in :data:`NOISY_PHASES`); and, with
+    ``contact_noise``, ``N(0, s_c^2)`` on ``dx, dy``, ``s_c ~ U(0, contact_noise)`` per episode,
+    while it slides along a pressed surface (:meth:`ExpertPolicy.sliding_phases`).
 
-    ``noise`` is in action units (a fraction of the largest step); ``0`` executes the expert.
+    ``noise``, ``contact_noise``: action units (a fraction of the largest step); ``0`` executes
+    the expert there. A ``contact_noise`` for a task whose expert has no sliding phase is a
+    ``ValueError`` at ``reset``.
     """
 
     def __init__(
-        self, env: Any, noise: float, strategy: str = "force", exact: bool = False
-    ) -> None:
-        if not np.isfinite(noise) or noise < 0:
-            raise ValueError(f"noise must be a finite number >= 0, got {noise!r}")
+        self, env: Any, noise: float, strategy: str = "force", exact: bool = False,
+        contact_noise: float = 0.0,
+    ) -> None:  # fmt: skip
+        for name, value in (("noise", noise), ("contact_noise", contact_noise)):
+            if not np.isfinite(value) or value < 0:
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         super().__init__(env, strategy, exact)
         self.noise = float(noise)
+        self.contact_noise = float(contact_noise)
         self.scale = 0.0
+        self.contact_scale = 0.0
         self._rng = np.random.default_rng(0)
+        self._contact_rng = np.random.default_rng(0)
 
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
         self._rng = np.random.default_rng([_DART_STREAM, int(seed or 0)])
         self.scale = float(self._rng.uniform(0.0, self.noise)) if self.noise > 0 else 0.0
         self.episode_info = {"noise_scale": self.scale}
+        if self.contact_noise > 0:
+            if not self.shadow.sliding_phases():
+                raise ValueError(
+                    "contact noise needs an expert that slides along a surface it presses "
+                    "(CleanWhiteboard's); this task's expert has no SLIDING_PHASES"
+                )
+            # a stream of its own: the approach noise keeps its values
+            self._contact_rng = np.random.default_rng([_DART_STREAM, int(seed or 0), 1])
+            self.contact_scale = float(self._contact_rng.uniform(0.0, self.contact_noise))
+            self.episode_info["contact_noise_scale"] = self.contact_scale
 
     def execute(self, obs: Mapping[str, Any], label: np.ndarray) -> tuple[np.ndarray, int]:
-        if self.scale == 0.0 or self.shadow.expert_phase() not in NOISY_PHASES:
+        phase = self.shadow.expert_phase()
+        if self.scale > 0.0 and phase in NOISY_PHASES:
+            dims, rng, scale = NOISE_DIMS, self._rng, self.scale
+        elif self.contact_scale > 0.0 and phase in self.shadow.sliding_phases():
+            dims, rng, scale = LATERAL_DIMS, self._contact_rng, self.contact_scale
+        else:
             return label, EXECUTED_BY["expert"]
         executed = np.array(label, dtype=np.float64)
-        executed[NOISE_DIMS] += self._rng.normal(0.0, self.scale, size=len(executed[NOISE_DIMS]))
+        executed[dims] += rng.normal(0.0, scale, size=len(executed[dims]))
         return np.clip(executed, -1.0, 1.0), EXECUTED_BY["noisy_expert"]
 
 

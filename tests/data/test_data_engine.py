@@ -199,3 +199,77 @@ def test_collect_records_the_teacher_and_refuses_to_mix_teachers(tmp_path):
     with pytest.raises(ValueError, match="unknown teacher"):
         collect("InsertPlug", 1, tmp_path / "x", image_size=32, progress=False, teacher="oracle")
     assert not (tmp_path / "x").exists()
+
+
+CW_ENV_ID = "fdvla_gym/CleanWhiteboard-v1"
+
+
+def _dart_steps(policy, env, seed, steps):
+    """``[(phase, label, executed, executed_by)]`` of the first ``steps`` steps from ``seed``."""
+    obs, _ = env.reset(seed=seed)
+    policy.reset(seed=seed)
+    out = []
+    for _ in range(steps):
+        executed = policy.act(obs)
+        phase = policy.shadow.expert_phase()
+        out.append((phase, policy.last.label, executed, policy.last.executed_by))
+        obs, _, terminated, truncated, _ = env.step(executed)
+        if terminated or truncated:
+            break
+    return out
+
+
+def test_contact_dart_perturbs_the_wipe_sideways_and_never_the_press():
+    env = make_env(CW_ENV_ID, obs_mode="state")
+    try:
+        steps = _dart_steps(DARTPolicy(env, noise=0.0, contact_noise=0.2), env, 3, 160)
+    finally:
+        env.close()
+    sliding = [s for s in steps if s[0] in ("wipe", "revisit")]
+    other = [s for s in steps if s[0] not in ("wipe", "revisit")]
+    assert len(sliding) > 20 and other  # the episode reached its strokes
+    for _, label, executed, by in other:  # no approach noise asked for: the expert's own
+        assert by == EXECUTED_BY["expert"]
+        np.testing.assert_array_equal(executed, label)
+    lateral = np.array([np.abs(ex[:2] - lab[:2]).max() for _, lab, ex, _ in sliding])
+    assert all(by == EXECUTED_BY["noisy_expert"] for *_, by in sliding)
+    assert np.median(lateral) > 1e-3  # the felt's target is pushed sideways
+    for _, label, executed, _ in sliding:  # the press and the rotation stay the expert's
+        np.testing.assert_array_equal(executed[2:], label[2:])
+
+
+def test_contact_dart_leaves_the_approach_noise_as_it_was():
+    env = make_env(CW_ENV_ID, obs_mode="state")
+    try:
+        plain = _dart_steps(DARTPolicy(env, noise=0.2), env, 5, 200)
+        both = _dart_steps(DARTPolicy(env, noise=0.2, contact_noise=0.2), env, 5, 200)
+    finally:
+        env.close()
+    first_slide = next(i for i, s in enumerate(both) if s[0] in ("wipe", "revisit"))
+    assert first_slide > 5
+    for a, b in zip(plain[:first_slide], both[:first_slide]):
+        np.testing.assert_array_equal(a[2], b[2])
+    assert any(not np.array_equal(a[2], b[2]) for a, b in zip(plain, both))
+
+
+def test_contact_noise_needs_an_expert_that_slides():
+    env = make_env(ENV_ID, obs_mode="state")
+    try:
+        env.reset(seed=0)
+        with pytest.raises(ValueError, match="SLIDING_PHASES"):
+            DARTPolicy(env, noise=0.1, contact_noise=0.1).reset(seed=0)
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="contact_noise"):
+        DARTPolicy(None, noise=0.1, contact_noise=-1.0)
+
+
+def test_collect_records_the_contact_noise_and_refuses_to_mix_it(tmp_path):
+    out = tmp_path / "cw"
+    report = collect("CleanWhiteboard", 1, out, image_size=32, progress=False, contact_noise=0.2)
+    assert report["episodes_saved"] == 1
+    ds = LeRobotV3Dataset(out, load_data=False)
+    assert ds.info["fdvla_gym"]["dart_contact_noise"] == 0.2
+    assert 0.0 < float(ds.episodes["contact_noise_scale"][0]) <= 0.2
+    with pytest.raises(DatasetError, match="dart_contact_noise"):
+        collect("CleanWhiteboard", 2, out, image_size=32, progress=False)

@@ -94,6 +94,11 @@ class Task(ABC):
 class Expert(ABC):
     """A scripted policy with access to the task (privileged state)."""
 
+    # the phases in which the expert slides along a surface it presses (CleanWhiteboard's
+    # wipe): the data engine's contact DART may perturb the lateral target (dx, dy) there,
+    # never the press (dz). Empty: no such phase
+    SLIDING_PHASES: tuple[str, ...] = ()
+
     def __init__(self, task: Task, rng: np.random.Generator, strategy: str = "force") -> None:
         if strategy not in task.expert_strategies:
             raise ValueError(

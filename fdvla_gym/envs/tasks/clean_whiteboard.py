@@ -431,6 +431,8 @@ class CleanWhiteboardExpert(Expert):
     # below the constant blind depth, per revisit of a mark (the lane pass is the first, 0);
     # calibrated on the training seeds 0-39 among three schedules: 19 / 17 / 17 of 40 boards
     RETRY_DEPTH_OFFSETS_M = (0.0, 0.001, -0.001, 0.002, 0.003)
+    # the lane strokes and the revisit strokes slide the felt along the board
+    SLIDING_PHASES = ("wipe", "revisit")
 
     def reset(self) -> None:
         task: CleanWhiteboardTask = self.task
