@@ -27,7 +27,7 @@ ACT's temporal ensemble (``--weights-from``), ``nz0`` sampling from the flow's c
 ``shift4main`` the shift on the main camera only (``--set random_shift_cameras='["main"]'``),
 ``nas1`` / ``nas2`` ``--set n_action_steps=1`` / ``2``, ``ns5`` ``--set num_steps=5`` (5 Euler
 steps of the flow when acting), ``ep`` ``--set sample_noise=episode`` (one flow latent per
-episode), ``dagger`` ``--dagger-rounds``, ``kf4`` ``--set keyframe_repeat=4`` (each keyframe
+episode), ``dagger`` ``--dagger-rounds`` (one round of 20 learner episodes; ``dagger2x50`` two rounds of 50), ``cdart20`` demos recorded with ``--contact-noise 0.2`` (contact DART: lateral noise while the expert wipes), ``kf4`` ``--set keyframe_repeat=4`` (each keyframe
 read 4 times per epoch), ``fh64`` ``--set force_hidden=64`` (64-wide force MLPs), ``ch2``
 ``--set chunk_size=2``, ``fdm64`` ``--set fdm_dim=64`` (fdvla's FDM as wide as the VLM, the
 paper's module, instead of 6). For each task and agent the table gives

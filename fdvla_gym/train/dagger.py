@@ -136,6 +136,7 @@ def _collect_round(
                      force_sensor=stored.get("force_sensor", "ur5e"),
                      joint_torque=stored.get("joint_torque", "ur5e"),
                      noise=float(stored.get("dart_noise", 0.0)), executor=executor,
+                     contact_noise=float(stored.get("dart_contact_noise", 0.0)),
                      teacher=stored.get("teacher", "vision"),
                      keep_failures=True)  # fmt: skip
     return {"episodes": done + report["episodes_saved"], "seeds": report["saved_seeds"],
