@@ -8,6 +8,10 @@ episode, splits the marks still on the board at the end into those the eraser's 
 covered at some step while touching the board (> 1 N: reached, but not rubbed in the force band
 for the wipe distance a mark needs) and those it never covered (never reached: the lane plan,
 or where the policy thinks the marks are). ``partly_wiped``: left marks with some wipe distance.
+Where the steps go: ``contact_steps`` (the felt on the board), ``in_band_share`` (of those, the
+normal force inside the erase band) and ``median_slide_speed_mps`` (the TCP's lateral speed
+while touching). ``--run scripted`` rolls the scripted force expert out on the same seeds, the
+yardstick for all three.
 """
 
 from __future__ import annotations
@@ -21,42 +25,77 @@ from typing import Any
 import numpy as np
 
 CONTACT_N = 1.0  # normal force above which the eraser touches the board
+EXPERT = "scripted"  # --run: the scripted force expert instead of a checkpoint
 
 
 def episode_coverage(env: Any, agent: Any, seed: int, max_steps: int = 300) -> dict[str, Any]:
     """One rollout: success, steps and the left marks split by whether they were reached."""
+    from fdvla_gym.envs.tasks.clean_whiteboard import ERASE_FORCE_RANGE
     from fdvla_gym.rollout import seed_episode
+    from fdvla_gym.spec import CONTROL_HZ
 
     seed_episode(seed)
     obs, _ = env.reset(seed=seed)
     agent.reset(seed=seed)
     task = env.unwrapped.task
     covered = np.zeros(len(task.erased), dtype=bool)
-    steps, done = 0, False
+    steps, done, in_band, speeds = 0, False, 0, []
     while steps < max_steps and not done:
+        before = task.robot.tcp_pose()[0][:2].copy()
         obs, _, terminated, truncated, _ = env.step(agent.act(obs))
         steps, done = steps + 1, terminated or truncated
-        if task.contact_normal_force() > CONTACT_N:
+        force = task.contact_normal_force()
+        if force > CONTACT_N:
             covered |= task.footprint_mask()
+            in_band += ERASE_FORCE_RANGE[0] <= force <= ERASE_FORCE_RANGE[1]
+            speeds.append(float(np.linalg.norm(task.robot.tcp_pose()[0][:2] - before)) * CONTROL_HZ)
     left = ~task.erased
     return {"seed": seed, "success": bool(task.is_success()), "steps": steps,
             "marks": int(left.size), "left": int(left.sum()),
             "left_reached": int((left & covered).sum()),
             "left_never_reached": int((left & ~covered).sum()),
-            "partly_wiped": int((left & (task.wiped_m > 0)).sum())}  # fmt: skip
+            "partly_wiped": int((left & (task.wiped_m > 0)).sum()),
+            "contact_steps": len(speeds),
+            "in_band_share": in_band / len(speeds) if speeds else None,
+            "median_slide_speed_mps": float(np.median(speeds)) if speeds else None}  # fmt: skip
+
+
+def _median(values: list[float]) -> float | None:
+    return float(np.median(values)) if values else None
 
 
 def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     left = sum(r["left"] for r in rows)
     reached = sum(r["left_reached"] for r in rows)
+    touching = [r for r in rows if r.get("contact_steps")]
     return {"episodes": len(rows), "successes": sum(r["success"] for r in rows),
             "marks_left": left, "left_reached": reached, "left_never_reached": left - reached,
-            "share_reached": reached / left if left else None}  # fmt: skip
+            "share_reached": reached / left if left else None,
+            "median_steps": _median([r["steps"] for r in rows]),
+            "median_contact_share": _median([r["contact_steps"] / r["steps"] for r in touching]),
+            "median_in_band_share": _median([r["in_band_share"] for r in touching]),
+            "median_slide_speed_mps": _median([r["median_slide_speed_mps"] for r in touching])}  # fmt: skip
+
+
+def _env_and_agent(run: str, overrides: dict[str, Any]) -> tuple[Any, Any]:
+    """The evaluation env (the UR5e sensor for an agent that reads force) and the agent."""
+    from fdvla_gym.agent_env import agent_image_size, build_agent, joint_torque_for, make_env
+    from fdvla_gym.rollout import ExpertPolicy
+
+    if run == EXPERT:
+        env = make_env("CleanWhiteboard", obs_mode="state", force_sensor="ur5e")
+        return env, ExpertPolicy(env)
+    agent = build_agent(run, **overrides)
+    sensor = "ur5e" if "force" in getattr(agent, "requires", ()) else "none"
+    env = make_env("CleanWhiteboard", obs_mode="rgb", image_size=agent_image_size(agent),
+                   force_sensor=sensor, joint_torque=joint_torque_for(agent))  # fmt: skip
+    return env, agent
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--run", required=True, help="checkpoint or training run")
+    ap.add_argument("--run", required=True,
+                    help=f"checkpoint or training run; {EXPERT!r}: the scripted force expert")  # fmt: skip
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--seed-start", type=int, default=100000)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
@@ -64,15 +103,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     import torch
 
-    from fdvla_gym.agent_env import agent_image_size, build_agent, joint_torque_for, make_env
     from fdvla_gym.cli import parse_overrides
 
     torch.set_num_threads(1)
     try:
-        agent = build_agent(args.run, **parse_overrides(args.set))
-        sensor = "ur5e" if "force" in getattr(agent, "requires", ()) else "none"
-        env = make_env("CleanWhiteboard", obs_mode="rgb", image_size=agent_image_size(agent),
-                       force_sensor=sensor, joint_torque=joint_torque_for(agent))  # fmt: skip
+        env, agent = _env_and_agent(args.run, parse_overrides(args.set))
         seeds = range(args.seed_start, args.seed_start + args.episodes)
         rows = [episode_coverage(env, agent, s) for s in seeds]
         env.close()
@@ -84,7 +119,10 @@ def main(argv: list[str] | None = None) -> int:
     Path(args.out).write_text(json.dumps(report, indent=2))
     print(f"{Path(args.run).name}: {report['successes']}/{report['episodes']} erased every mark; "
           f"{report['marks_left']} marks left, {report['left_reached']} of them reached in "
-          f"contact, {report['left_never_reached']} never reached")  # fmt: skip
+          f"contact, {report['left_never_reached']} never reached; median {report['median_steps']} "
+          f"steps, {report['median_contact_share']:.0%} of them touching, "
+          f"{report['median_in_band_share']:.0%} of those in the erase band, sliding at "
+          f"{report['median_slide_speed_mps']:.3f} m/s")  # fmt: skip
     return 0
 
 

@@ -27,7 +27,22 @@ def test_a_policy_that_never_touches_the_board_reaches_no_mark():
     env.close()
     assert row["steps"] == 5 and not row["success"]
     assert row["left"] == row["marks"] == row["left_never_reached"] > 0 and row["left_reached"] == 0
+    assert row["contact_steps"] == 0 and row["in_band_share"] is None
     summary = cov.summarise(
         [row, {**row, "left_reached": 3, "left_never_reached": row["left"] - 3}]
     )
     assert summary["left_reached"] == 3 and summary["share_reached"] == 3 / (2 * row["left"])
+
+
+def test_the_scripted_expert_wipes_in_the_band_and_clears_the_board():
+    env, expert = cov._env_and_agent(cov.EXPERT, {})
+    try:
+        row = cov.episode_coverage(env, expert, seed=100000)
+    finally:
+        env.close()
+    assert row["success"] and row["left"] == 0
+    assert 0 < row["contact_steps"] < row["steps"]
+    assert row["in_band_share"] > 0.4  # it regulates the push into the 8-13 N band
+    assert 0.05 < row["median_slide_speed_mps"] < 0.5  # sliding, at the expert's stroke speed
+    summary = cov.summarise([row])
+    assert summary["median_contact_share"] == row["contact_steps"] / row["steps"]
