@@ -120,6 +120,7 @@ class DARTPolicy(ShadowedPolicy):
         self.contact_noise = float(contact_noise)
         self.scale = 0.0
         self.contact_scale = 0.0
+        self._sliding: tuple[str, ...] = ()  # the expert's sliding phases, read at reset
         self._rng = np.random.default_rng(0)
         self._contact_rng = np.random.default_rng(0)
 
@@ -129,7 +130,8 @@ class DARTPolicy(ShadowedPolicy):
         self.scale = float(self._rng.uniform(0.0, self.noise)) if self.noise > 0 else 0.0
         self.episode_info = {"noise_scale": self.scale}
         if self.contact_noise > 0:
-            if not self.shadow.sliding_phases():
+            self._sliding = self.shadow.sliding_phases()
+            if not self._sliding:
                 raise ValueError(
                     "contact noise needs an expert that slides along a surface it presses "
                     "(CleanWhiteboard's); this task's expert has no SLIDING_PHASES"
@@ -143,7 +145,7 @@ class DARTPolicy(ShadowedPolicy):
         phase = self.shadow.expert_phase()
         if self.scale > 0.0 and phase in NOISY_PHASES:
             dims, rng, scale = NOISE_DIMS, self._rng, self.scale
-        elif self.contact_scale > 0.0 and phase in self.shadow.sliding_phases():
+        elif self.contact_scale > 0.0 and phase in self._sliding:
             dims, rng, scale = LATERAL_DIMS, self._contact_rng, self.contact_scale
         else:
             return label, EXECUTED_BY["expert"]
