@@ -399,7 +399,7 @@ def _resume_point(out: Path, settings: Mapping[str, Any], seed_start: int) -> tu
     stored = {**SETTING_DEFAULTS, **(meta.info.get("fdvla_gym") or {})}
     seeds = [int(s) for s in meta.episodes["seed"]] if "seed" in meta.episodes else []
     clash = {k: (stored[k], v) for k, v in settings.items() if k in stored and stored[k] != v}
-    if clash:
+    if clash and meta.total_episodes:  # no episode yet (interrupted before one): nothing to mix
         raise DatasetError(
             f"{out} was recorded with other settings "
             + ", ".join(f"{k}={a!r} (requested {b!r})" for k, (a, b) in clash.items())

@@ -273,3 +273,25 @@ def test_collect_records_the_contact_noise_and_refuses_to_mix_it(tmp_path):
     assert 0.0 < float(ds.episodes["contact_noise_scale"][0]) <= 0.2
     with pytest.raises(DatasetError, match="dart_contact_noise"):
         collect("CleanWhiteboard", 2, out, image_size=32, progress=False)
+
+
+def test_a_dataset_interrupted_before_its_first_episode_resumes_with_its_settings(tmp_path):
+    def interrupted(env_id, **kwargs):
+        env = make_env(env_id, **kwargs)
+
+        def step(action):
+            raise KeyboardInterrupt
+
+        env.step = step
+        return env
+
+    out = tmp_path / "cw"
+    with pytest.raises(KeyboardInterrupt):
+        collect("CleanWhiteboard", 1, out, image_size=32, progress=False, contact_noise=0.2,
+                teacher="exact", env_factory=interrupted)  # fmt: skip
+    assert LeRobotV3Dataset(out, load_data=False).total_episodes == 0
+    report = collect("CleanWhiteboard", 1, out, image_size=32, progress=False, contact_noise=0.2,
+                     teacher="exact")  # fmt: skip
+    assert report["episodes_saved"] == 1
+    info = LeRobotV3Dataset(out, load_data=False).info["fdvla_gym"]
+    assert info["dart_contact_noise"] == 0.2 and info["teacher"] == "exact"
