@@ -85,6 +85,8 @@ def _env_and_agent(run: str, overrides: dict[str, Any]) -> tuple[Any, Any]:
     if run == EXPERT:
         env = make_env("CleanWhiteboard", obs_mode="state", force_sensor="ur5e")
         return env, ExpertPolicy(env)
+    if not Path(run).is_dir():
+        raise ValueError(f"--run {run!r}: no such checkpoint or training run (or {EXPERT!r})")
     agent = build_agent(run, **overrides)
     sensor = "ur5e" if "force" in getattr(agent, "requires", ()) else "none"
     env = make_env("CleanWhiteboard", obs_mode="rgb", image_size=agent_image_size(agent),

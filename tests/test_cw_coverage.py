@@ -46,3 +46,11 @@ def test_the_scripted_expert_wipes_in_the_band_and_clears_the_board():
     assert 0.05 < row["median_slide_speed_mps"] < 0.5  # sliding, at the expert's stroke speed
     summary = cov.summarise([row])
     assert summary["median_contact_share"] == row["contact_steps"] / row["steps"]
+
+
+def test_a_missing_run_is_named_as_the_run(tmp_path, capsys):
+    code = cov.main(["--run", str(tmp_path / "nope"), "--episodes", "1",
+                     "--out", str(tmp_path / "out.json")])  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err.startswith("error: --run ") and "nope" in err
+    assert len(err.splitlines()) == 1 and not (tmp_path / "out.json").exists()

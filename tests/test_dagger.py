@@ -11,6 +11,7 @@ from fdvla_gym.data.errors import DatasetError
 from fdvla_gym.data.reader import LeRobotV3Dataset
 from fdvla_gym.train import train_agent
 from fdvla_gym.train.dagger import dagger
+from tests._fakes import StillLearner
 
 
 @pytest.fixture(scope="module")
@@ -67,22 +68,12 @@ def test_an_unknown_learner_or_task_is_refused_before_the_demos_are_copied(setup
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
-class _Still:
-    """A learner that never moves."""
-
-    def reset(self, seed=None):
-        pass
-
-    def act(self, obs):
-        return np.zeros(7, dtype=np.float32)
-
-
 def test_a_round_on_contact_dart_demos_keeps_their_setting(tmp_path):
     from fdvla_gym.train.dagger import _collect_round
 
     demos = tmp_path / "cw"
     collect("CleanWhiteboard", 1, demos, image_size=32, progress=False, contact_noise=0.1)
-    report = _collect_round(_Still(), "CleanWhiteboard", demos, 1, 1, 0.0, progress=False)
+    report = _collect_round(StillLearner(), "CleanWhiteboard", demos, 1, 1, 0.0, progress=False)
     ds = LeRobotV3Dataset(demos, load_data=False)
     assert report["episodes"] == 1 and ds.total_episodes == 2
     assert ds.info["fdvla_gym"]["dart_contact_noise"] == 0.1

@@ -9,7 +9,7 @@ from __future__ import annotations
 import contextlib
 import tempfile
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -318,9 +318,10 @@ def collect(
     out = Path(out)
     if teacher not in spec.TEACHERS:
         raise ValueError(f"unknown teacher {teacher!r}; choose one of {list(spec.TEACHERS)}")
-    _check_writable(out)
     _check_noise(noise)
     _check_noise(contact_noise, "contact_noise")
+    created = not out.exists()
+    _check_writable(out)
     settings = {"env_id": env_id, "appearance": appearance, "force_sensor": force_sensor,
                 "joint_torque": joint_torque, "dart_noise": float(noise), "teacher": teacher,
                 "dart_contact_noise": float(contact_noise)}  # fmt: skip
@@ -344,10 +345,24 @@ def collect(
     policy = (executor(env) if executor
               else DARTPolicy(env, noise, exact=exact, contact_noise=contact_noise)
               if noise or exact or contact_noise else ExpertPolicy(env))  # fmt: skip
-    frames_stepped = _record(env, policy, out, report, needed, attempts, next_seed, extra_info,
-                             record_depth=record_depth, progress=progress,
-                             keep_failures=keep_failures)  # fmt: skip
+    with _removed_if_left_empty(out, created):
+        frames_stepped = _record(env, policy, out, report, needed, attempts, next_seed,
+                                 extra_info, record_depth=record_depth, progress=progress,
+                                 keep_failures=keep_failures)  # fmt: skip
     return _finish_report(report, episodes, frames_stepped, time.perf_counter() - t0)
+
+
+@contextlib.contextmanager
+def _removed_if_left_empty(out: Path, created: bool) -> Iterator[None]:
+    """On an error, remove ``out`` again if this call created it and nothing was written to it
+    (a recording refused before its first frame, e.g. contact noise on a task without sliding
+    phases, leaves no empty dataset folder behind)."""
+    try:
+        yield
+    except BaseException:
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
+        raise
 
 
 def _check_noise(noise: Any, name: str = "noise") -> None:

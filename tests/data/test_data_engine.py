@@ -16,6 +16,7 @@ from fdvla_gym.data.engine import (
 from fdvla_gym.data.errors import DatasetError
 from fdvla_gym.data.reader import LeRobotV3Dataset
 from fdvla_gym.rollout import ExpertPolicy, run_episode
+from tests._fakes import StillLearner
 
 ENV_ID = "fdvla_gym/PressButton-v1"
 
@@ -87,21 +88,10 @@ def test_dart_noise_is_seeded_by_the_episode():
         env.close()
 
 
-class _Still:
-    """A learner that never moves."""
-
-    def reset(self, seed=None):
-        self.calls = 0
-
-    def act(self, obs):
-        self.calls += 1
-        return np.zeros(7, dtype=np.float32)
-
-
 @pytest.mark.parametrize("beta", [0.0, 1.0])
 def test_dagger_executes_the_learner_or_the_expert_and_labels_with_the_expert(beta):
     env = make_env(ENV_ID, obs_mode="state")
-    learner = _Still()
+    learner = StillLearner()
     policy = DAggerPolicy(env, learner, beta=beta)
     steps = []
     try:
@@ -131,7 +121,7 @@ def test_bad_noise_and_beta_are_refused():
     with pytest.raises(ValueError, match="noise"):
         DARTPolicy(None, noise=float("nan"))
     with pytest.raises(ValueError, match="beta"):
-        DAggerPolicy(None, _Still(), beta=1.5)
+        DAggerPolicy(None, StillLearner(), beta=1.5)
 
 
 def test_the_exact_teacher_knows_the_socket_and_labels_like_it():
@@ -262,6 +252,17 @@ def test_contact_noise_needs_an_expert_that_slides():
         env.close()
     with pytest.raises(ValueError, match="contact_noise"):
         DARTPolicy(None, noise=0.1, contact_noise=-1.0)
+
+
+def test_a_refused_contact_noise_leaves_no_folder_but_keeps_one_that_was_there(tmp_path):
+    kwargs = {"image_size": 32, "progress": False, "contact_noise": 0.2}
+    with pytest.raises(ValueError, match="SLIDING_PHASES"):
+        collect(ENV_ID, 1, tmp_path / "new", **kwargs)
+    assert not (tmp_path / "new").exists()
+    (tmp_path / "mine").mkdir()
+    with pytest.raises(ValueError, match="SLIDING_PHASES"):
+        collect(ENV_ID, 1, tmp_path / "mine", **kwargs)
+    assert (tmp_path / "mine").is_dir()  # the user's folder stays
 
 
 def test_collect_records_the_contact_noise_and_refuses_to_mix_it(tmp_path):
