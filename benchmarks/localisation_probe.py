@@ -31,6 +31,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -47,38 +48,71 @@ PART_KEYS: dict[str, tuple[str, str]] = {
     "PressButton": ("button_x", "button_y"),
     "CleanWhiteboard": ("board_x", "board_y"),
 }
+TARGETS = ("part", "nearest_mark")
+
+
+def part_target(part_keys: tuple[str, str]) -> Callable[[Any], np.ndarray | None]:
+    """The target "part": the part's position (xy, m) as the task's params name it."""
+    return lambda task: np.array([task.params[k] for k in part_keys])
+
+
+def nearest_mark(task: Any) -> np.ndarray | None:
+    """The target "nearest_mark" (CleanWhiteboard): the unerased mark nearest the TCP (xy, m),
+    what a revisit of the ink left needs; ``None`` once the board is clean (frame dropped)."""
+    remaining = task.mark_pos[~task.erased, :2]
+    if len(remaining) == 0:
+        return None
+    tcp = task.robot.tcp_pose()[0][:2]
+    return remaining[np.argmin(np.linalg.norm(remaining - tcp, axis=1))]
 
 
 def replay_episode(env: Any, seed: int, actions: np.ndarray, states: np.ndarray,
-                   part_keys: tuple[str, str]) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """Replay one recorded episode: (images (T, 2, H, W, 3) uint8, offsets (T, 2) mm).
+                   target: Callable[[Any], np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Replay one recorded episode: (images (T', 2, H, W, 3) uint8, offsets (T', 2) mm), the
+    frames where ``target(task)`` (xy, m) is defined; offset = target - TCP.
 
     actions: (T, 7) the executed actions; states: (T, S) the recorded ``observation.state``.
     ValueError when the replayed state leaves the recording (not the same env or version)."""
     obs, _ = env.reset(seed=seed)
     task, robot = env.unwrapped.task, env.unwrapped.robot
-    part = np.array([task.params[k] for k in part_keys])
     images, offsets = [], []
     for t, action in enumerate(actions):
         if not np.allclose(obs["state"], states[t], atol=1e-4):
             raise ValueError(f"episode seed {seed}: the replay left the recording at frame {t}")
-        images.append(np.stack([obs["images"]["main"], obs["images"]["wrist"]]))
-        offsets.append((part - robot.tcp_pose()[0][:2]) * 1000.0)
+        xy = target(task)
+        if xy is not None:
+            images.append(np.stack([obs["images"]["main"], obs["images"]["wrist"]]))
+            offsets.append((xy - robot.tcp_pose()[0][:2]) * 1000.0)
         obs, *_ = env.step(action)
-    return np.stack(images), np.asarray(offsets, dtype=np.float32)
+    size = obs["images"]["main"].shape
+    return (np.stack(images) if images else np.zeros((0, 2, *size), np.uint8),
+            np.asarray(offsets, dtype=np.float32).reshape(-1, 2))  # fmt: skip
 
 
-def load_frames(root: str, image_size: int) -> dict[str, Any]:
-    """Every frame of the dataset at ``root`` re-rendered at ``image_size``: "images" (N, 2,
-    H, W, 3) uint8, "offsets" (N, 2) mm, "episode" (N,), "task"."""
+def target_for(task: str, name: str) -> Callable[[Any], np.ndarray | None]:
+    """The probe's target of ``task``: "part" (:data:`PART_KEYS`) or "nearest_mark"."""
+    if name == "nearest_mark" and task == "CleanWhiteboard":
+        return nearest_mark
+    if name == "nearest_mark":
+        raise ValueError(f"--target nearest_mark is CleanWhiteboard's, not {task!r}'s")
+    if name != "part":
+        raise ValueError(f"unknown --target {name!r}; choose one of {list(TARGETS)}")
+    if task not in PART_KEYS:
+        raise ValueError(f"no part position known for task {task!r}; known: {sorted(PART_KEYS)}")
+    return part_target(PART_KEYS[task])
+
+
+def load_frames(root: str, image_size: int, target: str = "part") -> dict[str, Any]:
+    """Every frame of the dataset at ``root`` re-rendered at ``image_size`` (those where the
+    ``target`` is defined): "images" (N, 2, H, W, 3) uint8, "offsets" (N, 2) mm, "episode"
+    (N,), "task"."""
     from fdvla_gym.agent_env import make_env
     from fdvla_gym.data.reader import LeRobotV3Dataset
 
     ds = LeRobotV3Dataset(root)
     meta = ds.info["fdvla_gym"]
     task = meta["task"]
-    if task not in PART_KEYS:
-        raise ValueError(f"no part position known for task {task!r}; known: {sorted(PART_KEYS)}")
+    target_fn = target_for(task, target)
     env = make_env(task, obs_mode="rgb", image_size=image_size, appearance=meta["appearance"],
                    force_sensor=meta["force_sensor"], joint_torque=meta["joint_torque"])  # fmt: skip
     key = "complementary_info.executed_action"
@@ -88,7 +122,7 @@ def load_frames(root: str, image_size: int) -> dict[str, Any]:
     try:
         for ep, seed in enumerate(seeds):
             lo, hi = ds.episode_range(ep)
-            im, off = replay_episode(env, seed, actions[lo:hi], states[lo:hi], PART_KEYS[task])
+            im, off = replay_episode(env, seed, actions[lo:hi], states[lo:hi], target_fn)
             images.append(im)
             offsets.append(off)
             episode.append(np.full(len(off), ep))
@@ -213,6 +247,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--data", help="a demo dataset (LeRobot v3, recorded by collect)")
     p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--target", choices=TARGETS, default="part",
+                   help="what to regress: the part's offset from the TCP, or (CleanWhiteboard) "
+                        "the nearest unerased mark's")  # fmt: skip
     p.add_argument("--agent", default="smolvla")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--steps", type=int, default=10000)  # 3000 left the tower undertrained
@@ -234,12 +271,12 @@ def main(argv: list[str] | None = None) -> int:
 
         torch.set_num_threads(1)
         overrides = parse_overrides(args.set)
-        frames = load_frames(args.data, args.image_size)
+        frames = load_frames(args.data, args.image_size, args.target)
         result = train_probe(frames, args, overrides)
     except (ValueError, KeyError, FileNotFoundError) as exc:
         print(f"localisation_probe: {exc}", file=sys.stderr)
         return 2
-    record = {"name": args.name, "task": frames["task"], "data": args.data,
+    record = {"name": args.name, "task": frames["task"], "target": args.target, "data": args.data,
               "image_size": args.image_size, "agent": args.agent, "overrides": overrides,
               "steps": args.steps, "seed": args.seed, **result}  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)

@@ -50,7 +50,7 @@ def test_a_replay_that_leaves_the_recording_is_refused(demos):
     env = make_env("InsertPlug", obs_mode="rgb", image_size=32)
     with pytest.raises(ValueError, match="left the recording"):
         lp.replay_episode(
-            env, 0, actions, ds.column("observation.state")[lo:hi], lp.PART_KEYS["InsertPlug"]
+            env, 0, actions, ds.column("observation.state")[lo:hi], lp.target_for("InsertPlug", "part")
         )
     env.close()
 
@@ -84,3 +84,27 @@ def test_more_held_out_episodes_than_the_dataset_has_is_a_clear_error(demos):
                               batch_size=2, lr=1e-3)  # fmt: skip
     with pytest.raises(ValueError, match="--test-episodes must be 1..1 for a dataset of 2"):
         lp.train_probe(frames, args, {})
+
+
+def test_nearest_mark_follows_the_ink_left_and_is_undefined_on_a_clean_board(tmp_path):
+    cw = tmp_path / "cw"
+    collect("CleanWhiteboard", 1, cw, image_size=32, progress=False)
+    frames = lp.load_frames(str(cw), 32, "nearest_mark")
+    from fdvla_gym.data.reader import LeRobotV3Dataset
+
+    ds = LeRobotV3Dataset(cw)
+    assert len(frames["offsets"]) == ds.total_frames  # the episode ends on the last mark
+    env = make_env("CleanWhiteboard", obs_mode="state")
+    env.reset(seed=0)
+    task = env.unwrapped.task
+    tcp = task.robot.tcp_pose()[0][:2]
+    marks = task.mark_pos[:, :2]
+    nearest = marks[np.argmin(np.linalg.norm(marks - tcp, axis=1))]
+    task.erased[:] = True
+    assert lp.nearest_mark(task) is None  # a clean board: no target, the frame is dropped
+    env.close()
+    np.testing.assert_allclose(frames["offsets"][0], (nearest - tcp) * 1000, atol=1e-3)
+    # the expert wipes over the marks: the nearest one left is near the felt at the end
+    assert np.linalg.norm(frames["offsets"][-1]) < 60.0 < np.linalg.norm(frames["offsets"][0])
+    with pytest.raises(ValueError, match="CleanWhiteboard's"):
+        lp.target_for("InsertPlug", "nearest_mark")
