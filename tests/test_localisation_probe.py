@@ -50,7 +50,11 @@ def test_a_replay_that_leaves_the_recording_is_refused(demos):
     env = make_env("InsertPlug", obs_mode="rgb", image_size=32)
     with pytest.raises(ValueError, match="left the recording"):
         lp.replay_episode(
-            env, 0, actions, ds.column("observation.state")[lo:hi], lp.target_for("InsertPlug", "part")
+            env,
+            0,
+            actions,
+            ds.column("observation.state")[lo:hi],
+            lp.target_for("InsertPlug", "part"),
         )
     env.close()
 
