@@ -7,7 +7,8 @@ Rolls the policy out (with the UR5e sensor when it reads force) on the evaluatio
 episode, splits the marks still on the board at the end into those the eraser's footprint
 covered at some step while touching the board (> 1 N: reached, but not rubbed in the force band
 for the wipe distance a mark needs) and those it never covered (never reached: the lane plan,
-or where the policy thinks the marks are). ``partly_wiped``: left marks with some wipe distance.
+or where the policy thinks the marks are; how far beside the felt's closest pass in contact, across
+the stroke or along it). ``partly_wiped``: left marks with some wipe distance.
 Where the steps go: ``contact_steps`` (the felt on the board), ``in_band_share`` (of those, the
 normal force inside the erase band) and ``median_slide_speed_mps`` (the TCP's lateral speed
 while touching). ``--run scripted`` rolls the scripted force expert out on the same seeds, the
@@ -28,8 +29,23 @@ CONTACT_N = 1.0  # normal force above which the eraser touches the board
 EXPERT = "scripted"  # --run: the scripted force expert instead of a checkpoint
 
 
+def footprint_gaps(task: Any) -> np.ndarray:
+    """(N_MARKS, 2) m: how far each mark centre lies outside the felt face, across the stroke
+    (the felt's 80 mm side: world y, a lane spacing) and along it (its 50 mm side: world x, a
+    stroke's end); (0, 0) under the felt. The geometry of ``task.footprint_mask``."""
+    from fdvla_gym.envs.tasks.clean_whiteboard import ERASER_HALF
+
+    tcp, quat = task.robot.tcp_pose()
+    rot = task.sim.quat_to_matrix(quat)
+    d = task.mark_pos - np.array([0.0, 0.0, task.board_deflection]) - tcp
+    local = np.abs(np.stack([d @ rot[:, 0], d @ rot[:, 1]], axis=1))
+    return np.maximum(local - np.asarray(ERASER_HALF), 0.0)
+
+
 def episode_coverage(env: Any, agent: Any, seed: int, max_steps: int = 300) -> dict[str, Any]:
-    """One rollout: success, steps and the left marks split by whether they were reached."""
+    """One rollout: success, steps and the left marks split by whether they were reached; for
+    the never reached ones the felt's closest pass in contact (``miss_across_mm`` /
+    ``miss_along_mm``: the gap across / along the stroke at the pass with the smallest gap)."""
     from fdvla_gym.envs.tasks.clean_whiteboard import ERASE_FORCE_RANGE
     from fdvla_gym.rollout import seed_episode
     from fdvla_gym.spec import CONTROL_HZ
@@ -39,6 +55,7 @@ def episode_coverage(env: Any, agent: Any, seed: int, max_steps: int = 300) -> d
     agent.reset(seed=seed)
     task = env.unwrapped.task
     covered = np.zeros(len(task.erased), dtype=bool)
+    closest = np.full((len(task.erased), 2), np.inf)  # the gaps of the closest pass in contact
     steps, done, in_band, speeds = 0, False, 0, []
     while steps < max_steps and not done:
         before = task.robot.tcp_pose()[0][:2].copy()
@@ -47,9 +64,13 @@ def episode_coverage(env: Any, agent: Any, seed: int, max_steps: int = 300) -> d
         force = task.contact_normal_force()
         if force > CONTACT_N:
             covered |= task.footprint_mask()
+            gaps = footprint_gaps(task)
+            nearer = np.linalg.norm(gaps, axis=1) < np.linalg.norm(closest, axis=1)
+            closest[nearer] = gaps[nearer]
             in_band += ERASE_FORCE_RANGE[0] <= force <= ERASE_FORCE_RANGE[1]
             speeds.append(float(np.linalg.norm(task.robot.tcp_pose()[0][:2] - before)) * CONTROL_HZ)
     left = ~task.erased
+    missed = closest[left & ~covered] * 1000.0
     return {"seed": seed, "success": bool(task.is_success()), "steps": steps,
             "marks": int(left.size), "left": int(left.sum()),
             "left_reached": int((left & covered).sum()),
@@ -57,7 +78,18 @@ def episode_coverage(env: Any, agent: Any, seed: int, max_steps: int = 300) -> d
             "partly_wiped": int((left & (task.wiped_m > 0)).sum()),
             "contact_steps": len(speeds),
             "in_band_share": in_band / len(speeds) if speeds else None,
-            "median_slide_speed_mps": float(np.median(speeds)) if speeds else None}  # fmt: skip
+            "median_slide_speed_mps": float(np.median(speeds)) if speeds else None,
+            "miss_across_mm": _finite_or_none(missed[:, 0]),
+            "miss_along_mm": _finite_or_none(missed[:, 1])}  # fmt: skip
+
+
+def _finite_or_none(values: np.ndarray) -> list[float | None]:
+    """JSON-safe: ``None`` for a mark the felt never passed in contact (no gap measured)."""
+    return [float(v) if np.isfinite(v) else None for v in values]
+
+
+def _gaps(rows: list[dict[str, Any]], key: str) -> np.ndarray:
+    return np.array([np.inf if g is None else g for r in rows for g in r.get(key, [])])
 
 
 def _median(values: list[float]) -> float | None:
@@ -68,13 +100,20 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     left = sum(r["left"] for r in rows)
     reached = sum(r["left_reached"] for r in rows)
     touching = [r for r in rows if r.get("contact_steps")]
+    across, along = _gaps(rows, "miss_across_mm"), _gaps(rows, "miss_along_mm")
+    gap = np.hypot(across, along)  # inf: never touched the board at all
+    median_gap = float(np.median(gap)) if len(gap) else None
     return {"episodes": len(rows), "successes": sum(r["success"] for r in rows),
             "marks_left": left, "left_reached": reached, "left_never_reached": left - reached,
             "share_reached": reached / left if left else None,
             "median_steps": _median([r["steps"] for r in rows]),
             "median_contact_share": _median([r["contact_steps"] / r["steps"] for r in touching]),
             "median_in_band_share": _median([r["in_band_share"] for r in touching]),
-            "median_slide_speed_mps": _median([r["median_slide_speed_mps"] for r in touching])}  # fmt: skip
+            "median_slide_speed_mps": _median([r["median_slide_speed_mps"] for r in touching]),
+            "never_reached_median_gap_mm": median_gap if np.isfinite(median_gap or 0) else None,
+            "never_reached_within_10mm": int((gap <= 10).sum()),
+            "never_reached_within_30mm": int((gap <= 30).sum()),
+            "never_reached_mostly_across": int((across > along).sum())}  # fmt: skip
 
 
 def _env_and_agent(run: str, overrides: dict[str, Any]) -> tuple[Any, Any]:
@@ -124,7 +163,11 @@ def main(argv: list[str] | None = None) -> int:
           f"contact, {report['left_never_reached']} never reached; median {report['median_steps']} "
           f"steps, {report['median_contact_share']:.0%} of them touching, "
           f"{report['median_in_band_share']:.0%} of those in the erase band, sliding at "
-          f"{report['median_slide_speed_mps']:.3f} m/s")  # fmt: skip
+          f"{report['median_slide_speed_mps']:.3f} m/s; the never reached ones a median "
+          f"{report['never_reached_median_gap_mm']} mm beside the felt's closest pass, "
+          f"{report['never_reached_within_10mm']} within 10 mm, "
+          f"{report['never_reached_mostly_across']} of them off across the stroke (a lane) "
+          f"rather than along it (a stroke's end)")  # fmt: skip
     return 0
 
 

@@ -1,5 +1,7 @@
 """benchmarks/cw_coverage.py: left marks are split into reached and never reached."""
 
+import numpy as np
+
 from tests._scripts import load_script
 
 cov = load_script("benchmarks/cw_coverage.py")
@@ -32,6 +34,31 @@ def test_a_policy_that_never_touches_the_board_reaches_no_mark():
         [row, {**row, "left_reached": 3, "left_never_reached": row["left"] - 3}]
     )
     assert summary["left_reached"] == 3 and summary["share_reached"] == 3 / (2 * row["left"])
+    # it never touched the board: no pass, no gap measured for the marks it missed
+    assert row["miss_across_mm"] == [None] * row["left"]
+    assert summary["never_reached_median_gap_mm"] is None
+    assert summary["never_reached_within_30mm"] == 0
+
+
+def test_the_gaps_say_how_far_beside_the_felt_and_in_which_direction():
+    from fdvla_gym.agent_env import make_env
+
+    env = make_env("CleanWhiteboard", obs_mode="state")
+    env.reset(seed=100000)
+    task = env.unwrapped.task
+    tcp = task.robot.tcp_pose()[0]
+    task.mark_pos[0] = tcp + [0.0, 0.0, -0.05]  # under the felt
+    task.mark_pos[1] = tcp + [0.0, 0.05, -0.05]  # 50 mm across the stroke: 10 mm beyond 40
+    task.mark_pos[2] = tcp + [0.035, 0.0, -0.05]  # 35 mm along it: 10 mm beyond 25
+    gaps = cov.footprint_gaps(task) * 1000
+    env.close()
+    np.testing.assert_allclose(gaps[0], [0, 0], atol=1e-6)
+    np.testing.assert_allclose(gaps[1], [10, 0], atol=0.5)
+    np.testing.assert_allclose(gaps[2], [0, 10], atol=0.5)
+    rows = [{"left": 2, "left_reached": 0, "steps": 1, "success": False,
+             "miss_across_mm": [10.0, None], "miss_along_mm": [0.0, None]}]  # fmt: skip
+    summary = cov.summarise(rows)
+    assert summary["never_reached_within_10mm"] == 1 and summary["never_reached_mostly_across"] == 1
 
 
 def test_the_scripted_expert_wipes_in_the_band_and_clears_the_board():
