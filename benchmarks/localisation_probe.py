@@ -17,7 +17,10 @@ env is deterministic, the replay is checked against the recorded states) and ren
 (:class:`~fdvla_gym.agents.vla.backbone.VLMBackbone` at the ``cpu`` preset of ``--agent``, with
 the ``--set`` config overrides), then one learned query attending over the image tokens and a
 linear read-out; AdamW, ``--steps`` x ``--batch-size``, DrQ's random shift when
-``random_shift_px`` is set (training only). Writes ``--out/<name>.json`` and prints one line:
+``random_shift_px`` is set (training only). ``--tower-from RUN`` probes a trained policy's
+tower instead, frozen (only the query and the read-out learn): does that policy see it?
+``--target nearest_mark`` (CleanWhiteboard) regresses the offset of the unerased mark nearest
+the TCP instead of the board's: can the tower find the ink left? Writes ``--out/<name>.json`` and prints one line:
 the held-out error (mm, the distance between predicted and true offset) as RMSE on the "near"
 frames (the part within :data:`NEAR_MM` of the TCP: the end of the approach and all contact,
 where millimetres decide) and the "far" ones (the approach), each beside its floor (predicting
@@ -132,8 +135,12 @@ def load_frames(root: str, image_size: int, target: str = "part") -> dict[str, A
             "episode": np.concatenate(episode), "task": task}  # fmt: skip
 
 
-def build_probe(agent: str, image_size: int, overrides: dict[str, Any]) -> Any:
-    """The agent's vision tower + connector, one learned query, a linear (x, y) read-out."""
+def build_probe(agent: str, image_size: int, overrides: dict[str, Any],
+                tower_from: str | None = None) -> Any:  # fmt: skip
+    """The agent's vision tower + connector, one learned query, a linear (x, y) read-out.
+
+    ``tower_from``: a trained VLA agent's checkpoint or training run: its tower, frozen (only
+    the query and the read-out learn), so the probe asks what that policy's tower sees."""
     import torch
     from torch import nn
 
@@ -141,13 +148,24 @@ def build_probe(agent: str, image_size: int, overrides: dict[str, Any]) -> Any:
     from fdvla_gym.agents.vla.config import VLAConfig, make_config
     from fdvla_gym.train.presets import train_preset
 
-    kw = {**VLAConfig.for_train_preset(train_preset("cpu")), "image_size": image_size}
-    cfg = make_config(agent, **{**kw, **overrides})
+    if tower_from is not None:
+        from fdvla_gym.agent_env import build_agent
+
+        trained = build_agent(tower_from)
+        if not hasattr(trained, "model") or trained.config.image_size != image_size:
+            raise ValueError(f"--tower-from {tower_from}: not a VLA agent trained at "
+                             f"--image-size {image_size}")  # fmt: skip
+        backbone, cfg = trained.model.backbone, trained.config
+        backbone.requires_grad_(False)
+    else:
+        kw = {**VLAConfig.for_train_preset(train_preset("cpu")), "image_size": image_size}
+        cfg = make_config(agent, **{**kw, **overrides})
+        backbone = VLMBackbone(cfg)
 
     class Probe(nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            self.backbone = VLMBackbone(cfg)
+            self.backbone = backbone
             d = cfg.vlm_hidden
             self.query = nn.Parameter(torch.randn(1, 1, d) * 0.02)
             self.pool = nn.MultiheadAttention(d, num_heads=1, batch_first=True)
@@ -178,7 +196,9 @@ def train_probe(
     from fdvla_gym.agents.vla.policy import random_shift
 
     torch.manual_seed(args.seed)
-    model, cfg = build_probe(args.agent, args.image_size, overrides)
+    model, cfg = build_probe(
+        args.agent, args.image_size, overrides, getattr(args, "tower_from", None)
+    )
     n_ep = int(frames["episode"].max()) + 1
     if not 1 <= args.test_episodes < n_ep:
         raise ValueError(f"--test-episodes must be 1..{n_ep - 1} for a dataset of {n_ep} "
@@ -187,7 +207,8 @@ def train_probe(
     x_tr, y_tr = frames["images"][~test], frames["offsets"][~test]
     mean, std = y_tr.mean(0), y_tr.std(0) + 1e-6
     y_norm = torch.from_numpy((y_tr - mean) / std)
-    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(trainable, lr=args.lr, weight_decay=1e-4)
     rng = np.random.default_rng(args.seed)
     start = time.process_time()
     for _ in range(args.steps):
@@ -222,6 +243,7 @@ def train_probe(
         "test_frames": int(test.sum()),
         "samples_per_s": args.steps * args.batch_size / train_s,
         "parameters": sum(p.numel() for p in model.parameters()),
+        "trainable_parameters": sum(p.numel() for p in trainable),
     }
 
 
@@ -231,12 +253,15 @@ def _rms(x: np.ndarray) -> float:
 
 def table(folder: Path) -> str:
     rows = [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))]
-    lines = ["| name | task | image | overrides | steps | near RMSE mm (floor) | "
+    lines = ["| name | task | target | image | tower / overrides | steps | near RMSE mm (floor) | "
              "far RMSE mm (floor) | median mm | samples/s |",
-             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in sorted(rows, key=lambda r: (r["task"], r["image_size"], r["name"])):
         sets = ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or "–"
-        lines.append(f"| {r['name']} | {r['task']} | {r['image_size']} | {sets} | {r['steps']} | "
+        if r.get("tower_from"):
+            sets = f"frozen tower of {Path(r['tower_from']).name}"
+        lines.append(f"| {r['name']} | {r['task']} | {r.get('target', 'part')} | "
+                     f"{r['image_size']} | {sets} | {r['steps']} | "
                      f"{r['near_rmse_mm']:.1f} ({r['near_floor_rmse_mm']:.1f}) | "
                      f"{r['far_rmse_mm']:.1f} ({r['far_floor_rmse_mm']:.1f}) | "
                      f"{r['median_mm']:.1f} | {r['samples_per_s']:.0f} |")  # fmt: skip
@@ -252,6 +277,7 @@ def main(argv: list[str] | None = None) -> int:
                         "the nearest unerased mark's")  # fmt: skip
     p.add_argument("--agent", default="smolvla")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--tower-from", help="a trained VLA agent's run: probe its tower, frozen")
     p.add_argument("--steps", type=int, default=10000)  # 3000 left the tower undertrained
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=3e-4)
@@ -278,6 +304,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     record = {"name": args.name, "task": frames["task"], "target": args.target, "data": args.data,
               "image_size": args.image_size, "agent": args.agent, "overrides": overrides,
+              "tower_from": args.tower_from,
               "steps": args.steps, "seed": args.seed, **result}  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"{args.name}.json").write_text(json.dumps(record, indent=2))

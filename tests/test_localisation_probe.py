@@ -79,7 +79,7 @@ def test_probe_trains_and_reports_held_out_errors(demos, tmp_path):
             }
         )
     )
-    assert "| r | InsertPlug | 32 | – | 3 |" in lp.table(tmp_path)
+    assert "| r | InsertPlug | part | 32 | – | 3 |" in lp.table(tmp_path)
 
 
 def test_more_held_out_episodes_than_the_dataset_has_is_a_clear_error(demos):
@@ -112,3 +112,27 @@ def test_nearest_mark_follows_the_ink_left_and_is_undefined_on_a_clean_board(tmp
     assert np.linalg.norm(frames["offsets"][-1]) < 60.0 < np.linalg.norm(frames["offsets"][0])
     with pytest.raises(ValueError, match="CleanWhiteboard's"):
         lp.target_for("InsertPlug", "nearest_mark")
+
+
+def test_a_trained_towers_probe_learns_only_the_read_out(demos, tmp_path):
+    import torch
+
+    from fdvla_gym.agent_env import build_agent
+    from fdvla_gym.train import train_agent
+
+    run = tmp_path / "run"
+    train_agent("smolvla", demos, preset="smoke", out_dir=run, progress=False)
+    model, _ = lp.build_probe("smolvla", 32, {}, str(run))
+    trained = build_agent(str(run)).model.backbone.state_dict()
+    for k, v in model.backbone.state_dict().items():  # the policy's tower, as trained
+        torch.testing.assert_close(v, trained[k])
+    assert not any(p.requires_grad for p in model.backbone.parameters())
+    head = [model.query, *model.pool.parameters(), *model.head.parameters()]
+    assert all(p.requires_grad for p in head)
+    frames = lp.load_frames(str(demos), 32)
+    args = argparse.Namespace(seed=0, agent="smolvla", image_size=32, test_episodes=1, steps=3,
+                              batch_size=4, lr=1e-2, tower_from=str(run))  # fmt: skip
+    out = lp.train_probe(frames, args, {})
+    assert out["trainable_parameters"] == sum(p.numel() for p in head) < out["parameters"]
+    with pytest.raises(ValueError, match="image-size 40"):
+        lp.build_probe("smolvla", 40, {}, str(run))
