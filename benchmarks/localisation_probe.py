@@ -20,7 +20,8 @@ linear read-out; AdamW, ``--steps`` x ``--batch-size``, DrQ's random shift when
 ``random_shift_px`` is set (training only). ``--tower-from RUN`` probes a trained policy's
 tower instead, frozen (only the query and the read-out learn): does that policy see it?
 ``--target nearest_mark`` (CleanWhiteboard) regresses the offset of the unerased mark nearest
-the TCP instead of the board's: can the tower find the ink left? Writes ``--out/<name>.json`` and prints one line:
+the TCP instead of the board's: can the tower find the ink left? ``--target ink_centroid``: the
+mean position of the unerased marks (where the ink left lies as a whole). Writes ``--out/<name>.json`` and prints one line:
 the held-out error (mm, the distance between predicted and true offset) as RMSE on the "near"
 frames (the part within :data:`NEAR_MM` of the TCP: the end of the approach and all contact,
 where millimetres decide) and the "far" ones (the approach), each beside its floor (predicting
@@ -51,7 +52,7 @@ PART_KEYS: dict[str, tuple[str, str]] = {
     "PressButton": ("button_x", "button_y"),
     "CleanWhiteboard": ("board_x", "board_y"),
 }
-TARGETS = ("part", "nearest_mark")
+TARGETS = ("part", "nearest_mark", "ink_centroid")
 
 
 def part_target(part_keys: tuple[str, str]) -> Callable[[Any], np.ndarray | None]:
@@ -67,6 +68,13 @@ def nearest_mark(task: Any) -> np.ndarray | None:
         return None
     tcp = task.robot.tcp_pose()[0][:2]
     return remaining[np.argmin(np.linalg.norm(remaining - tcp, axis=1))]
+
+
+def ink_centroid(task: Any) -> np.ndarray | None:
+    """The target "ink_centroid" (CleanWhiteboard): the mean position of the unerased marks
+    (xy, m), where the ink left lies as a whole (the route's scale); ``None`` once clean."""
+    remaining = task.mark_pos[~task.erased, :2]
+    return remaining.mean(axis=0) if len(remaining) else None
 
 
 def replay_episode(env: Any, seed: int, actions: np.ndarray, states: np.ndarray,
@@ -93,11 +101,13 @@ def replay_episode(env: Any, seed: int, actions: np.ndarray, states: np.ndarray,
 
 
 def target_for(task: str, name: str) -> Callable[[Any], np.ndarray | None]:
-    """The probe's target of ``task``: "part" (:data:`PART_KEYS`) or "nearest_mark"."""
-    if name == "nearest_mark" and task == "CleanWhiteboard":
-        return nearest_mark
-    if name == "nearest_mark":
-        raise ValueError(f"--target nearest_mark is CleanWhiteboard's, not {task!r}'s")
+    """The probe's target of ``task``: "part" (:data:`PART_KEYS`), "nearest_mark" or
+    "ink_centroid" (CleanWhiteboard)."""
+    ink = {"nearest_mark": nearest_mark, "ink_centroid": ink_centroid}
+    if name in ink and task == "CleanWhiteboard":
+        return ink[name]
+    if name in ink:
+        raise ValueError(f"--target {name} is CleanWhiteboard's, not {task!r}'s")
     if name != "part":
         raise ValueError(f"unknown --target {name!r}; choose one of {list(TARGETS)}")
     if task not in PART_KEYS:
@@ -274,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--target", choices=TARGETS, default="part",
                    help="what to regress: the part's offset from the TCP, or (CleanWhiteboard) "
-                        "the nearest unerased mark's")  # fmt: skip
+                        "the nearest unerased mark's, or the unerased marks' mean's")  # fmt: skip
     p.add_argument("--agent", default="smolvla")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--tower-from", help="a trained VLA agent's run: probe its tower, frozen")
