@@ -98,6 +98,16 @@ APPEARANCE_MODES: tuple[str, ...] = ("default", "novel_background", "visual_pert
 
 # Dataset feature keys (LeRobot naming).
 IMAGE_FEATURES: tuple[str, ...] = tuple(f"observation.images.{c}" for c in CAMERA_NAMES)
+# a camera's first image of the episode, as a training sample and a policy input name it
+# (``observation.images.<cam>@start``; not a recorded feature: the episode's frame 0)
+START_VIEW_SUFFIX = "@start"
+
+
+def start_view(camera: str) -> str:
+    """The view name of ``camera``'s first image of the episode."""
+    return camera + START_VIEW_SUFFIX
+
+
 STATE_FEATURE = "observation.state"
 FORCE_FEATURE = "observation.force"
 FORCE_TRUE_FEATURE = "observation.force_true"

@@ -97,10 +97,12 @@ class DataRequest:
     """What an imitation agent's training samples must hold: ``chunk_size`` actions,
     ``n_obs_steps`` observation steps, the point cloud, the force window; and how often an
     epoch reads each keyframe (:func:`fdvla_gym.train.data_order.keyframes`, 1: as often as
-    any frame)."""
+    any frame); the cameras whose first image of the episode each sample carries too
+    (``observation.images.<cam>@start``)."""
 
     chunk_size: int
     n_obs_steps: int = 1
     point_cloud: bool = False
     force: bool = False
     keyframe_repeat: int = 1
+    start_frame_cameras: tuple[str, ...] = ()

@@ -382,6 +382,12 @@ def load_stats(root: str | Path) -> Stats:
 # ----------------------------------------------------------------------------- torch
 
 
+def _chw_unit(image: np.ndarray) -> torch.Tensor:
+    """(H, W, 3) uint8 -> (3, H, W) float32 in [0, 1] (numpy ops: see ``__getitem__``)."""
+    x = np.ascontiguousarray(image.transpose(2, 0, 1), dtype=np.float32)
+    return torch.from_numpy(np.divide(x, 255.0, out=x))
+
+
 def _hw(image_size: int | Sequence[int] | None) -> tuple[int, int] | None:
     if image_size is None:
         return None
@@ -402,6 +408,8 @@ class DemoDataset(torch.utils.data.Dataset):
         "observation.force_true"    (window, 6)   only with include_force_true=True
         "observation.point_cloud"   (N_points, 3) only with include_point_cloud=True
                                     ((T, N_points, 3) if n_obs_steps > 1, like the state)
+        "observation.images.<cam>@start" (3, H, W) the episode's first image of ``<cam>``, for
+                                    each of ``start_frame_cameras``
         "observation_is_pad"        (T,) bool     only if n_obs_steps > 1: True where the history
                                                   repeats frame 0 before the episode start
         "action"                    (chunk_size, ACTION_DIM): actions f .. f+chunk_size-1, the
@@ -426,6 +434,7 @@ class DemoDataset(torch.utils.data.Dataset):
         include_point_cloud: bool = False,
         *,
         include_force_true: bool = False,
+        start_frame_cameras: Sequence[str] = (),
         preload_images: bool | None = None,
         preload_max_bytes: int = 1 << 30,
         cache_size: int = 2048,
@@ -442,6 +451,10 @@ class DemoDataset(torch.utils.data.Dataset):
         self.tasks = self.meta.tasks
         self.episode_indices = self._check_episodes(episodes)
         self.image_keys = [f"observation.images.{c}" for c in camera_names]
+        unknown = sorted(set(start_frame_cameras) - set(camera_names))
+        if unknown:
+            raise ValueError(f"start_frame_cameras {unknown} are not among {list(camera_names)}")
+        self.start_keys = [f"observation.images.{c}" for c in start_frame_cameras]
         self.array_keys = self._check_features(include_point_cloud, include_force_true)
         sel = self._select_frames(self.episode_indices)
         self._arrays = {
@@ -600,6 +613,8 @@ class DemoDataset(torch.utils.data.Dataset):
             x = np.ascontiguousarray(imgs.transpose(0, 3, 1, 2), dtype=np.float32)
             np.divide(x, 255.0, out=x)
             out[key] = torch.from_numpy(x if t > 1 else x[0])
+        for key in self.start_keys:
+            out[spec.start_view(key)] = _chw_unit(self._image(key, s))
         for key, arr in self._arrays.items():
             v = torch.from_numpy(arr[hist])
             out[key] = v if t > 1 else v[0]

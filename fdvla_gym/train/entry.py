@@ -101,7 +101,8 @@ def train_agent(
     check_trainable(agent_name, agent)
     request = agent.data_request()
     dataset = DemoDataset(data_dir, chunk_size=request.chunk_size, n_obs_steps=request.n_obs_steps,
-                          episodes=episodes, include_point_cloud=request.point_cloud)  # fmt: skip
+                          episodes=episodes, include_point_cloud=request.point_cloud,
+                          start_frame_cameras=request.start_frame_cameras)  # fmt: skip
     _check_dataset_has_force(agent, dataset, data_dir)
     agent.set_stats(dataset.stats)
     for key in ("batch_size", "save_every", "log_every", "keep_last", "keep_every"):

@@ -126,3 +126,40 @@ def test_conv_stem_output_grid_and_bad_settings():
         VLAConfig(agent="smolvla", vision_stem="conv", patch_size=6, image_size=36)
     with pytest.raises(ValueError, match="random_shift_px"):
         VLAConfig(agent="smolvla", random_shift_px=-1)
+
+
+def test_the_start_view_is_the_first_observation_of_the_episode_until_reset(tmp_path):
+    from fdvla_gym.spec import example_observation
+
+    torch.manual_seed(0)
+    agent = agents.make("smolvla", preset="tiny", stats=STATS, chunk_size=8, image_size=32,
+                        start_frame_cameras=["main"])  # fmt: skip
+    assert agent.config.image_views == ("main", "wrist", "main@start")
+    first, later = example_observation(32, seed=1), example_observation(32, seed=2)
+    images = agent.obs_inputs(first)["images"]  # (1, 3 views, 3, S, S)
+    assert images.shape[1] == 3
+    torch.testing.assert_close(images[:, 2], images[:, 0])  # at the start: the same picture
+    images = agent.obs_inputs(later)["images"]
+    torch.testing.assert_close(images[:, 2], agent.obs_inputs(first)["images"][:, 0])
+    assert not torch.equal(images[:, 2], images[:, 0])  # the start stays, the main view moves
+    agent.reset(seed=0)
+    images = agent.obs_inputs(later)["images"]
+    torch.testing.assert_close(images[:, 2], images[:, 0])  # a new episode, a new start
+    agent.act(later)  # the model takes the extra view's tokens
+    agent.save(tmp_path / "ckpt")
+    assert agents.load(tmp_path / "ckpt").config.start_frame_cameras == ("main",)
+    with pytest.raises(ValueError, match="start_frame_cameras names \\['top'\\]"):
+        VLAConfig(agent="smolvla", start_frame_cameras=("top",))
+
+
+def test_training_reads_the_start_view_from_the_batch():
+    torch.manual_seed(0)
+    agent = agents.make("smolvla", preset="tiny", stats=STATS, chunk_size=8, image_size=32,
+                        start_frame_cameras=["main"])  # fmt: skip
+    batch = _batch()
+    with pytest.raises(KeyError, match="main@start"):
+        agent.prepare_batch(batch)
+    batch["observation.images.main@start"] = torch.zeros_like(batch["observation.images.main"])
+    images = agent.prepare_batch(batch)["images"]
+    torch.testing.assert_close(images[:, 2], torch.full_like(images[:, 2], -1.0))
+    assert torch.isfinite(agent.compute_loss(batch)["loss"])

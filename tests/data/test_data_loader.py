@@ -50,6 +50,19 @@ def test_sample_shapes_and_values(dataset):
     assert isinstance(ds.stats["action"]["mean"], np.ndarray)
 
 
+def test_a_start_view_is_its_episodes_first_image(dataset):
+    root, episodes = dataset
+    ds = DemoDataset(root, chunk_size=2, start_frame_cameras=("main",), episodes=[2, 1])
+    for i in range(len(ds)):
+        s = ds[i]
+        first = episodes[int(s["episode_index"])][0]["observation.images.main"]
+        np.testing.assert_allclose(s["observation.images.main@start"].numpy(),
+                                   first.transpose(2, 0, 1) / 255.0, rtol=0, atol=1e-7)  # fmt: skip
+    assert "observation.images.wrist@start" not in ds[0]
+    with pytest.raises(ValueError, match="start_frame_cameras \\['top'\\]"):
+        DemoDataset(root, start_frame_cameras=("top",))
+
+
 @pytest.mark.parametrize("chunk", [1, 3, 8, 12])
 def test_action_chunks_and_padding_at_episode_ends(dataset, chunk):
     root, episodes = dataset

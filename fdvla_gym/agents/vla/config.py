@@ -37,7 +37,14 @@ from fdvla_gym.agents.config import (
     TrainPreset,
     canonical_preset,
 )
-from fdvla_gym.spec import ACTION_DIM, CAMERA_NAMES, DEFAULT_FORCE_WINDOW, STATE_DIM, STATE_NAMES
+from fdvla_gym.spec import (
+    ACTION_DIM,
+    CAMERA_NAMES,
+    DEFAULT_FORCE_WINDOW,
+    STATE_DIM,
+    STATE_NAMES,
+    start_view,
+)
 
 FAMILIES = ("smolvla", "pi0")
 FORCE_MODES = ("none", "raw", "distilled", "force_query")
@@ -322,6 +329,10 @@ class VLAConfig:
     # the cameras the shift applies to (None: every camera). A shift of the wrist camera moves
     # the part against the gripper, which stays put in that view: label noise for a millimetre fit
     random_shift_cameras: tuple[str, ...] | None = None
+    # the cameras whose first image of the episode the policy sees beside the current ones (as
+    # one more image, ``<cam>@start``): the scene before the arm occludes it, e.g.
+    # CleanWhiteboard's marks behind the arm once it wipes. () : the current images only
+    start_frame_cameras: tuple[str, ...] = ()
     # training only: an epoch reads each keyframe of the demos (the frames where the expert's
     # action jumps, e.g. PressButton's lift once the latch gives: 2 of ~75 frames) this many
     # times (fdvla_gym.train.data_order.keyframes; Wen et al. 2021). 1: every frame once
@@ -397,6 +408,7 @@ class VLAConfig:
         self.cameras = tuple(self.cameras)
         if self.random_shift_cameras is not None:
             self.random_shift_cameras = tuple(self.random_shift_cameras)
+        self.start_frame_cameras = tuple(self.start_frame_cameras)
         self._check_choices()
         if self.freeze_vlm is None:
             self.freeze_vlm = bool(self.pretrained_path) or self.preset == "paper"
@@ -445,11 +457,12 @@ class VLAConfig:
             raise ValueError(
                 f"keyframe_repeat must be an integer >= 1, got {self.keyframe_repeat!r}"
             )
-        unknown = sorted(set(self.random_shift_cameras or ()) - set(self.cameras))
-        if unknown:
-            raise ValueError(
-                f"random_shift_cameras names {unknown}, not among the cameras {list(self.cameras)}"
-            )
+        for name in ("random_shift_cameras", "start_frame_cameras"):
+            unknown = sorted(set(getattr(self, name) or ()) - set(self.cameras))
+            if unknown:
+                raise ValueError(
+                    f"{name} names {unknown}, not among the cameras {list(self.cameras)}"
+                )
 
     def _resolve_pretrained_arch(self) -> None:
         """Fill the architecture from the pretrained checkpoint's ``config.json``."""
@@ -592,8 +605,14 @@ class VLAConfig:
         return (self.image_size // self.patch_size) ** 2 // self.scale_factor**2
 
     @property
+    def image_views(self) -> tuple[str, ...]:
+        """The images the model sees, in token order: ``cameras``, then ``<cam>@start`` for
+        each of ``start_frame_cameras`` (the batch key ``observation.images.<view>``)."""
+        return self.cameras + tuple(start_view(c) for c in self.start_frame_cameras)
+
+    @property
     def n_image_tokens(self) -> int:
-        return self.tokens_per_image * len(self.cameras)
+        return self.tokens_per_image * len(self.image_views)
 
     @property
     def embed_scale(self) -> float:
@@ -604,6 +623,7 @@ class VLAConfig:
         d["cameras"] = list(self.cameras)
         if self.random_shift_cameras is not None:
             d["random_shift_cameras"] = list(self.random_shift_cameras)
+        d["start_frame_cameras"] = list(self.start_frame_cameras)
         d["betas"] = list(self.betas)
         return d
 

@@ -62,7 +62,13 @@ from fdvla_gym.agents.vla.flow import (
 from fdvla_gym.agents.vla.masks import directional_mask, positions, suffix_mask
 from fdvla_gym.agents.vla.replan import TemporalEnsembler
 from fdvla_gym.agents.vla.tokenizer import InstructionEncoder, make_tokenizer
-from fdvla_gym.spec import ACTION_FEATURE, FORCE_FEATURE, SAMPLE_SEED_KEY, STATE_FEATURE
+from fdvla_gym.spec import (
+    ACTION_FEATURE,
+    FORCE_FEATURE,
+    SAMPLE_SEED_KEY,
+    STATE_FEATURE,
+    start_view,
+)
 
 PerceptCache = dict[str, Any]
 
@@ -373,6 +379,8 @@ class VLAAgent(ImitationAgent):
             self._ensembler = TemporalEnsembler(config.temporal_ensemble_coeff, config.chunk_size)
         self._generator = torch.Generator(device=self.device)
         self._episode_noise: torch.Tensor | None = None
+        # start_frame_cameras: the first observation's images since reset (batch of one)
+        self._start_images: dict[str, torch.Tensor] = {}
         self._generator.manual_seed(0)
 
     # ------------------------------------------------------------------ plumbing
@@ -406,7 +414,8 @@ class VLAAgent(ImitationAgent):
         """The config's chunk; the force window for every force mode (the FDM's target); the
         config's keyframe repeat."""
         return DataRequest(int(self.config.chunk_size), force=self.config.has_force_token,
-                           keyframe_repeat=int(self.config.keyframe_repeat))  # fmt: skip
+                           keyframe_repeat=int(self.config.keyframe_repeat),
+                           start_frame_cameras=self.config.start_frame_cameras)  # fmt: skip
 
     def to(self, device: str | torch.device) -> VLAAgent:
         self.device = torch.device(device)
@@ -432,7 +441,8 @@ class VLAAgent(ImitationAgent):
         """A batch in the training format (spec keys, raw units) -> normalised model inputs on
         the agent's device; the one preprocessing path of training and acting.
 
-        batch: "observation.images.<cam>" (B, 3, H, W) in [0, 1], "observation.state" (B, S),
+        batch: "observation.images.<view>" (B, 3, H, W) in [0, 1] for each of the config's
+        ``image_views`` (the cameras, then ``<cam>@start``), "observation.state" (B, S),
         "observation.force" (B, W_f, 6) (each optionally with an n_obs_steps axis after B, of
         which the last step is used), "task" str or list[str]; training: "action" (B, T, A),
         optional "action_is_pad" (B, T). Returns "images" (B, N_cam, 3, S, S) in [-1, 1],
@@ -441,8 +451,9 @@ class VLAAgent(ImitationAgent):
         training any force mode, and when acting only by the modes that act on it.
         """
         dev, cfg = self.device, self.config
-        cams = [_last_step(_require(batch, f"observation.images.{cam}", self, list(cfg.cameras)), 4, dev)
-                for cam in cfg.cameras]  # fmt: skip
+        views = list(cfg.image_views)
+        cams = [_last_step(_require(batch, f"observation.images.{cam}", self, views), 4, dev)
+                for cam in views]  # fmt: skip
         tasks = batch["task"]
         tasks = [tasks] * cams[0].shape[0] if isinstance(tasks, str) else list(tasks)
         ids, mask = self.instructions(tasks)
@@ -499,14 +510,22 @@ class VLAAgent(ImitationAgent):
         ``seed`` is given."""
         self._queue.clear()
         self._episode_noise = None
+        self._start_images.clear()
         if self._ensembler is not None:
             self._ensembler.reset()
         if seed is not None:
             self._generator.manual_seed(int(seed))
 
     def obs_inputs(self, obs: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-        """Model inputs (batch of one) for an env observation, through :meth:`prepare_batch`."""
-        return self.prepare_batch(obs_to_batch(obs, self.config.cameras), training=False)
+        """Model inputs (batch of one) for an env observation, through :meth:`prepare_batch`.
+        ``start_frame_cameras``: the first observation since :meth:`reset` gives their
+        ``<cam>@start`` images for the rest of the episode."""
+        batch = obs_to_batch(obs, self.config.cameras)
+        for cam in self.config.start_frame_cameras:
+            key = f"observation.images.{cam}"
+            first = self._start_images.setdefault(key, batch[key])
+            batch[start_view(key)] = first
+        return self.prepare_batch(batch, training=False)
 
     def _episode_latent(self) -> torch.Tensor | None:
         """``sample_noise="episode"``: the flow's initial noise (1, T, A) drawn at the first
