@@ -109,7 +109,9 @@ def test_nearest_mark_follows_the_ink_left_and_is_undefined_on_a_clean_board(tmp
     task.erased[: len(marks) // 2] = True  # half wiped: the centroid of the other half
     np.testing.assert_allclose(lp.ink_centroid(task), marks[len(marks) // 2 :].mean(axis=0))
     task.erased[:] = True
-    assert lp.nearest_mark(task) is None and lp.ink_centroid(task) is None  # a clean board: no target, the frame is dropped
+    assert (
+        lp.nearest_mark(task) is None and lp.ink_centroid(task) is None
+    )  # a clean board: no target, the frame is dropped
     env.close()
     np.testing.assert_allclose(frames["offsets"][0], (nearest - tcp) * 1000, atol=1e-3)
     # the expert wipes over the marks: the nearest one left is near the felt at the end
