@@ -12,7 +12,7 @@ the stroke or along it). ``partly_wiped``: left marks with some wipe distance.
 Where the steps go: ``contact_steps`` (the felt on the board), ``in_band_share`` (of those, the
 normal force inside the erase band) and ``median_slide_speed_mps`` (the TCP's lateral speed
 while touching). ``--run scripted`` rolls the scripted force expert out on the same seeds, the
-yardstick for all three.
+yardstick for all three. ``--plot PNG`` draws the first episodes' paths beside the expert's.
 """
 
 from __future__ import annotations
@@ -45,7 +45,9 @@ def footprint_gaps(task: Any) -> np.ndarray:
 def episode_coverage(env: Any, agent: Any, seed: int, max_steps: int = 300) -> dict[str, Any]:
     """One rollout: success, steps and the left marks split by whether they were reached; for
     the never reached ones the felt's closest pass in contact (``miss_across_mm`` /
-    ``miss_along_mm``: the gap across / along the stroke at the pass with the smallest gap)."""
+    ``miss_along_mm``: the gap across / along the stroke at the pass with the smallest gap).
+    ``"trace"`` (for :func:`plot_paths`, not saved): the TCP (x, y) and normal force per step,
+    the marks' (x, y) and which were erased, the board's centre."""
     from fdvla_gym.envs.tasks.clean_whiteboard import ERASE_FORCE_RANGE
     from fdvla_gym.rollout import seed_episode
     from fdvla_gym.spec import CONTROL_HZ
@@ -56,12 +58,13 @@ def episode_coverage(env: Any, agent: Any, seed: int, max_steps: int = 300) -> d
     task = env.unwrapped.task
     covered = np.zeros(len(task.erased), dtype=bool)
     closest = np.full((len(task.erased), 2), np.inf)  # the gaps of the closest pass in contact
-    steps, done, in_band, speeds = 0, False, 0, []
+    steps, done, in_band, speeds, path = 0, False, 0, [], []
     while steps < max_steps and not done:
         before = task.robot.tcp_pose()[0][:2].copy()
         obs, _, terminated, truncated, _ = env.step(agent.act(obs))
         steps, done = steps + 1, terminated or truncated
         force = task.contact_normal_force()
+        path.append((*task.robot.tcp_pose()[0][:2], force))
         if force > CONTACT_N:
             covered |= task.footprint_mask()
             gaps = footprint_gaps(task)
@@ -80,7 +83,39 @@ def episode_coverage(env: Any, agent: Any, seed: int, max_steps: int = 300) -> d
             "in_band_share": in_band / len(speeds) if speeds else None,
             "median_slide_speed_mps": float(np.median(speeds)) if speeds else None,
             "miss_across_mm": _finite_or_none(missed[:, 0]),
-            "miss_along_mm": _finite_or_none(missed[:, 1])}  # fmt: skip
+            "miss_along_mm": _finite_or_none(missed[:, 1]),
+            "trace": {"path": np.array(path), "marks": task.mark_pos[:, :2].copy(),
+                      "erased": task.erased.copy(), "board": task.board_xy.copy()}}  # fmt: skip
+
+
+def plot_paths(rows: list[dict[str, Any]], expert_rows: list[dict[str, Any]], out: Path) -> None:
+    """One row per episode: the policy's path beside the expert's on the same seed (world y
+    across, x up; the felt in contact coloured by time), marks erased (open) and left (red)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(rows), 2, figsize=(8, 3.6 * len(rows)), squeeze=False)
+    for ax_row, pair in zip(axes, zip(rows, expert_rows)):
+        for ax, row, who in zip(ax_row, pair, ("policy", "expert")):
+            tr = row["trace"]
+            path, marks, erased, board = tr["path"], tr["marks"], tr["erased"], tr["board"]
+            touch = path[:, 2] > CONTACT_N
+            ax.plot(path[:, 1], path[:, 0], color="0.8", lw=0.8)
+            ax.scatter(path[touch, 1], path[touch, 0], c=np.flatnonzero(touch), s=4)
+            ax.scatter(marks[erased, 1], marks[erased, 0], marker="s", s=16,
+                       facecolors="none", edgecolors="g")  # fmt: skip
+            ax.scatter(marks[~erased, 1], marks[~erased, 0], marker="s", s=16, color="r")
+            ax.set_xlim(board[1] - 0.2, board[1] + 0.2)
+            ax.set_ylim(board[0] - 0.15, board[0] + 0.15)
+            ax.set_aspect("equal")
+            ax.set_title(f"{who}, seed {row['seed']}: {row['steps']} steps, {row['left']} left",
+                         fontsize=8)  # fmt: skip
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=72)
+    plt.close(fig)
 
 
 def _finite_or_none(values: np.ndarray) -> list[float | None]:
@@ -133,6 +168,14 @@ def _env_and_agent(run: str, overrides: dict[str, Any]) -> tuple[Any, Any]:
     return env, agent
 
 
+def _plot(rows: list[dict[str, Any]], out: Path) -> None:
+    """:func:`plot_paths` of ``rows`` beside the scripted force expert on their seeds."""
+    env, expert = _env_and_agent(EXPERT, {})
+    expert_rows = [episode_coverage(env, expert, r["seed"]) for r in rows]
+    env.close()
+    plot_paths(rows, expert_rows, out)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True,
@@ -141,6 +184,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed-start", type=int, default=100000)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--out", default="outputs/cw_coverage.json")
+    ap.add_argument("--plot", type=Path, help="a PNG of the first --plot-episodes episodes' paths, "
+                    "each beside the scripted force expert's on the same seed")  # fmt: skip
+    ap.add_argument("--plot-episodes", type=int, default=4)
     args = ap.parse_args(argv)
     import torch
 
@@ -152,9 +198,13 @@ def main(argv: list[str] | None = None) -> int:
         seeds = range(args.seed_start, args.seed_start + args.episodes)
         rows = [episode_coverage(env, agent, s) for s in seeds]
         env.close()
+        if args.plot:
+            _plot(rows[: args.plot_episodes], args.plot)
     except (OSError, ValueError, KeyError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    for row in rows:
+        del row["trace"]
     report = {"run": args.run, **summarise(rows), "per_episode": rows}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=2))

@@ -73,6 +73,9 @@ def test_the_scripted_expert_wipes_in_the_band_and_clears_the_board():
     assert 0.05 < row["median_slide_speed_mps"] < 0.5  # sliding, at the expert's stroke speed
     summary = cov.summarise([row])
     assert summary["median_contact_share"] == row["contact_steps"] / row["steps"]
+    trace = row["trace"]
+    assert trace["path"].shape == (row["steps"], 3) and trace["erased"].all()
+    assert (trace["path"][:, 2] > cov.CONTACT_N).sum() == row["contact_steps"]
 
 
 def test_a_missing_run_is_named_as_the_run(tmp_path, capsys):
@@ -81,3 +84,13 @@ def test_a_missing_run_is_named_as_the_run(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.startswith("error: --run ") and "nope" in err
     assert len(err.splitlines()) == 1 and not (tmp_path / "out.json").exists()
+
+
+def test_plot_draws_the_policy_beside_the_expert(tmp_path):
+    from fdvla_gym.agent_env import make_env
+
+    env = make_env("CleanWhiteboard", obs_mode="state")
+    row = cov.episode_coverage(env, _Hover(), seed=100000, max_steps=3)
+    env.close()
+    cov.plot_paths([row], [row], tmp_path / "p.png")
+    assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
