@@ -29,7 +29,8 @@ ACT's temporal ensemble (``--weights-from``), ``nz0`` sampling from the flow's c
 steps of the flow when acting), ``ep`` ``--set sample_noise=episode`` (one flow latent per
 episode), ``dagger`` ``--dagger-rounds`` (one round of 20 learner episodes; ``dagger2x50`` two rounds of 50), ``cdart20`` demos recorded with ``--contact-noise 0.2`` (contact DART: lateral noise while the expert wipes), ``kf4`` ``--set keyframe_repeat=4`` (each keyframe
 read 4 times per epoch), ``fh64`` ``--set force_hidden=64`` (64-wide force MLPs), ``ch2``
-``--set chunk_size=2``, ``fdm64`` ``--set fdm_dim=64`` (fdvla's FDM as wide as the VLM, the
+``--set chunk_size=2``, ``sfmain`` ``--set 'start_frame_cameras=["main"]'`` (the episode's
+first main-camera image beside the current ones), ``fdm64`` ``--set fdm_dim=64`` (fdvla's FDM as wide as the VLM, the
 paper's module, instead of 6). For each task and agent the table gives
 every lever's successes per training seed, the paired difference to ``base`` on the training
 seeds both have (percentage points, a bootstrap over seeds and evaluation episodes, 95 %;
