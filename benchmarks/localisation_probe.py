@@ -263,14 +263,15 @@ def _rms(x: np.ndarray) -> float:
 
 def table(folder: Path) -> str:
     rows = [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))]
-    lines = ["| name | task | target | image | tower / overrides | steps | near RMSE mm (floor) | "
-             "far RMSE mm (floor) | median mm | samples/s |",
-             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = ["| name | task | demos | target | image | tower / overrides | steps | "
+             "near RMSE mm (floor) | far RMSE mm (floor) | median mm | samples/s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in sorted(rows, key=lambda r: (r["task"], r["image_size"], r["name"])):
         sets = ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or "–"
         if r.get("tower_from"):
             sets = f"frozen tower of {Path(r['tower_from']).name}"
-        lines.append(f"| {r['name']} | {r['task']} | {r.get('target', 'part')} | "
+        lines.append(f"| {r['name']} | {r['task']} | {Path(r.get('data', '?')).name} | "
+                     f"{r.get('target', 'part')} | "
                      f"{r['image_size']} | {sets} | {r['steps']} | "
                      f"{r['near_rmse_mm']:.1f} ({r['near_floor_rmse_mm']:.1f}) | "
                      f"{r['far_rmse_mm']:.1f} ({r['far_floor_rmse_mm']:.1f}) | "

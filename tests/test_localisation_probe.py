@@ -72,6 +72,7 @@ def test_probe_trains_and_reports_held_out_errors(demos, tmp_path):
             {
                 "name": "r",
                 "task": "InsertPlug",
+                "data": "data/ip",
                 "image_size": 32,
                 "overrides": {},
                 "steps": 3,
@@ -79,7 +80,7 @@ def test_probe_trains_and_reports_held_out_errors(demos, tmp_path):
             }
         )
     )
-    assert "| r | InsertPlug | part | 32 | – | 3 |" in lp.table(tmp_path)
+    assert "| r | InsertPlug | ip | part | 32 | – | 3 |" in lp.table(tmp_path)
 
 
 def test_more_held_out_episodes_than_the_dataset_has_is_a_clear_error(demos):
