@@ -127,6 +127,10 @@ def _gaps(rows: list[dict[str, Any]], key: str) -> np.ndarray:
     return np.array([np.inf if g is None else g for r in rows for g in r.get(key, [])])
 
 
+def _mm(value: float | None) -> str:
+    return "–" if value is None else f"{value:.0f} mm"
+
+
 def _median(values: list[float]) -> float | None:
     return float(np.median(values)) if values else None
 
@@ -214,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
           f"steps, {report['median_contact_share']:.0%} of them touching, "
           f"{report['median_in_band_share']:.0%} of those in the erase band, sliding at "
           f"{report['median_slide_speed_mps']:.3f} m/s; the never reached ones a median "
-          f"{report['never_reached_median_gap_mm']} mm beside the felt's closest pass, "
+          f"{_mm(report['never_reached_median_gap_mm'])} beside the felt's closest pass, "
           f"{report['never_reached_within_10mm']} within 10 mm, "
           f"{report['never_reached_mostly_across']} of them off across the stroke (a lane) "
           f"rather than along it (a stroke's end)")  # fmt: skip
