@@ -382,9 +382,11 @@ def load_stats(root: str | Path) -> Stats:
 # ----------------------------------------------------------------------------- torch
 
 
-def _chw_unit(image: np.ndarray) -> torch.Tensor:
-    """(H, W, 3) uint8 -> (3, H, W) float32 in [0, 1] (numpy ops: see ``__getitem__``)."""
-    x = np.ascontiguousarray(image.transpose(2, 0, 1), dtype=np.float32)
+def _chw_unit(images: np.ndarray) -> torch.Tensor:
+    """(..., H, W, 3) uint8 -> (..., 3, H, W) float32 in [0, 1]. numpy, not torch: per-sample
+    torch ops spawn intra-op threads that thrash when the loader runs in the main process next
+    to a training step."""
+    x = np.ascontiguousarray(np.moveaxis(images, -1, -3), dtype=np.float32)
     return torch.from_numpy(np.divide(x, 255.0, out=x))
 
 
@@ -607,12 +609,8 @@ class DemoDataset(torch.utils.data.Dataset):
         hist = s + np.maximum(np.arange(f - t + 1, f + 1), 0)
         out: dict[str, Any] = {}
         for key in self.image_keys:
-            imgs = np.stack([self._image(key, int(j)) for j in hist])  # (T, H, W, 3)
-            # numpy, not torch: per-sample torch ops spawn intra-op threads that thrash when the
-            # loader runs in the main process next to a training step
-            x = np.ascontiguousarray(imgs.transpose(0, 3, 1, 2), dtype=np.float32)
-            np.divide(x, 255.0, out=x)
-            out[key] = torch.from_numpy(x if t > 1 else x[0])
+            x = _chw_unit(np.stack([self._image(key, int(j)) for j in hist]))  # (T, 3, H, W)
+            out[key] = x if t > 1 else x[0]
         for key in self.start_keys:
             out[spec.start_view(key)] = _chw_unit(self._image(key, s))
         for key, arr in self._arrays.items():
