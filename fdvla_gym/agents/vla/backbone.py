@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from fdvla_gym.agents.vla.config import VLAConfig
+from fdvla_gym.agents.vla.keypoints import KeypointEncoder
 
 
 def hf_config(cfg: VLAConfig, n_text_layers: int | None = None) -> Any:
@@ -141,6 +142,8 @@ class VLMBackbone(nn.Module):
             tower = vlm.vision_model if cfg.family == "smolvla" else vlm.vision_tower
             vision = getattr(tower, "vision_model", tower)  # older transformers nest it
             vision.embeddings.patch_embedding = ConvStem(cfg.vision_hidden, cfg.patch_size)
+        # the keypoint token per image (cfg.keypoints), beside the tower's tokens
+        self.keypoints = KeypointEncoder(cfg.keypoints, cfg.vlm_hidden) if cfg.keypoints else None
         text.layers = text.layers[: cfg.vlm_layers]
         text.config.num_hidden_layers = cfg.vlm_layers
         self.vlm = vlm
@@ -160,7 +163,8 @@ class VLMBackbone(nn.Module):
         return self.text.layers
 
     def embed_images(self, images: torch.Tensor) -> torch.Tensor:
-        """images: (B, N_cam, 3, H, W) in [-1, 1] -> image tokens (B, N_cam*T_img, D), scaled by sqrt(D)."""
+        """images: (B, N_cam, 3, H, W) in [-1, 1] -> image tokens (B, N_cam*T_img, D), scaled by
+        sqrt(D); with ``keypoints`` each image's T_img ends with its keypoint token."""
         b, n = images.shape[:2]
         flat = images.reshape(b * n, *images.shape[2:]).to(self.vlm.dtype)
         if self.family == "smolvla":
@@ -169,6 +173,8 @@ class VLMBackbone(nn.Module):
         else:
             hs = self.vlm.vision_tower(pixel_values=flat).last_hidden_state
             feats = self.vlm.multi_modal_projector(hs)
+        if self.keypoints is not None:  # each image's tokens, then its keypoint token
+            feats = torch.cat([feats, self.keypoints(flat)], dim=1)
         return feats.reshape(b, -1, feats.shape[-1]) * self.embed_scale
 
     def embed_language(self, ids: torch.Tensor) -> torch.Tensor:

@@ -322,6 +322,10 @@ class VLAConfig:
     # GELU then a 1x1 projection, the same (B, vision_hidden, H/p, W/p) grid ("Early convolutions
     # help transformers see better", Xiao et al. 2021). A pretrained VLM keeps "patch"
     vision_stem: str = "patch"
+    # spatial-softmax keypoints per image (fdvla_gym.agents.vla.keypoints): a small conv net's
+    # K maps, each's expected (x, y), as one more token per image beside the tower's (where a
+    # thing is, as coordinates; robomimic / Diffusion Policy's encoders). 0: off
+    keypoints: int = 0
     # training-only augmentation (off in act): each image is replicate-padded by this many pixels
     # and cropped back at a random offset (DrQ's random shift; Diffusion Policy / robomimic use
     # ~90 % random crops). 0: off
@@ -412,6 +416,10 @@ class VLAConfig:
         self._check_choices()
         if self.freeze_vlm is None:
             self.freeze_vlm = bool(self.pretrained_path) or self.preset == "paper"
+        if self.keypoints and self.freeze_vlm:
+            raise ValueError(
+                "keypoints are trained with the vision tower: they need freeze_vlm off"
+            )
         if self.pretrained_path and self.vlm_hidden is None:
             self._resolve_pretrained_arch()
         for table in (_ARCH[(self.family, self.preset)], _OPTIM[self.family]):
@@ -449,6 +457,8 @@ class VLAConfig:
             raise ValueError(f"vision_stem must be one of {VISION_STEMS}, got {self.vision_stem!r}")
         if self.vision_stem != "patch" and self.pretrained_path:
             raise ValueError("a pretrained VLM keeps its patch embedding (vision_stem 'patch')")
+        if not isinstance(self.keypoints, int) or self.keypoints < 0:
+            raise ValueError(f"keypoints must be an integer >= 0, got {self.keypoints!r}")
         if not isinstance(self.random_shift_px, int) or self.random_shift_px < 0:
             raise ValueError(
                 f"random_shift_px must be an integer >= 0, got {self.random_shift_px!r}"
@@ -602,7 +612,8 @@ class VLAConfig:
 
     @property
     def tokens_per_image(self) -> int:
-        return (self.image_size // self.patch_size) ** 2 // self.scale_factor**2
+        grid = (self.image_size // self.patch_size) ** 2 // self.scale_factor**2
+        return grid + (1 if self.keypoints else 0)
 
     @property
     def image_views(self) -> tuple[str, ...]:
