@@ -31,7 +31,8 @@ episode), ``dagger`` ``--dagger-rounds`` (one round of 20 learner episodes; ``da
 read 4 times per epoch), ``fh64`` ``--set force_hidden=64`` (64-wide force MLPs), ``ch2``
 ``--set chunk_size=2``, ``sfmain`` ``--set 'start_frame_cameras=["main"]'`` (the episode's
 first main-camera image beside the current ones), ``fdm64`` ``--set fdm_dim=64`` (fdvla's FDM as wide as the VLM, the
-paper's module, instead of 6). For each task and agent the table gives
+paper's module, instead of 6), ``kp32`` ``--set keypoints=32`` (32 spatial-softmax keypoints per
+image as one more token). For each task and agent the table gives
 every lever's successes per training seed, the paired difference to ``base`` on the training
 seeds both have (percentage points, a bootstrap over seeds and evaluation episodes, 95 %;
 ``*``: the interval excludes 0), the same against the current cpu preset's recipe
