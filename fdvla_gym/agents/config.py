@@ -18,7 +18,9 @@ Imports nothing from the package, so every agent config module and the trainer c
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 PRESET_NAMES: tuple[str, ...] = ("smoke", "cpu", "paper")
 # older names still accepted where users and saved configs pass them
@@ -106,3 +108,12 @@ class DataRequest:
     force: bool = False
     keyframe_repeat: int = 1
     start_frame_cameras: tuple[str, ...] = ()
+
+
+def check_config_fields(config_class: type, values: dict[str, Any], what: str) -> None:
+    """ValueError naming the keys of ``values`` that are not fields of the dataclass
+    ``config_class`` (``what``: the config's name in the message, e.g. ``"DP3"``)."""
+    names = {f.name for f in dataclasses.fields(config_class)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ValueError(f"unknown {what} config field(s) {unknown}; valid fields: {sorted(names)}")

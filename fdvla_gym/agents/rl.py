@@ -25,6 +25,7 @@ from fdvla_gym.agents.base import (
     register_agent,
     save_checkpoint,
 )
+from fdvla_gym.agents.config import check_config_fields
 
 ALGORITHMS = ("sac", "ppo")
 
@@ -182,6 +183,7 @@ class SB3Agent:
 def _factory(algorithm: str):
     def make(**overrides: Any) -> SB3Agent:
         overrides.pop("preset", None)  # presets do not apply to RL agents
+        check_config_fields(RLConfig, overrides, "RL")
         return SB3Agent(RLConfig(algorithm=algorithm, **overrides))
 
     return make

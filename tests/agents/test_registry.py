@@ -63,6 +63,12 @@ def test_unknown_agent_is_a_clear_error():
         agents.make("gpt5")
 
 
+@pytest.mark.parametrize("name", ["smolvla", "fdvla", "dp3", "ppo"])
+def test_an_unknown_config_field_is_a_value_error_naming_it(name):
+    with pytest.raises(ValueError, match=r"unknown .* config field\(s\) \['not_a_field'\]"):
+        agents.make(name, preset="smoke", not_a_field=3)
+
+
 def test_load_refuses_non_checkpoints(tmp_path):
     with pytest.raises(CheckpointError, match="does not exist"):
         agents.load(tmp_path / "nothing")

@@ -32,6 +32,7 @@ from fdvla_gym.agents.config import (
     SchedulerPreset,
     TrainPreset,
     canonical_preset,
+    check_config_fields,
 )
 from fdvla_gym.spec import ACTION_DIM, STATE_DIM, STATE_NAMES
 
@@ -259,23 +260,13 @@ class DP3Config:
     def from_preset(cls, preset: str = "cpu", **overrides: Any) -> DP3Config:
         """The ``preset``'s values with ``overrides`` on top; unknown names raise ValueError."""
         preset = canonical_preset(preset)
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(overrides) - names)
-        if unknown:
-            raise ValueError(
-                f"unknown DP3 config field(s) {unknown}; valid fields: {sorted(names)}"
-            )
+        check_config_fields(cls, overrides, "DP3")
         values = {**PRESETS[preset], **overrides, "preset": preset}
         return cls(**values)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> DP3Config:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - names)
-        if unknown:
-            raise ValueError(
-                f"unknown DP3 config field(s) {unknown}; valid fields: {sorted(names)}"
-            )
+        check_config_fields(cls, values, "DP3")
         return cls(**values)
 
     def to_dict(self) -> dict[str, Any]:

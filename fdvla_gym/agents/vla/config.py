@@ -36,6 +36,7 @@ from fdvla_gym.agents.config import (
     SchedulerPreset,
     TrainPreset,
     canonical_preset,
+    check_config_fields,
 )
 from fdvla_gym.spec import (
     ACTION_DIM,
@@ -666,4 +667,5 @@ def make_config(agent: str, **overrides: Any) -> VLAConfig:
         ):
             raise ValueError(f"{key} is fixed by the agent name {agent!r}; got {overrides[key]!r}")
         overrides.pop(key, None)
+    check_config_fields(VLAConfig, overrides, "VLA")
     return VLAConfig(agent=agent, family=family, force_mode=force_mode, **overrides)
